@@ -1,0 +1,538 @@
+"""Scenario files: one TOML file per flight, read by every process of the project.
+
+A scenario holds every number of a flight: the leader path, the disturbance, the graph and its
+switches, the formation offsets, the controller and ESN gains, the vehicles' initial states, and the
+simulator and firmware settings. The paper leaves many numbers open; the scenario files mark those
+with a comment, and this module only checks what is there.
+
+The schema below is the single declaration of every field: its type, default, range or choices and
+unit (in the name). `load_scenario` checks a file against it and fails before any flight with one
+line that names the file, the field and what was expected (`ScenarioError`). Overrides in dotted
+form (`esn.sigma=1.0`) are applied before the check, so `formation replay --param` and campaign
+sweeps go through the same checks as a file.
+
+Pure data: no clock, no I/O beyond reading the one file.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+REQUIRED = object()  # sentinel default: the field must be present
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override that does not satisfy the schema. `str()` is one line."""
+
+
+@dataclass(frozen=True)
+class Field:
+    kind: str  # "float", "int", "bool", "str", "vec3", "floats", "matrix", "table"
+    default: Any = REQUIRED
+    lo: float | None = None  # inclusive bounds for numbers (each element for vectors)
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+    lo_open: bool = False  # True: the lower bound itself is not allowed (strictly positive)
+    doc: str = ""
+
+
+def _pos(default: Any = REQUIRED, hi: float | None = None, doc: str = "") -> Field:
+    """A strictly positive float."""
+    return Field("float", default, lo=0.0, hi=hi, lo_open=True, doc=doc)
+
+
+def _nonneg(default: Any = REQUIRED, hi: float | None = None, doc: str = "") -> Field:
+    return Field("float", default, lo=0.0, hi=hi, doc=doc)
+
+
+# Leader path families and the parameters each takes (all floats, all required unless defaulted).
+PATH_PARAMS: dict[str, dict[str, Field]] = {
+    # Scenario A: x0 = 0, y0 = y_rate*θ, z0 = z0_m - descent_rate*θ until θ_kink, then level at
+    # z0_m - descent_rate*θ_kink; the kink is blended over ±kink_blend_rad (see core/paths.py).
+    "paper_a_descent": {
+        "y_rate_m_per_rad": Field("float", 32.0),
+        "z0_m": Field("float", 500.0),
+        "descent_m_per_rad": Field("float", 20.0),
+        "theta_kink_rad": _pos(5.0),
+        "kink_blend_rad": _pos(0.5),
+    },
+    # Scenario B: x0 = ax cos θ, y0 = ay sin 2θ, z0 = z_m (a figure-eight).
+    "paper_b_lissajous": {
+        "ax_m": _pos(1000.0),
+        "ay_m": _pos(1500.0),
+        "z_m": Field("float", 1000.0),
+    },
+    # A straight line through origin_m along unit direction (dx, dy, dz), speed_m_per_rad per θ.
+    "line": {
+        "x0_m": Field("float", 0.0),
+        "y0_m": Field("float", 0.0),
+        "z0_m": Field("float", 500.0),
+        "dx": Field("float", 0.0),
+        "dy": Field("float", 1.0),
+        "dz": Field("float", 0.0),
+        "speed_m_per_rad": _pos(30.0),
+    },
+}
+
+CONTROLLERS = ("proposed", "backstepping", "dob")
+
+SCHEMA: dict[str, dict[str, Field]] = {
+    "scenario": {
+        "name": Field("str"),
+        "description": Field("str", ""),
+        "backend": Field("str", "kinematic", choices=("kinematic", "jsbsim")),
+        "duration_s": _pos(),
+        "tick_us": Field("int", 2000, lo=100, hi=100_000),
+        "transient_s": _nonneg(5.0, doc="metrics: max fluctuation and offset are taken after this"),
+        "seed": Field("int", 1, lo=0, hi=2**31 - 1),
+    },
+    "origin": {
+        "lat_deg": Field("float", 47.397742, lo=-90.0, hi=90.0),
+        "lon_deg": Field("float", 8.545594, lo=-180.0, hi=180.0),
+        "alt_m": Field("float", 0.0, lo=-500.0, hi=10_000.0),
+    },
+    "leader": {
+        "path": Field("str", choices=tuple(PATH_PARAMS)),
+        "theta0_rad": Field("float", 0.0),
+        "theta_dot0_rad_s": Field("float", 0.0),
+        "params": Field("table", {}),
+    },
+    "disturbance": {
+        "model": Field("str", "paper64", choices=("paper64", "none")),
+        "scale": _nonneg(1.0, hi=100.0, doc="multiplies the deterministic part of (64)"),
+        "amplitude_m_s": Field("vec3", [5.0, 3.0, 3.0], lo=0.0, hi=1000.0),
+        "omega_rad_s": Field("vec3", [0.1, 0.1, 0.5], lo=0.0, hi=1000.0),
+        # (64): w_x = A_x sin(ω_x t), w_y = A_y cos(ω_y t), w_z = A_z cos(ω_z t)
+        "phase": Field("strs3", ["sin", "cos", "cos"], choices=("sin", "cos")),
+        "noise_std_m_s": Field("vec3", [0.5, 0.5, 0.5], lo=0.0, hi=100.0),
+        "noise_seed": Field("int", 7, lo=0, hi=2**31 - 1),
+    },
+    "controller": {
+        "kind": Field("str", "proposed", choices=CONTROLLERS),
+        "k1": _pos(hi=1e6),
+        "k2": _pos(hi=1e6),
+        "k3": _pos(hi=1e6),
+        "kappa_1_s": _pos(1.0, hi=1e3, doc="pitch-loop constant κ of model (1)"),
+        "ftilde_guard_m_s": _pos(0.05, doc="f̃/‖f̃‖² of (13) is replaced by f̃/max(‖f̃‖², guard²)"),
+        "g_min_singular": _pos(1e-3, doc="smallest singular value of G_i used in its inverse"),
+        "fid_filter_hz": _pos(20.0, doc="bandwidth of the derivative filter on f_id* (ḟ_id)"),
+    },
+    "esn": {
+        "reservoir": Field("int", 100, lo=1, hi=5000),
+        "alpha": _pos(10.0),
+        "beta": _pos(10.0),
+        "lambda_": _pos(10.0),
+        "sigma": _nonneg(10.0),
+        "q": _pos(1.0, doc="Q = q I6"),
+        "r_tau": _pos(1.0, doc="R_τ = r_tau I6"),
+        "r_d": _pos(1.0, doc="R_d = r_d I3"),
+        "q_l3": _pos(1.0, doc="Q_ℑ = q_l3 I6 in L3 = ℑᵀQ_ℑℑ"),
+        "density": Field("float", 0.1, lo=0.0, hi=1.0, lo_open=True),
+        "spectral_radius": _nonneg(0.9, hi=10.0),
+        "input_scale": _nonneg(0.1, hi=100.0),
+        "seed": Field("int", 42, lo=0, hi=2**31 - 1),
+        "mode": Field("str", "stable", choices=("stable", "literal")),
+        "t1": Field("bool", True),
+        "t2": Field("bool", True),
+        "t3": Field("bool", True),
+        "substeps": Field("int", 1, lo=1, hi=1000),
+        "theta_scale": _pos(1.0, doc="path-parameter rescaling used by the stable mode"),
+        "w3_max": _pos(1e3, doc="projection radius of ‖Ŵ3‖_F in the stable mode"),
+    },
+    "dob": {
+        "gain_1_s": _pos(5.0, hi=1e4, doc="observer gain ℓ: d̂̇ = ℓ (d − d̂)"),
+    },
+    "limits": {
+        "phi_max_rad": Field("float", 0.7854, lo=0.0, hi=1.5, lo_open=True),
+        "gamma_max_rad": Field("float", 0.5236, lo=0.0, hi=1.5, lo_open=True),
+        "mu_max_rad_s2": _pos(10.0),
+        "theta_dot_max_rad_s": _pos(10.0),
+    },
+    "graph": {
+        "topologies": Field("matrices"),
+        "initial": Field("int", 0, lo=0, hi=1000),
+        "dwell_s": _nonneg(1.0),
+        "switch_t_s": Field("floats", [], lo=0.0),
+        "switch_to": Field("ints", [], lo=0, hi=1000),
+    },
+    "formation": {
+        "offsets_m": Field("matrix", doc="rows: vehicles, columns: x, y, z offsets Δp_i at t=0"),
+        "change_t_s": Field("floats", [], lo=0.0),
+        "change_offsets_m": Field("matrices", []),
+        "change_ramp_s": _pos(5.0, doc="offsets blend to the new set over this time (C2 smooth)"),
+    },
+    "jsbsim": {
+        "aircraft": Field("str", "J3Cub"),
+        "physics_hz": Field("int", 500, lo=500, hi=20_000),
+        "trim": Field("bool", True),
+    },
+    "inner_loop": {
+        "roll_kp": _nonneg(1.0),
+        "roll_ki": _nonneg(0.1),
+        "roll_kd": _nonneg(0.05),
+        "pitch_kp": _nonneg(1.0),
+        "pitch_ki": _nonneg(0.2),
+        "pitch_kd": _nonneg(0.05),
+        "speed_kp": _nonneg(0.1),
+        "speed_ki": _nonneg(0.02),
+        "yaw_damper_k": _nonneg(0.2),
+        "integrator_limit": _nonneg(0.3),
+        "throttle_trim": Field("float", 0.6, lo=0.0, hi=1.0),
+        "elevator_trim": Field("float", 0.0, lo=-1.0, hi=1.0),
+    },
+    "sitl": {
+        "base_port": Field("int", 4560, lo=0, hi=65535),
+        "vehicle_timeout_ms": Field("int", 2000, lo=1, hi=600_000),
+        "on_timeout": Field("str", "hold", choices=("hold", "stop")),
+    },
+    "firmware": {
+        "neighbour_timeout_ms": Field("int", 100, lo=1, hi=60_000),
+        "failsafe_timeout_ms": Field("int", 200, lo=1, hi=60_000),
+    },
+}
+
+# Sections that every scenario file must have (the others take their defaults).
+REQUIRED_SECTIONS = ("scenario", "leader", "controller", "graph", "formation")
+
+
+class Section:
+    """Read-only attribute view of one checked section."""
+
+    def __init__(self, name: str, values: dict[str, Any]):
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_values", values)
+
+    def __getattr__(self, key: str) -> Any:
+        try:
+            return self._values[key]
+        except KeyError:
+            raise AttributeError(f"scenario section [{self._name}] has no field {key!r}") from None
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        raise AttributeError("scenario sections are read-only")
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self._values)
+
+    def __repr__(self) -> str:
+        return f"Section({self._name}, {self._values})"
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    sysid: int
+    position_m: tuple[float, float, float]  # paper frame: x north, y east, z up
+    psi_rad: float
+    gamma_rad: float
+    airspeed_m_s: float
+
+
+VEHICLE_FIELDS: dict[str, Field] = {
+    "sysid": Field("int", lo=1, hi=250),
+    "position_m": Field("vec3", None, lo=-1e7, hi=1e7),
+    "initial_error_m": Field("vec3", [0.0, 0.0, 0.0], lo=-1e5, hi=1e5),
+    "psi_rad": Field("float", lo=-10.0, hi=10.0),
+    "gamma_rad": Field("float", 0.0, lo=-1.5, hi=1.5),
+    "airspeed_m_s": _pos(30.0, hi=400.0),
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    path: str  # where it came from ("<dict>" for in-memory scenarios)
+    raw: dict[str, Any]  # the checked document, with defaults filled in (for run folders)
+    sections: dict[str, Section] = field(repr=False)
+    vehicles: tuple[Vehicle, ...]
+
+    def __getattr__(self, key: str) -> Section:
+        sections = object.__getattribute__(self, "sections")
+        if key in sections:
+            return sections[key]
+        raise AttributeError(key)
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.vehicles)
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round(self.scenario.duration_s * 1e6)) // self.scenario.tick_us
+
+
+def _fail(where: str, key: str, expected: str, got: Any) -> ScenarioError:
+    shown = repr(got)
+    if len(shown) > 60:
+        shown = shown[:57] + "..."
+    return ScenarioError(f"{where}: field '{key}': expected {expected}, got {shown}")
+
+
+def _check_number(where: str, key: str, spec: Field, value: Any, as_int: bool) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _fail(where, key, "an integer" if as_int else "a number", value)
+    if as_int and not isinstance(value, int):
+        raise _fail(where, key, "an integer", value)
+    if not as_int:
+        value = float(value)
+        if not math.isfinite(value):
+            raise _fail(where, key, "a finite number", value)
+    if spec.lo is not None and (value < spec.lo or (spec.lo_open and value == spec.lo)):
+        op = ">" if spec.lo_open else ">="
+        rng = f"{op} {spec.lo:g}" + (f" and <= {spec.hi:g}" if spec.hi is not None else "")
+        raise _fail(where, key, f"a value {rng}", value)
+    if spec.hi is not None and value > spec.hi:
+        raise _fail(where, key, f"a value <= {spec.hi:g}", value)
+    return value
+
+
+def _check_value(where: str, key: str, spec: Field, value: Any) -> Any:
+    kind = spec.kind
+    if kind == "float":
+        return _check_number(where, key, spec, value, as_int=False)
+    if kind == "int":
+        return _check_number(where, key, spec, value, as_int=True)
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise _fail(where, key, "true or false", value)
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise _fail(where, key, "a string", value)
+        if spec.choices is not None and value not in spec.choices:
+            raise _fail(where, key, "one of " + ", ".join(spec.choices), value)
+        return value
+    if kind == "strs3":
+        if not isinstance(value, list) or len(value) != 3:
+            raise _fail(where, key, "a list of 3 strings", value)
+        return [_check_value(where, f"{key}[{i}]", Field("str", choices=spec.choices), v)
+                for i, v in enumerate(value)]
+    if kind == "table":
+        if not isinstance(value, dict):
+            raise _fail(where, key, "a table", value)
+        return dict(value)
+    if kind == "vec3":
+        if not isinstance(value, list) or len(value) != 3:
+            raise _fail(where, key, "a list of 3 numbers", value)
+        elem = Field("float", lo=spec.lo, hi=spec.hi)
+        return [_check_number(where, f"{key}[{i}]", elem, v, False) for i, v in enumerate(value)]
+    if kind in ("floats", "ints"):
+        if not isinstance(value, list):
+            raise _fail(where, key, "a list of numbers", value)
+        elem = Field(kind[:-1], lo=spec.lo, hi=spec.hi)
+        return [_check_number(where, f"{key}[{i}]", elem, v, kind == "ints")
+                for i, v in enumerate(value)]
+    if kind == "matrix":
+        if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+            raise _fail(where, key, "a non-empty list of rows", value)
+        width = len(value[0])
+        rows = []
+        for i, row in enumerate(value):
+            if len(row) != width:
+                raise _fail(where, f"{key}[{i}]", f"a row of {width} numbers", row)
+            rows.append([_check_number(where, f"{key}[{i}][{j}]", Field("float"), v, False)
+                         for j, v in enumerate(row)])
+        return rows
+    if kind == "matrices":
+        if not isinstance(value, list):
+            raise _fail(where, key, "a list of matrices", value)
+        return [_check_value(where, f"{key}[{i}]", Field("matrix"), m) for i, m in enumerate(value)]
+    raise AssertionError(f"unknown field kind {kind}")
+
+
+def _check_section(where: str, name: str, given: Any) -> dict[str, Any]:
+    spec = SCHEMA[name]
+    if not isinstance(given, dict):
+        raise _fail(where, name, "a table [" + name + "]", given)
+    for key in given:
+        if key not in spec:
+            raise _fail(where, f"{name}.{key}", "one of the fields " + ", ".join(spec), key)
+    out: dict[str, Any] = {}
+    for key, fspec in spec.items():
+        if key in given:
+            out[key] = _check_value(where, f"{name}.{key}", fspec, given[key])
+        elif fspec.default is REQUIRED:
+            raise _fail(where, f"{name}.{key}", "a value (the field is required)", "nothing")
+        else:
+            out[key] = fspec.default
+    return out
+
+
+def _check_leader(where: str, leader: dict[str, Any]) -> None:
+    spec = PATH_PARAMS[leader["path"]]
+    params = leader["params"]
+    for key in params:
+        if key not in spec:
+            raise _fail(where, f"leader.params.{key}",
+                        f"a parameter of path '{leader['path']}' (" + ", ".join(spec) + ")", key)
+    checked = {}
+    for key, fspec in spec.items():
+        if key in params:
+            checked[key] = _check_value(where, f"leader.params.{key}", fspec, params[key])
+        elif fspec.default is REQUIRED:
+            raise _fail(where, f"leader.params.{key}", "a value (the field is required)", "nothing")
+        else:
+            checked[key] = fspec.default
+    leader["params"] = checked
+
+
+def _check_square(where: str, key: str, m: list[list[float]], n: int, symmetric: bool) -> None:
+    if len(m) != n or any(len(r) != n for r in m):
+        raise _fail(where, key, f"a {n}x{n} matrix (one row and column per vehicle)", m)
+    for i in range(n):
+        if symmetric and m[i][i] != 0.0:
+            raise _fail(where, f"{key}[{i}][{i}]", "0 (no self-loops)", m[i][i])
+        for j in range(n):
+            if symmetric and (m[i][j] != m[j][i] or m[i][j] < 0.0):
+                raise _fail(where, f"{key}[{i}][{j}]", "a symmetric non-negative weight", m[i][j])
+
+
+def _check_cross(where: str, s: dict[str, dict[str, Any]], n: int) -> None:
+    g = s["graph"]
+    for k, topo in enumerate(g["topologies"]):
+        _check_square(where, f"graph.topologies[{k}]", topo, n, symmetric=True)
+    n_topo = len(g["topologies"])
+    if n_topo == 0:
+        raise _fail(where, "graph.topologies", "at least one adjacency matrix", [])
+    if g["initial"] >= n_topo:
+        raise _fail(where, "graph.initial", f"an index below {n_topo}", g["initial"])
+    if len(g["switch_t_s"]) != len(g["switch_to"]):
+        raise _fail(where, "graph.switch_to", f"{len(g['switch_t_s'])} entries (one per switch_t_s)",
+                    g["switch_to"])
+    for i, idx in enumerate(g["switch_to"]):
+        if idx >= n_topo:
+            raise _fail(where, f"graph.switch_to[{i}]", f"an index below {n_topo}", idx)
+    if g["switch_t_s"] != sorted(g["switch_t_s"]):
+        raise _fail(where, "graph.switch_t_s", "increasing times", g["switch_t_s"])
+    f = s["formation"]
+    if len(f["offsets_m"]) != n or len(f["offsets_m"][0]) != 3:
+        raise _fail(where, "formation.offsets_m", f"{n} rows of 3 numbers (x, y, z per vehicle)",
+                    f["offsets_m"])
+    if len(f["change_t_s"]) != len(f["change_offsets_m"]):
+        raise _fail(where, "formation.change_offsets_m",
+                    f"{len(f['change_t_s'])} matrices (one per change_t_s)", f["change_offsets_m"])
+    for k, m in enumerate(f["change_offsets_m"]):
+        if len(m) != n or len(m[0]) != 3:
+            raise _fail(where, f"formation.change_offsets_m[{k}]", f"{n} rows of 3 numbers", m)
+    if s["jsbsim"]["physics_hz"] * s["scenario"]["tick_us"] % 1_000_000 != 0:
+        raise _fail(where, "jsbsim.physics_hz",
+                    f"a whole multiple of the tick rate {1e6 / s['scenario']['tick_us']:g} Hz",
+                    s["jsbsim"]["physics_hz"])
+
+
+def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any], where: str) -> None:
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        if len(parts) < 2:
+            raise _fail(where, dotted, "a dotted name SECTION.FIELD", dotted)
+        node = doc
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise _fail(where, dotted, "a path through tables", dotted)
+        node[parts[-1]] = value
+
+
+def scenario_from_dict(doc: Mapping[str, Any], where: str = "<dict>",
+                       overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Check a parsed scenario document (plus dotted overrides) and return the Scenario."""
+    import copy
+
+    doc = copy.deepcopy(dict(doc))
+    if overrides:
+        _apply_overrides(doc, overrides, where)
+    for key in doc:
+        if key not in SCHEMA and key != "vehicle":
+            raise _fail(where, key, "a section among " + ", ".join([*SCHEMA, "vehicle"]), key)
+    for name in REQUIRED_SECTIONS:
+        if name not in doc:
+            raise _fail(where, name, f"a [{name}] section", "nothing")
+    checked = {name: _check_section(where, name, doc.get(name, {})) for name in SCHEMA}
+    _check_leader(where, checked["leader"])
+
+    vdocs = doc.get("vehicle")
+    if not isinstance(vdocs, list) or not vdocs:
+        raise _fail(where, "vehicle", "one or more [[vehicle]] tables", vdocs)
+    vehicles = []
+    for i, vd in enumerate(vdocs):
+        vw = f"vehicle[{i}]"
+        if not isinstance(vd, dict):
+            raise _fail(where, vw, "a table", vd)
+        for key in vd:
+            if key not in VEHICLE_FIELDS:
+                raise _fail(where, f"{vw}.{key}", "one of " + ", ".join(VEHICLE_FIELDS), key)
+        v = {}
+        for key, fspec in VEHICLE_FIELDS.items():
+            if key in vd:
+                v[key] = _check_value(where, f"{vw}.{key}", fspec, vd[key])
+            elif fspec.default is REQUIRED:
+                raise _fail(where, f"{vw}.{key}", "a value (the field is required)", "nothing")
+            else:
+                v[key] = fspec.default
+        vehicles.append(v)
+    sysids = [v["sysid"] for v in vehicles]
+    if len(set(sysids)) != len(sysids):
+        raise _fail(where, "vehicle.sysid", "distinct system ids", sysids)
+    n = len(vehicles)
+    _check_cross(where, checked, n)
+
+    # Vehicles without an explicit position start at their formation slot plus initial_error_m:
+    # p_i(0) = p0(θ(0)) + Δp_i(0) + e_i(0).
+    from firmware_py.core.paths import make_path  # local import: paths are core maths
+
+    path = make_path(checked["leader"]["path"], checked["leader"]["params"])
+    p0 = path.position(checked["leader"]["theta0_rad"])
+    out_vehicles = []
+    for i, v in enumerate(vehicles):
+        if v["position_m"] is None:
+            off = checked["formation"]["offsets_m"][i]
+            pos = tuple(float(p0[k] + off[k] + v["initial_error_m"][k]) for k in range(3))
+        else:
+            pos = tuple(v["position_m"])
+        out_vehicles.append(Vehicle(v["sysid"], pos, v["psi_rad"], v["gamma_rad"],
+                                    v["airspeed_m_s"]))
+    raw = dict(checked)
+    raw["vehicle"] = vehicles
+    sections = {name: Section(name, values) for name, values in checked.items()}
+    return Scenario(where, raw, sections, tuple(out_vehicles))
+
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def resolve_scenario_path(name_or_path: str) -> Path:
+    """`paper-b` → scenarios/paper-b.toml; anything with a suffix or a slash is a path."""
+    p = Path(name_or_path)
+    if p.suffix or "/" in name_or_path:
+        return p
+    return SCENARIO_DIR / f"{name_or_path}.toml"
+
+
+def load_scenario(name_or_path: str, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Read and check a scenario; any problem raises ScenarioError with one line."""
+    path = resolve_scenario_path(name_or_path)
+    where = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{where}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{where}: cannot read: {exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+    return scenario_from_dict(doc, where, overrides)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`esn.sigma=1.5` → ("esn.sigma", 1.5); values are read as TOML scalars or arrays."""
+    if "=" not in text:
+        raise ScenarioError(f"override '{text}': expected NAME=VALUE")
+    name, value = text.split("=", 1)
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value  # a bare word: treat it as a string (e.g. controller.kind=dob)
+    return name.strip(), parsed

@@ -1,0 +1,64 @@
+"""The `formation` command: one subcommand per job, each in its own module `tools/cmd_<name>.py`.
+
+Each subcommand module defines `add_parser(subparsers)` (registers its arguments and sets
+`func=run`) and `run(args) -> int` (the exit status). Expected failures (a bad scenario, a port in
+use, a corrupt log) raise `tools.errors.UserError` or `ScenarioError` and are printed here as one
+line on stderr with exit status 2; nothing the user did wrong ends in a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Subcommand name -> module. A module that is not there yet is skipped, so the command keeps
+# working while the project grows.
+SUBCOMMANDS = {
+    "fly": "tools.cmd_fly",
+    "sim": "tools.cmd_sim",
+    "firmware": "tools.cmd_firmware",
+    "replay": "tools.cmd_replay",
+    "timing": "tools.cmd_timing",
+    "report": "tools.cmd_report",
+    "compare": "tools.cmd_compare",
+    "reproduce": "tools.cmd_reproduce",
+    "campaign": "tools.cmd_campaign",
+    "campaign-report": "tools.cmd_campaign_report",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="formation", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in SUBCOMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from firmware_py.scenario import ScenarioError
+    from tools.errors import UserError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ScenarioError) as exc:
+        print(f"formation {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"formation {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -141,6 +141,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "substeps": Field("int", 1, lo=1, hi=1000),
         "theta_scale": _pos(1.0, doc="path-parameter rescaling used by the stable mode"),
         "w3_max": _pos(1e3, doc="projection radius of ‖Ŵ3‖_F in the stable mode"),
+        # stable-mode changes, each switchable for the study in docs/controller.md
+        "stable_damp_t2": Field("bool", True, doc="T2 with the damping sign, integrated exactly"),
+        "stable_normalise": Field("bool", True, doc="normalised gradient, T3 and T1"),
+        "stable_project": Field("bool", True, doc="project Ŵ3 onto ‖Ŵ3‖_F ≤ w3_max"),
+        "w3_runaway": _pos(1e6, doc="‖Ŵ3‖_F beyond this is reported as a divergence"),
     },
     "dob": {
         "gain_1_s": _pos(5.0, hi=1e4, doc="observer gain ℓ: d̂̇ = ℓ (d − d̂)"),
@@ -182,6 +187,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "integrator_limit": _nonneg(0.3),
         "throttle_trim": Field("float", 0.6, lo=0.0, hi=1.0),
         "elevator_trim": Field("float", 0.0, lo=-1.0, hi=1.0),
+        "turn_pitch_ff": _nonneg(0.0, doc="elevator per (1/cos φ − 1): the lift a bank needs"),
+        "throttle_gamma_ff": _nonneg(0.0, hi=100.0, doc="throttle per rad of γ_c (climb power)"),
+        "yaw_washout_s": _nonneg(1.0, doc="yaw-damper washout time constant"),
+        "aileron_rudder": _nonneg(0.0, hi=2.0, doc="rudder per unit aileron (adverse yaw)"),
+        "altitude_hold_1_s": _pos(0.2, doc="failsafe altitude hold: γ_c = k Δz / V"),
     },
     "sitl": {
         "base_port": Field("int", 4560, lo=0, hi=65535),

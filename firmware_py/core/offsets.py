@@ -1,0 +1,59 @@
+"""Desired formation offsets Δp_i(t) with Δṗ_i and Δp̈_i.
+
+The offsets start at `formation.offsets_m`; at each `change_t_s[k]` the formation moves to
+`change_offsets_m[k]` over `change_ramp_s` seconds. The blend is a superposition of quintic
+smoothsteps, Δp(t) = P₀ + Σ_k (P_k − P_{k−1}) S((t − t_k)/T), S(τ) = 6τ⁵ − 15τ⁴ + 10τ³ clamped to
+[0, 1]: S, S', S'' are continuous (S'(0)=S'(1)=S''(0)=S''(1)=0), so Δp is C2 and Δp̈ (which enters
+ḟ_id through (9)) has no jumps. Overlapping changes simply add, and after the last ramp
+Δp = P_last exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class FormationOffsets:
+    def __init__(self, formation_section, n_vehicles: int):
+        base = np.asarray(formation_section.offsets_m, dtype=np.float64)
+        if base.shape != (n_vehicles, 3):
+            raise ValueError(f"formation.offsets_m: expected {n_vehicles} rows of 3, got {base.shape}")
+        sets = [base] + [np.asarray(m, dtype=np.float64) for m in formation_section.change_offsets_m]
+        self.n = n_vehicles
+        self.base = base.copy()
+        self.change_t_s = tuple(float(t) for t in formation_section.change_t_s)
+        # delta[k, i, :] = P_{k+1}[i] − P_k[i]
+        self.delta = np.zeros((len(self.change_t_s), n_vehicles, 3))
+        for k in range(len(self.change_t_s)):
+            self.delta[k] = sets[k + 1] - sets[k]
+        self._delta_list = self.delta.tolist()  # python floats: the hot path stays scalar
+        self._base_list = self.base.tolist()
+        self.ramp_s = float(formation_section.change_ramp_s)
+
+    def reset(self) -> None:
+        pass  # stateless: a function of time
+
+    def eval_into(self, t_s: float, i: int, dp: np.ndarray, dp_dot: np.ndarray,
+                  dp_ddot: np.ndarray) -> None:
+        b = self._base_list[i]
+        x0, x1, x2 = b[0], b[1], b[2]
+        v0 = v1 = v2 = 0.0
+        a0 = a1 = a2 = 0.0
+        T = self.ramp_s
+        for k, tk in enumerate(self.change_t_s):
+            if t_s <= tk:
+                break
+            d = self._delta_list[k][i]
+            tau = (t_s - tk) / T
+            if tau >= 1.0:
+                x0 += d[0]; x1 += d[1]; x2 += d[2]
+                continue
+            t2 = tau * tau
+            s = t2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+            ds = 30.0 * t2 * (1.0 - tau) * (1.0 - tau) / T
+            dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / (T * T)
+            x0 += d[0] * s; x1 += d[1] * s; x2 += d[2] * s
+            v0 += d[0] * ds; v1 += d[1] * ds; v2 += d[2] * ds
+            a0 += d[0] * dds; a1 += d[1] * dds; a2 += d[2] * dds
+        dp[0] = x0; dp[1] = x1; dp[2] = x2
+        dp_dot[0] = v0; dp_dot[1] = v1; dp_dot[2] = v2
+        dp_ddot[0] = a0; dp_ddot[1] = a1; dp_ddot[2] = a2

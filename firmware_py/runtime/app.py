@@ -1,0 +1,247 @@
+"""The firmware process: one or several `VehicleLoop`s on real MAVLink links, run to the end.
+
+`run_firmware(...)` opens, per vehicle, its simulator link (`--sim URL`, or the port the
+simulator wrote to its ports file) and its GCS links, builds the loops, then runs them:
+
+* lockstep: wait (select) on every link for at most one tick; poll every loop; each loop with a
+  new simulator state ticks on it; a loop without a state for a whole tick runs a timer tick
+  (heartbeats before the first state, the failsafe after 200 ms of silence);
+* real time: one absolute 2 ms schedule for all the loops of the process.
+
+Hosting several vehicles in one process (`--sysid 1,2,3`) keeps each vehicle's own system id,
+links and loop state; it only shares the process (no context switch between vehicles in a
+lockstep tick). See docs/firmware.md for when it is faster.
+
+It stops on SIGINT/SIGTERM, on `duration_s` of simulated time, or when a simulator that was
+sending states has been silent for `idle_exit_s` (the flight ended); then it prints each loop's
+perf report on stderr (and writes it as JSON with `report_path`).
+"""
+from __future__ import annotations
+
+import json
+import selectors
+import signal
+import sys
+from pathlib import Path
+
+from firmware_py.runtime.clock import MonotonicClock
+from firmware_py.runtime.mav_port import MavPort
+from firmware_py.runtime.scheduler import Scheduler
+from firmware_py.runtime.vehicle import VehicleLoop
+from tools.errors import UserError
+
+MAV_COMP_ID_AUTOPILOT1 = 1
+
+
+class Host:
+    def __init__(self, loops, clock, pacing: str) -> None:
+        self.loops = loops
+        self.clock = clock
+        self.pacing = pacing
+        self.stop = False
+        self.stop_reason = ""
+        self.sel = selectors.DefaultSelector()
+        for loop in loops:
+            for port in loop.ports:
+                for fd in port.fds():
+                    self.sel.register(fd, selectors.EVENT_READ, loop)
+
+    def _sim_time_done(self, duration_us: int | None) -> bool:
+        if duration_us is None:
+            return False
+        return all(l.failsafe.have_state and l.state.time_usec >= duration_us for l in self.loops)
+
+    def run(self, duration_s: float | None = None, idle_exit_s: float | None = 5.0,
+            connect_timeout_s: float | None = None, freeze_after: int = 10) -> None:
+        duration_us = None if duration_s is None else int(round(duration_s * 1e6))
+        if self.pacing == "realtime":
+            self._run_realtime(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
+        else:
+            self._run_lockstep(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
+
+    def _idle(self, now_ns: int, start_ns: int, idle_exit_s, connect_timeout_s) -> bool:
+        had = [l for l in self.loops if l.failsafe.have_state]
+        if had and idle_exit_s is not None:
+            last = max(l.failsafe.last_good_us for l in had) * 1000
+            if now_ns - last > idle_exit_s * 1e9:
+                self.stop_reason = f"no simulator state for {idle_exit_s:g} s"
+                return True
+        if not had and connect_timeout_s and now_ns - start_ns > connect_timeout_s * 1e9:
+            self.stop_reason = f"no simulator state within {connect_timeout_s:g} s"
+            return True
+        return False
+
+    def _run_lockstep(self, duration_us, idle_exit_s, connect_timeout_s, freeze_after) -> None:
+        clock = self.clock
+        loops = self.loops
+        tick_ns = loops[0].tick_us * 1000
+        tick_s = tick_ns * 1e-9
+        start = clock.now_ns()
+        last = [start] * len(loops)
+        for l in loops:
+            l.start()
+        frozen = False
+        gc = loops[0].gc
+        while not self.stop:
+            self.sel.select(tick_s)
+            now = clock.now_ns()
+            for k, l in enumerate(loops):
+                l.poll()
+                if l.have_new_state:
+                    l.tick(l.rx_state.time_usec)
+                    last[k] = clock.now_ns()
+                    if not frozen and l.ticks >= freeze_after:
+                        gc.freeze()
+                        frozen = True
+                    gc.maybe_collect(tick_ns - l.last_tick_ns, clock, l.perf_gc)
+                elif now - last[k] >= tick_ns:
+                    l.tick(l.state.time_usec if l.failsafe.have_state else 0, timer=True)
+                    last[k] = now
+            if self._sim_time_done(duration_us):
+                self.stop_reason = "scenario duration reached"
+                break
+            if self._idle(now, start, idle_exit_s, connect_timeout_s):
+                break
+
+    def _run_realtime(self, duration_us, idle_exit_s, connect_timeout_s, freeze_after) -> None:
+        clock = self.clock
+        loops = self.loops
+        sched = Scheduler(clock, loops[0].tick_us)
+        for l in loops:
+            l.start()
+            l.scheduler = sched  # one schedule for the process: misses are counted there
+        sched.start()
+        start = clock.now_ns()
+        gc = loops[0].gc
+        while not self.stop:
+            for l in loops:
+                l.tick(None)
+            if sched.ticks == freeze_after:
+                gc.freeze()
+            gc.maybe_collect(sched.slack_ns(), clock, loops[0].perf_gc)
+            sched.end_tick(sleep=True)
+            if self._sim_time_done(duration_us):
+                self.stop_reason = "scenario duration reached"
+                break
+            if self._idle(clock.now_ns(), start, idle_exit_s, connect_timeout_s):
+                break
+
+
+def _sim_urls(sysids, sim_url: str | None, sim_ports_file: Path | None) -> dict[int, str]:
+    if sim_ports_file is not None:
+        try:
+            doc = json.loads(Path(sim_ports_file).read_text())
+            ports = {int(k): int(v) for k, v in doc["vehicles"].items()}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise UserError(f"--sim-ports-file {sim_ports_file}: cannot read the simulator's "
+                            f"ports ({exc})") from None
+        missing = [s for s in sysids if s not in ports]
+        if missing:
+            raise UserError(f"--sim-ports-file {sim_ports_file}: no port for system id "
+                            f"{', '.join(map(str, missing))}")
+        return {s: f"udpout:127.0.0.1:{ports[s]}" for s in sysids}
+    if sim_url is None:
+        return {}
+    if len(sysids) > 1:
+        raise UserError("several --sysid values need --sim-ports-file (one simulator port each)")
+    return {sysids[0]: sim_url}
+
+
+def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_urls=(),
+                 pacing="lockstep", gc_mode="slack", tlog_dir=None, duration_s=None,
+                 idle_exit_s=5.0, connect_timeout_s=None, report_path=None, quiet=False,
+                 signing_key=None) -> int:
+    from mavlink_bridge import open_link
+
+    known = [v.sysid for v in scenario.vehicles]
+    for s in sysids:
+        if s not in known:
+            raise UserError(f"--sysid {s}: not a vehicle of {scenario.path} "
+                            f"(its system ids: {', '.join(map(str, known))})")
+    if len(set(sysids)) != len(sysids):
+        raise UserError(f"--sysid: repeated system id in {sysids}")
+    sims = _sim_urls(sysids, sim_url, sim_ports_file)
+    clock = MonotonicClock()
+    links = []
+    loops = []
+    log = (lambda text: None) if quiet else None
+    try:
+        for s in sysids:
+            def tlog(name):
+                return None if tlog_dir is None else Path(tlog_dir) / f"firmware{s}_{name}.tlog"
+
+            sim_port = None
+            if s in sims:
+                link = open_link(sims[s], sysid=s, compid=MAV_COMP_ID_AUTOPILOT1,
+                                 tlog_path=tlog("sim"), signing_key=signing_key)
+                links.append(link)
+                sim_port = MavPort(link, s, "sim")
+            gports = []
+            for k, url in enumerate(gcs_urls):
+                link = open_link(url, sysid=s, compid=MAV_COMP_ID_AUTOPILOT1,
+                                 tlog_path=tlog(f"gcs{k}"), signing_key=signing_key)
+                links.append(link)
+                gports.append(MavPort(link, s, f"gcs{k}"))
+            if sim_port is None and not gports:
+                raise UserError("give --sim URL (or --sim-ports-file) and/or --gcs URL: "
+                                "a firmware with no link cannot do anything")
+            try:
+                loops.append(VehicleLoop(scenario, s, clock, sim_port=sim_port, gcs_ports=gports,
+                                         pacing=pacing, gc_mode=gc_mode, log=log))
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
+        host = Host(loops, clock, pacing)
+        stopped_by = []
+
+        def on_signal(signum, frame):
+            stopped_by.append(signum)
+            host.stop = True
+            host.stop_reason = signal.Signals(signum).name
+
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if not quiet:
+                print(f"formation firmware: sysid {','.join(map(str, sysids))} {pacing} "
+                      f"ready", file=sys.stderr, flush=True)
+            host.run(duration_s=duration_s, idle_exit_s=idle_exit_s,
+                     connect_timeout_s=connect_timeout_s)
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            loops[0].gc.restore()
+        report = {}
+        for l in loops:
+            lines = l.perf_report_lines()
+            print(f"formation firmware {l.sysid}: stopped ({host.stop_reason or 'done'})",
+                  file=sys.stderr)
+            for line in lines:
+                print(f"  {line}", file=sys.stderr)
+            report[str(l.sysid)] = perf_dict(l)
+        sys.stderr.flush()
+        if report_path is not None:
+            Path(report_path).write_text(json.dumps(report, indent=1))
+        if stopped_by:
+            return 130 if stopped_by[0] == signal.SIGINT else 143
+        return 0
+    finally:
+        for link in links:
+            link.close()
+
+
+def perf_dict(loop) -> dict:
+    pt = loop.perf_tick
+    stages = {name: {"events": c.events, "avg_us": c.avg_ns / 1e3, "min_us": c.min_ns / 1e3,
+                     "max_us": c.max_ns / 1e3, "std_us": c.std_ns / 1e3,
+                     "budget_us": c.budget_ns // 1000, "overruns": c.overruns}
+              for name, c in list(loop.perf.items()) + [("tick", pt), ("gc", loop.perf_gc)]}
+    return {
+        "ticks": loop.ticks, "misses": loop.misses, "deadline_misses": loop.scheduler.misses,
+        "compute_misses": loop.compute_misses, "skipped": loop.scheduler.skipped,
+        "tick_p50_us": pt.percentile_us(50), "tick_p99_us": pt.percentile_us(99),
+        "tick_p999_us": pt.percentile_us(99.9), "tick_max_us": pt.max_ns / 1e3,
+        "stages": stages, "states": loop.states_received, "rejected_states": loop.rejected_states,
+        "failsafe_entries": loop.failsafe.entries, "errors": loop.errors,
+        "neighbours_received": loop.neighbours.received,
+        "neighbour_dropouts": loop.neighbours.dropouts, "gc_collections": loop.gc.collections,
+        "inner_rejected": loop.inner.rejected_inputs, "law_rejections": loop.law_rejections,
+    }

@@ -1,0 +1,126 @@
+"""The glue between `VehicleLoop` and a `mavlink_bridge` link: a `Port` on a real MAVLink link.
+
+Inputs (from `link.poll`): HIL_STATE_QUATERNION (+ LOCAL_POSITION_NED_COV, decoded by the link
+into a `VehicleState`) → `on_state`; DEBUG_FLOAT_ARRAY "NBR" → `on_neighbour`; PARAM_REQUEST_LIST,
+PARAM_REQUEST_READ, PARAM_SET and COMMAND_LONG addressed to this system (or to all, id 0) → the
+parameter and command handlers. Everything else is ignored (counted in `ignored`).
+
+Parameter values travel as MAVLink floats; INT32 parameters are sent and read as the float of the
+integer (ArduPilot's C-cast convention, what `mavutil.param_set_send` does), not PX4's byte-wise
+encoding. Outputs are built with the link's own MAVLink object (`link.mav.*_encode`), so this
+module imports no pymavlink.
+"""
+from __future__ import annotations
+
+import math
+
+UINT16_MAX = 65535
+
+
+def _pid(param_id) -> str:
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode("ascii", "replace")
+    return param_id.split("\x00", 1)[0]
+
+
+class MavPort:
+    def __init__(self, link, sysid: int, name: str = "") -> None:
+        self.link = link
+        self.sysid = sysid
+        self.name = name or link.url
+        self.ignored = 0
+        self.foreign_states = 0
+        self._loop = None
+        self._handler = self._handle  # bound once: no new bound method per poll
+
+    def fds(self):
+        return self.link.fds()
+
+    # ----------------------------------------------------------------------------- inputs
+    def poll(self, loop) -> None:
+        self._loop = loop
+        self.link.poll(self._handler)
+
+    def _handle(self, msg, obj) -> None:
+        loop = self._loop
+        t = msg.get_type()
+        if t == "HIL_STATE_QUATERNION":
+            if obj is None:
+                return
+            if obj.sysid != self.sysid:
+                self.foreign_states += 1
+                return
+            loop.on_state(obj, self)
+        elif t == "DEBUG_FLOAT_ARRAY":
+            if obj is not None and msg.name == "NBR":
+                loop.on_neighbour(obj, self)
+        elif t == "PARAM_REQUEST_LIST":
+            if msg.target_system in (0, self.sysid):
+                loop.on_param_request_list(self)
+        elif t == "PARAM_REQUEST_READ":
+            if msg.target_system in (0, self.sysid):
+                loop.on_param_request_read(self, _pid(msg.param_id), int(msg.param_index))
+        elif t == "PARAM_SET":
+            if msg.target_system in (0, self.sysid):
+                loop.on_param_set(self, _pid(msg.param_id), float(msg.param_value))
+        elif t == "COMMAND_LONG":
+            loop.on_command_long(self, int(msg.command),
+                                 (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                                  msg.param6, msg.param7), int(msg.target_system),
+                                 msg.get_srcSystem(), msg.get_srcComponent())
+        else:
+            self.ignored += 1
+
+    # ----------------------------------------------------------------------------- outputs
+    def send_actuator(self, cmd) -> None:
+        self.link.send_actuator(cmd)
+
+    def send_neighbour(self, ns) -> None:
+        # held back and sent in one datagram with the actuator reply that follows it
+        self.link.send_neighbour(ns, flush=False)
+
+    def send_telemetry(self, t) -> None:
+        self.link.send_telemetry(t)
+
+    def send_heartbeat(self, base_mode: int, custom_mode: int, system_status: int) -> None:
+        self.link.send_heartbeat(base_mode=base_mode, custom_mode=custom_mode,
+                                 system_status=system_status)
+
+    def send_sys_status(self, load_permille: int, failsafe: bool, errors: int) -> None:
+        mav = self.link.mav
+        self.link.send(mav.sys_status_encode(0, 0, 0 if failsafe else 0, load_permille,
+                                             UINT16_MAX, -1, -1, 0, 0, min(errors, UINT16_MAX),
+                                             0, 0, 0))
+
+    def send_attitude(self, ms, roll, pitch, yaw, p, q, r) -> None:
+        self.link.send(self.link.mav.attitude_encode(ms & 0xFFFFFFFF, roll, pitch, yaw, p, q, r))
+
+    def send_global_position(self, ms, st) -> None:
+        hdg = int(round(math.degrees(st.yaw_rad) * 100.0)) % 36000
+        self.link.send(self.link.mav.global_position_int_encode(
+            ms & 0xFFFFFFFF, int(round(st.lat_deg * 1e7)), int(round(st.lon_deg * 1e7)),
+            int(round(st.alt_m * 1000.0)), int(round(st.z_m * 1000.0)),
+            _i16(st.vx_m_s * 100.0), _i16(st.vy_m_s * 100.0), _i16(-st.vz_m_s * 100.0), hdg))
+
+    def send_statustext(self, severity: int, text: str) -> None:
+        self.link.send(self.link.mav.statustext_encode(severity, text[:50].encode("ascii",
+                                                                                    "replace")))
+
+    def send_param_value(self, name: str, value: float, mav_type: int, count: int,
+                         index: int) -> None:
+        self.link.send(self.link.mav.param_value_encode(name.encode("ascii"), value, mav_type,
+                                                        count, index))
+
+    def send_command_ack(self, command: int, result: int, target_sysid: int = 0,
+                         target_compid: int = 0) -> None:
+        self.link.send(self.link.mav.command_ack_encode(command, result, 0, 0, target_sysid,
+                                                        target_compid))
+
+    def send_named_value_float(self, ms: int, name: str, value: float) -> None:
+        self.link.send(self.link.mav.named_value_float_encode(ms & 0xFFFFFFFF,
+                                                              name[:10].encode("ascii"), value))
+
+
+def _i16(x: float) -> int:
+    v = int(round(x))
+    return -32768 if v < -32768 else 32767 if v > 32767 else v

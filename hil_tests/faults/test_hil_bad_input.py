@@ -1,0 +1,269 @@
+"""Bad input: fuzzed MAVLink at a running flight, refused parameter sets and commands, unsigned
+messages on a signed link, and malformed scenario files and corrupt logs for every `formation`
+subcommand.
+
+Expectations:
+- fuzz: no process crashes, every rejected datagram shows up in a counter, the flight's metrics
+  stay within the clean flight's bounds (the same bounds as `flights/test_hil_flights.py`);
+- a GCS's bad requests get the answer a GCS expects: PARAM_SET out of range or of the wrong type
+  → PARAM_VALUE with the old value; COMMAND_LONG with an unknown id → COMMAND_ACK UNSUPPORTED;
+  refused (e.g. a bad controller index) → COMMAND_ACK DENIED; each counted;
+- a bad file → one line on stderr naming it, a non-zero exit, no traceback.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import random
+import struct
+import sys
+import tomllib
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+
+import pytest
+
+from hil_tests.conftest import REPO_ROOT, module_missing, run_formation
+
+PAPER_B = REPO_ROOT / "scenarios" / "paper-b.toml"
+
+
+# ------------------------------------------------------------------------------------------
+# Malformed scenario files and corrupt logs, for every subcommand
+# ------------------------------------------------------------------------------------------
+
+def _dump(doc: dict) -> str:
+    from tools.scenario_toml import dumps
+
+    return dumps(doc)
+
+
+def _bad_scenarios(folder: Path) -> dict[str, Path]:
+    """One file per kind of malformation, each a small edit of paper-b.toml."""
+    base = tomllib.loads(PAPER_B.read_text())
+    out: dict[str, Path] = {}
+
+    def write(name: str, text: str | bytes) -> None:
+        p = folder / f"bad-{name}.toml"
+        if isinstance(text, bytes):
+            p.write_bytes(text)
+        else:
+            p.write_text(text)
+        out[name] = p
+
+    def edited(section: str, key: str, value) -> str:
+        doc = json.loads(json.dumps(base))
+        doc[section][key] = value
+        return _dump(doc)
+
+    write("not_toml", "[scenario\nname = 'x'\n")
+    write("empty", "")
+    write("binary", bytes(random.Random(1).getrandbits(8) for _ in range(400)) + b"\xff\xfe")
+    write("wrong_type", edited("controller", "k1", "ninety"))
+    write("out_of_range", edited("esn", "reservoir", 0))
+    write("unknown_field", edited("controller", "k9", 1.0))
+    write("bad_choice", edited("scenario", "backend", "xplane"))
+    doc = json.loads(json.dumps(base))
+    del doc["graph"]
+    write("missing_section", _dump(doc))
+    doc = json.loads(json.dumps(base))
+    doc["vehicle"] = doc["vehicle"][:1] + doc["vehicle"][:1]  # two vehicles, one system id
+    write("duplicate_sysid", _dump(doc))
+    write("nan_gain", _dump(base).replace("k1 = ", "k1 = nan #", 1))
+    out["no_such_file"] = folder / "does-not-exist.toml"
+    return out
+
+
+def _tlog_bytes(n: int = 200) -> bytes:
+    """A well-formed .tlog (8-byte big-endian µs timestamp, then the raw MAVLink 2 packet)."""
+    from hil_tests import mavfuzz
+
+    rng = random.Random(11)
+    frames = []
+    for k in range(n):
+        frames.append(mavfuzz.valid_frames(rng, sysid=1)[k % 9])
+    return b"".join(struct.pack(">Q", 1_700_000_000_000_000 + 2000 * k) + f
+                    for k, f in enumerate(frames))
+
+
+def _bad_logs(folder: Path) -> dict[str, Path]:
+    good = _tlog_bytes()
+    out = {}
+
+    def write(name: str, data: bytes) -> None:
+        p = folder / f"bad-{name}.tlog"
+        p.write_bytes(data)
+        out[name] = p
+
+    write("empty", b"")
+    write("random_bytes", bytes(random.Random(2).getrandbits(8) for _ in range(5000)))
+    write("text", b"this is not a telemetry log\n" * 20)
+    write("truncated", good[: len(good) // 2 + 7])
+    middle = bytearray(good)
+    for i in range(len(middle) // 2, len(middle) // 2 + 64):
+        middle[i] ^= 0x5A
+    write("corrupt_middle", bytes(middle))
+    out["no_such_file"] = folder / "does-not-exist.tlog"
+    return out
+
+
+def _bad_run_folders(folder: Path) -> dict[str, Path]:
+    out = {}
+    empty = folder / "run-empty"
+    empty.mkdir()
+    out["empty_folder"] = empty
+    garbage = folder / "run-garbage"
+    garbage.mkdir()
+    (garbage / "metrics.json").write_text("{not json")
+    (garbage / "scenario.json").write_text("[1, 2")
+    out["corrupt_json"] = garbage
+    wrong = folder / "run-wrong-shape"
+    wrong.mkdir()
+    (wrong / "metrics.json").write_text(json.dumps([1, 2, 3]))
+    (wrong / "scenario.json").write_text(json.dumps({"scenario": 5}))
+    out["wrong_shape"] = wrong
+    out["no_such_folder"] = folder / "no-such-run"
+    return out
+
+
+def _bad_campaign_dirs(folder: Path) -> dict[str, Path]:
+    out = {}
+    d = folder / "camp-garbage"
+    d.mkdir()
+    (d / "results.jsonl").write_bytes(b'{"run_id": 1, "metr\n\x00\xff garbage\n')
+    (d / "campaign.toml").write_text("[[[")
+    out["corrupt_results"] = d
+    e = folder / "camp-empty"
+    e.mkdir()
+    out["empty_folder"] = e
+    out["no_such_folder"] = folder / "no-such-campaign"
+    return out
+
+
+def _bad_campaign_specs(folder: Path, bad_scenario: Path) -> dict[str, Path]:
+    out = {}
+    p = folder / "spec-not-toml.toml"
+    p.write_text("[campaign\n")
+    out["not_toml"] = p
+    q = folder / "spec-bad-scenario.toml"
+    q.write_text(f'[campaign]\nname = "x"\nscenario = "{bad_scenario}"\n')
+    out["bad_scenario"] = q
+    out["no_such_file"] = folder / "no-such-spec.toml"
+    return out
+
+
+def _subparser(name: str):
+    """The argparse subparser of `formation NAME`, or None when that subcommand is not there."""
+    from tools import cli
+
+    parser = cli.build_parser()
+    for action in parser._actions:  # argparse keeps subparsers here; no public accessor
+        if hasattr(action, "choices") and isinstance(action.choices, dict):
+            return action.choices.get(name)
+    return None
+
+
+def _has_option(sub, option: str) -> bool:
+    return any(option in a.option_strings for a in sub._actions)
+
+
+def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str]]]:
+    """(label, argv) pairs that feed `command` each malformed file it reads."""
+    scen = _bad_scenarios(tmp)
+    sub = _subparser(command)
+    if command == "fly":
+        return [(k, ["fly", str(p)]) for k, p in scen.items()]
+    if command == "sim":
+        return [(k, ["sim", "--scenario", str(p), "--base-port", "0"]) for k, p in scen.items()]
+    if command == "firmware":
+        return [(k, ["firmware", "--sysid", "1", "--scenario", str(p),
+                     "--sim", "udpout:127.0.0.1:9"]) for k, p in scen.items()]
+    if command == "reproduce":
+        return [(k, ["reproduce", str(p), "--no-plots", "--no-progress", "--out", str(tmp / "o")])
+                for k, p in scen.items()]
+    if command == "timing":
+        cases = []
+        if _has_option(sub, "--scenario"):
+            cases += [(k, ["timing", "--scenario", str(p), "--seconds", "1"])
+                      for k, p in scen.items()]
+        cases += [("zero_vehicles", ["timing", "--vehicles", "0", "--seconds", "1"]),
+                  ("negative_seconds", ["timing", "--seconds", "-1"]),
+                  ("zero_reservoir", ["timing", "--reservoir", "0", "--seconds", "1"])]
+        return cases
+    if command == "replay":
+        return [(k, ["replay", str(p)]) for k, p in _bad_logs(tmp).items()]
+    if command == "report":
+        return [(k, ["report", str(p)]) for k, p in _bad_run_folders(tmp).items()]
+    if command == "compare":
+        runs = _bad_run_folders(tmp)
+        return [(k, ["compare", str(p), str(p)]) for k, p in runs.items()]
+    if command == "campaign":
+        return [(k, ["campaign", str(p), "--dry-run", "--no-progress", "--out", str(tmp / "c")])
+                for k, p in _bad_campaign_specs(tmp, scen["out_of_range"]).items()]
+    if command == "campaign-report":
+        return [(k, ["campaign-report", str(p), "--no-plots"])
+                for k, p in _bad_campaign_dirs(tmp).items()]
+    raise AssertionError(f"no bad-input cases for `formation {command}`: add them here")
+
+
+def _all_commands() -> list[str]:
+    from tools.cli import SUBCOMMANDS
+
+    return list(SUBCOMMANDS)
+
+
+def _need_command(command: str) -> None:
+    from tools.cli import SUBCOMMANDS
+
+    if module_missing(SUBCOMMANDS[command]):
+        pytest.xfail(f"dependency not there yet: {SUBCOMMANDS[command]} (`formation {command}`)")
+
+
+def _check_one_line(command: str, label: str, rc: int, out: str, err: str) -> None:
+    where = f"`formation {command}` with {label}"
+    assert rc != 0, f"{where}: exit status 0 (stderr: {err!r})"
+    assert "Traceback" not in err and "Traceback" not in out, f"{where}: traceback\n{err}"
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    ours = [ln for ln in lines if ln.startswith(f"formation {command}:")]
+    assert len(ours) == 1, f"{where}: expected one error line, got stderr {lines!r}"
+    assert len(ours[0]) < 400, f"{where}: the error line is not short: {ours[0]!r}"
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("command", _all_commands())
+def test_every_subcommand_refuses_malformed_files_with_one_line(command, tmp_path):
+    """In process (fast): every malformed file gives exit 2 and one `formation CMD: …` line."""
+    _need_command(command)
+    from tools import cli
+
+    for label, argv in _bad_argvs(command, tmp_path):
+        out, err = io.StringIO(), io.StringIO()
+        cwd = os.getcwd()
+        os.chdir(tmp_path)  # whatever it writes lands in the test's folder
+        try:
+            with redirect_stdout(out), redirect_stderr(err):
+                try:
+                    rc = cli.main(argv)
+                except SystemExit as exc:  # argparse refusing an argument exits 2
+                    rc = exc.code if isinstance(exc.code, int) else 2
+                    if rc != 0:
+                        err.write(f"formation {command}: (argparse) {err.getvalue()[-200:]}\n")
+        finally:
+            os.chdir(cwd)
+        text = err.getvalue()
+        if "(argparse)" in text:
+            # argparse's own refusal (usage + error) is the standard answer to a bad argument.
+            assert rc == 2 and "Traceback" not in text, (label, text)
+            continue
+        _check_one_line(command, label, rc, out.getvalue(), text)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("command", _all_commands())
+def test_every_subcommand_as_a_process_fails_cleanly_on_a_bad_file(command, tmp_path):
+    """As a real process: the first two malformed inputs of each command, exit code and stderr."""
+    _need_command(command)
+    for label, argv in _bad_argvs(command, tmp_path)[:2]:
+        proc = run_formation(argv, timeout_s=120, cwd=tmp_path)
+        _check_one_line(command, label, proc.returncode, proc.stdout, proc.stderr)

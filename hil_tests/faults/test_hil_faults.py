@@ -1,0 +1,258 @@
+"""Faults injected into a running flight of real processes, each with its stated expectation.
+
+- Packet loss of 1, 5 and 20 % with 0–20 ms latency on every firmware's simulator link, which also
+  carries its neighbour traffic (the simulator's router forwards it): the flight completes, every
+  process is alive to the end, and the formation holds; the growth of the error metrics over the
+  clean flight is printed (and recorded in hil_tests/README.md).
+- The simulator's state stops for 0.5 s (the simulator process is stopped with SIGSTOP and
+  resumed with SIGCONT): every firmware enters its failsafe within its 200 ms timeout (plus the
+  slack below) and leaves it when state returns.
+- One firmware is killed mid-flight: the simulator reports it (by system id) and flies on, the
+  others drop it from the graph and keep formation; restarted, it rejoins (its neighbour states
+  come back, valid, and its error converges again).
+- The simulator is killed: every firmware enters failsafe and exits cleanly when told to (SIGINT,
+  within a deadline); nothing hangs.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from hil_tests.conftest import need, wait_for
+from hil_tests.lossy_proxy import LossyProxy
+from hil_tests.stack import ManualFlight, worst
+
+SCENARIO = "paper-b"
+BASE = {"scenario.duration_s": 3.0, "scenario.transient_s": 1.5}
+
+# Failsafe timing: the firmware's timeout is firmware.failsafe_timeout_ms (200 ms). Detection is on
+# its own tick, and the STATUSTEXT crosses one UDP hop into this process; SLACK_MS covers that and
+# the scheduling of 5 busy processes on 2 cores. Entry must not come before the timeout either.
+FAILSAFE_SLACK_MS = 60.0
+EXIT_AFTER_STATE_MS = 100.0  # failsafe must clear within this of the state coming back
+
+
+def _scenario(extra: dict | None = None):
+    from firmware_py.scenario import load_scenario
+
+    ov = dict(BASE)
+    ov.update(extra or {})
+    return load_scenario(SCENARIO, ov)
+
+
+def _need_stack():
+    need("tools.cmd_sim", "tools.cmd_firmware", "sitl.sim")
+
+
+def _statustexts(listener):
+    out = []
+    for t, m in listener.of("STATUSTEXT"):
+        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+        out.append((t, text.rstrip("\x00")))
+    return out
+
+
+def _first_text(listener, prefix: str, after: float = 0.0):
+    for t, text in _statustexts(listener):
+        if t >= after and text.lower().startswith(prefix):
+            return t
+    return None
+
+
+def _wait_flying(flight, timeout_s=60.0, min_ticks=50):
+    """Until every vehicle's neighbour states reach the simulator's GCS output."""
+    def flying():
+        nbr = flight.nbr()
+        return all(len(nbr.t_us[s]) >= min_ticks for s in flight.sysids)
+
+    wait_for(flying, timeout_s, what="every vehicle flying")
+
+
+# ------------------------------------------------------------------------------------------
+# Packet loss and latency
+# ------------------------------------------------------------------------------------------
+
+def _fly_through_proxy(procs, folder, loss, seed=5):
+    sc = _scenario({"sitl.vehicle_timeout_ms": 50})
+    with LossyProxy(loss=loss, delay_min_ms=0.0, delay_max_ms=20.0, seed=seed) as proxy:
+        flight = ManualFlight(procs, folder, sc, lockstep=False, proxy=proxy)
+        try:
+            flight.start()
+            rc = flight.wait_sim(120)
+            alive = {s: p.alive() for s, p in flight.fw.items()}
+            nbr = flight.nbr()
+            counters = proxy.counters()["total"]
+        finally:
+            stopped = flight.stop_firmwares()
+            flight.close()
+    return sc, flight, rc, alive, nbr, counters, stopped
+
+
+_LOSS_CLEAN: dict = {}
+
+
+def _clean_metrics(procs, tmp_path):
+    if "m" not in _LOSS_CLEAN:
+        sc, flight, rc, alive, nbr, _, _ = _fly_through_proxy(procs, tmp_path / "clean", 0.0)
+        assert rc == 0, flight.describe()
+        _LOSS_CLEAN["m"] = worst(nbr.metrics(sc.scenario.tick_us, sc.scenario.transient_s))
+    return _LOSS_CLEAN["m"]
+
+
+# The formation must hold under loss: the worst steady error stays below this many times the clean
+# flight's (plus a metre), and every figure stays finite.
+LOSS_GROWTH_LIMIT = 3.0
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("loss", [
+    pytest.param(0.01, marks=pytest.mark.slow, id="loss1pc"),
+    pytest.param(0.05, id="loss5pc"),
+    pytest.param(0.20, marks=pytest.mark.slow, id="loss20pc"),
+])
+def test_flight_completes_under_packet_loss_and_latency(loss, procs, tmp_path):
+    _need_stack()
+    clean = _clean_metrics(procs, tmp_path)
+    sc, flight, rc, alive, nbr, counters, stopped = _fly_through_proxy(procs, tmp_path / "lossy",
+                                                                      loss)
+    assert rc == 0, f"the flight did not complete under {loss:.0%} loss:\n{flight.describe()}"
+    assert all(alive.values()), f"a firmware died under loss: {alive}\n{flight.describe()}"
+    assert counters["up"]["dropped"] > 0 and counters["down"]["dropped"] > 0
+    share = (counters["up"]["dropped"] + counters["down"]["dropped"]) / max(
+        1, counters["up"]["received"] + counters["down"]["received"])
+    m = worst(nbr.metrics(sc.scenario.tick_us, sc.scenario.transient_s))
+    growth = {k: m[k] / clean[k] if clean[k] else math.inf for k in m}
+    print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms): worst "
+          + ", ".join(f"{k}={m[k]:.4g} (clean {clean[k]:.4g}, x{growth[k]:.2f})" for k in m))
+    assert all(math.isfinite(v) for v in m.values()), m
+    for k in ("max_fluctuation", "offset"):
+        assert m[k] <= LOSS_GROWTH_LIMIT * clean[k] + 1.0, (
+            f"{loss:.0%} loss: worst {k} {m[k]:.4g} m vs clean {clean[k]:.4g} m")
+    for s, (rc_fw, how) in stopped.items():
+        assert how in ("exited", "sigint"), f"firmware {s} needed {how} to stop"
+
+
+# ------------------------------------------------------------------------------------------
+# Simulator state stops for 0.5 s
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(300)
+def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
+    _need_stack()
+    sc = _scenario({"scenario.duration_s": 30.0})  # long enough; the test stops it
+    timeout_ms = sc.firmware.failsafe_timeout_ms
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    try:
+        _wait_flying(flight)
+        flight.sim.signal(signal.SIGSTOP)
+        t_stop = time.monotonic()
+        # The last state left the simulator no later than its last datagram to its GCS output:
+        # the router sends forwarded frames ahead of the state, in the same tick.
+        time.sleep(0.5)
+        last_gcs = max(t for t, _, _ in flight.gcs.raw)
+        flight.sim.signal(signal.SIGCONT)
+        t_cont = time.monotonic()
+        entries, exits = {}, {}
+        for s in flight.sysids:
+            entries[s] = wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe:", t_stop - 1),
+                                  10, what=f"firmware {s} entering failsafe")
+            exits[s] = wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe cleared",
+                                                        t_cont - 0.01),
+                                10, what=f"firmware {s} leaving failsafe")
+        alive = {s: p.alive() for s, p in flight.fw.items()}
+    finally:
+        flight.sim.signal(signal.SIGCONT)
+        flight.stop_firmwares()
+        flight.close()
+    assert all(alive.values()), alive
+    lat = {s: (entries[s] - last_gcs) * 1e3 for s in flight.sysids}
+    back = {s: (exits[s] - t_cont) * 1e3 for s in flight.sysids}
+    print(f"\nFAILSAFE entry after last state (ms): {lat}; exit after state returned (ms): {back}")
+    for s in flight.sysids:
+        assert lat[s] >= timeout_ms - 5, f"firmware {s} entered failsafe early: {lat[s]:.0f} ms"
+        assert lat[s] <= timeout_ms + FAILSAFE_SLACK_MS, (
+            f"firmware {s} entered failsafe {lat[s]:.0f} ms after the last state "
+            f"(timeout {timeout_ms} ms + {FAILSAFE_SLACK_MS:g} ms slack)")
+        assert 0 <= back[s] <= EXIT_AFTER_STATE_MS, f"firmware {s} left failsafe after {back[s]:.0f} ms"
+
+
+# ------------------------------------------------------------------------------------------
+# One firmware killed mid-flight, then restarted
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(300)
+@pytest.mark.slow
+def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, tmp_path):
+    _need_stack()
+    sc = _scenario({"scenario.duration_s": 30.0, "sitl.vehicle_timeout_ms": 300,
+                    "sitl.on_timeout": "hold"})
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    victim = flight.sysids[-1]
+    others = flight.sysids[:-1]
+    try:
+        _wait_flying(flight, min_ticks=300)
+        flight.fw[victim].signal(signal.SIGKILL)
+        flight.fw[victim].wait(5)
+        t_kill_us = int(flight.nbr().t_us[victim][-1])
+        # The simulator reports the silent vehicle by system id, and flies on for the others.
+        wait_for(lambda: f"vehicle {victim}" in flight.sim.stderr(), 20,
+                 what="the simulator reporting the killed vehicle")
+        wait_for(lambda: all(flight.nbr().t_us[s][-1] > t_kill_us + 1_000_000 for s in others),
+                 60, what="the others flying 1 s on without it")
+        mid = flight.nbr()
+        flight.start_firmware(victim)
+        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + 500, 60,
+                 what="the restarted firmware answering again")
+        end = flight.nbr()
+    finally:
+        stopped = flight.stop_firmwares()
+        flight.sim.stop()
+        flight.close()
+    # The others kept formation while it was gone: their error after the kill stays within the
+    # growth limit of their error before it.
+    for s in others:
+        t, e = mid.t_us[s], mid.e_m[s]
+        before = np.abs(e[(t > t_kill_us - 500_000) & (t <= t_kill_us)]).max()
+        during = np.abs(e[t > t_kill_us + 200_000]).max()
+        print(f"\nUAV {s}: max |e| {before:.3g} m before the kill, {during:.3g} m without UAV {victim}")
+        assert during <= LOSS_GROWTH_LIMIT * before + 1.0, (s, before, during)
+    # The restarted one says it is valid again and converges.
+    v = end.valid[victim][len(mid.t_us[victim]):]
+    assert v[-100:].all(), "the restarted firmware does not publish valid neighbour states"
+    assert np.isfinite(end.e_m[victim]).all()
+    print(f"UAV {victim} after restart: last |e| {np.abs(end.e_m[victim][-1]).max():.3g} m")
+    for s, (rc, how) in stopped.items():
+        assert how in ("exited", "sigint"), f"firmware {s} needed {how}"
+
+
+# ------------------------------------------------------------------------------------------
+# The simulator killed
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(300)
+def test_killed_simulator_sends_every_firmware_to_failsafe_and_they_exit_cleanly(procs, tmp_path):
+    _need_stack()
+    sc = _scenario({"scenario.duration_s": 30.0})
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    try:
+        _wait_flying(flight)
+        flight.sim.signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert flight.sim.wait(5) is not None
+        for s in flight.sysids:
+            wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe:", t_kill - 1), 10,
+                     what=f"firmware {s} entering failsafe after the simulator died")
+        t0 = time.monotonic()
+        stopped = flight.stop_firmwares(grace_s=5.0)
+        took = time.monotonic() - t0
+    finally:
+        flight.close()
+    print(f"\nSIM KILLED: firmwares stopped by SIGINT in {took:.2f} s: {stopped}")
+    for s, (rc, how) in stopped.items():
+        assert how == "sigint", f"firmware {s} did not exit on SIGINT ({how})"
+        assert rc in (0, 130, -signal.SIGINT), f"firmware {s} exit status {rc}"
+        assert "Traceback" not in flight.fw[s].stderr(), flight.fw[s].stderr()

@@ -1,0 +1,225 @@
+"""The lossy proxy on its own, over real loopback sockets: loss share, seeding, delay, order, cuts."""
+from __future__ import annotations
+
+import json
+import math
+import socket
+import struct
+import threading
+import time
+
+import pytest
+
+from hil_tests.lossy_proxy import DOWN, UP, LossyProxy
+
+
+def _udp() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _pair():
+    """A simulator-side and a firmware-side socket, each received by a Sink."""
+    return Sink(_udp()), Sink(_udp())
+
+
+class Sink:
+    """Receives on a socket in a thread (so its buffer never overflows), with arrival times."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.got: list[tuple[bytes, float]] = []
+        self._stop = threading.Event()
+        sock.settimeout(0.05)
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            self.got.append((data, time.monotonic()))
+
+    def take(self, quiet_s: float = 0.3, deadline_s: float = 10.0) -> list[bytes]:
+        """Wait until nothing new arrived for `quiet_s`; return and forget what arrived."""
+        end = time.monotonic() + deadline_s
+        n = -1
+        while time.monotonic() < end and n != len(self.got):
+            n = len(self.got)
+            time.sleep(quiet_s)
+        out, self.got = self.got, []
+        return [d for d, _ in out]
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2.0)
+        self.sock.close()
+
+
+def _send_numbered(sock, addr, n, pace_every=20):
+    for k in range(n):
+        sock.sendto(struct.pack("<Id", k, time.monotonic()), addr)
+        if k % pace_every == pace_every - 1:
+            time.sleep(0.001)  # keep the socket buffers far from full: loss must be the proxy's
+
+
+def _port(sink: Sink) -> int:
+    return sink.sock.getsockname()[1]
+
+
+@pytest.mark.timeout(60)
+def test_clean_proxy_forwards_every_datagram_both_ways_in_order():
+    sim, fw = _pair()
+    try:
+        with LossyProxy() as proxy:
+            port = proxy.add_route(_port(sim))
+            _send_numbered(fw.sock, ("127.0.0.1", port), 1000)
+            up = sim.take()
+            assert [struct.unpack("<Id", d)[0] for d in up] == list(range(1000))
+            # The simulator answers the address it heard from (the proxy's upstream socket).
+            upstream = proxy.routes[0].upstream.getsockname()
+            _send_numbered(sim.sock, upstream, 500)
+            down = fw.take()
+            assert [struct.unpack("<Id", d)[0] for d in down] == list(range(500))
+            c = proxy.counters()["total"]
+    finally:
+        sim.close()
+        fw.close()
+    assert c[UP]["dropped"] == 0 and c[DOWN]["dropped"] == 0
+    assert c[UP]["forwarded"] == 1000 and c[DOWN]["forwarded"] == 500
+
+
+def _dropped_ids(seed: int, loss: float, n: int) -> tuple[set[int], dict]:
+    sim, fw = _pair()
+    try:
+        with LossyProxy(loss=loss, seed=seed) as proxy:
+            port = proxy.add_route(_port(sim))
+            _send_numbered(fw.sock, ("127.0.0.1", port), n)
+            got = {struct.unpack("<Id", d)[0] for d in sim.take()}
+            counters = proxy.counters()["total"][UP]
+    finally:
+        sim.close()
+        fw.close()
+    return set(range(n)) - got, counters
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("loss", [0.01, 0.05, 0.20])
+def test_drops_the_given_share_reproducibly_for_a_seed(loss):
+    n = 3000
+    dropped, counters = _dropped_ids(seed=3, loss=loss, n=n)
+    # Binomial: the share lies within 4.5 standard deviations of `loss` (fails ~1 in 10^5 seeds;
+    # the seed is fixed, so this is a check of the mechanism, not a flaky draw).
+    sd = math.sqrt(loss * (1 - loss) / n)
+    assert abs(len(dropped) / n - loss) < 4.5 * sd + 1e-9, (len(dropped), n)
+    assert counters["dropped"] == len(dropped)
+    assert counters["forwarded"] == n - len(dropped)
+    again, _ = _dropped_ids(seed=3, loss=loss, n=n)
+    assert again == dropped, "same seed, same traffic: the same datagrams must be dropped"
+    other, _ = _dropped_ids(seed=4, loss=loss, n=n)
+    assert other != dropped
+
+
+@pytest.mark.timeout(60)
+def test_delay_lies_in_the_given_range_and_keeps_order():
+    sim, fw = _pair()
+    try:
+        with LossyProxy(delay_min_ms=5.0, delay_max_ms=20.0, seed=1) as proxy:
+            port = proxy.add_route(_port(sim))
+            for k in range(200):
+                fw.sock.sendto(struct.pack("<Id", k, time.monotonic()), ("127.0.0.1", port))
+                time.sleep(0.002)
+            deadline = time.monotonic() + 5
+            while len(sim.got) < 200 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            arrivals = list(sim.got)
+            c = proxy.counters()["total"][UP]
+    finally:
+        sim.close()
+        fw.close()
+    order = [struct.unpack("<Id", d)[0] for d, _ in arrivals]
+    delays_ms = [(t - struct.unpack("<Id", d)[1]) * 1e3 for d, t in arrivals]
+    assert order == list(range(200)), "without reorder=True a direction stays in order"
+    # The delays the proxy scheduled are exact; in order, a datagram may also wait behind an
+    # earlier one that drew a longer delay, which still keeps it within the 20 ms maximum.
+    assert 5.0 <= c["delay_ms_min"] and c["delay_ms_max"] <= 20.0
+    mean_ms = c["delay_ms_sum"] / c["forwarded"]
+    assert 8.0 < mean_ms < 20.0, "delays must spread over the range, not sit at one end"
+    # On the wire: never early. Late only by the scheduling slack of a loaded 2-core machine, so
+    # the upper check is loose (it catches a proxy that waits far too long, not jitter).
+    assert min(delays_ms) >= 5.0
+    assert sorted(delays_ms)[len(delays_ms) // 2] < 20.0 + 20.0
+
+
+@pytest.mark.timeout(60)
+def test_reorder_lets_delays_reorder_datagrams():
+    sim, fw = _pair()
+    try:
+        with LossyProxy(delay_min_ms=0.0, delay_max_ms=20.0, seed=1, reorder=True) as proxy:
+            port = proxy.add_route(_port(sim))
+            _send_numbered(fw.sock, ("127.0.0.1", port), 200)
+            order = [struct.unpack("<Id", d)[0] for d in sim.take()]
+    finally:
+        sim.close()
+        fw.close()
+    assert sorted(order) == list(range(200))
+    assert order != list(range(200))
+
+
+@pytest.mark.timeout(60)
+def test_block_cuts_one_direction_until_restored():
+    sim, fw = _pair()
+    try:
+        with LossyProxy() as proxy:
+            port = proxy.add_route(_port(sim))
+            fw.sock.sendto(b"hello", ("127.0.0.1", port))
+            assert sim.take() == [b"hello"]
+            upstream = proxy.routes[0].upstream.getsockname()
+            proxy.block(DOWN)
+            for _ in range(20):
+                sim.sock.sendto(b"state", upstream)
+            fw.sock.sendto(b"still-up", ("127.0.0.1", port))
+            assert fw.take() == []
+            assert sim.take() == [b"still-up"], "blocking DOWN leaves UP open"
+            t_restore = proxy.block(DOWN, on=False)
+            sim.sock.sendto(b"back", upstream)
+            assert fw.take() == [b"back"]
+            assert proxy.last_forwarded_at(DOWN)[0] >= t_restore
+            assert proxy.counters()["total"][DOWN]["dropped"] == 20
+    finally:
+        sim.close()
+        fw.close()
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError):
+        LossyProxy(loss=1.5)
+    with pytest.raises(ValueError):
+        LossyProxy(delay_min_ms=10, delay_max_ms=5)
+
+
+@pytest.mark.timeout(60)
+def test_proxy_runs_as_a_process(procs):
+    import sys
+
+    sim, fw = _pair()
+    try:
+        p = procs.start([sys.executable, "-m", "hil_tests.lossy_proxy", "--to",
+                         f"127.0.0.1:{_port(sim)}", "--loss", "0", "--seed", "1"], name="proxy")
+        deadline = time.monotonic() + 20
+        while not p.stdout().strip() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        port = json.loads(p.stdout().splitlines()[0])["listen_ports"][0]
+        fw.sock.sendto(b"through", ("127.0.0.1", port))
+        assert sim.take() == [b"through"]
+        rc, how = p.stop()
+    finally:
+        sim.close()
+        fw.close()
+    assert how == "sigint" and rc == 0
+    assert json.loads(p.stdout().splitlines()[-1])["up"]["forwarded"] == 1

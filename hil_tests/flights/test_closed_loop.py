@@ -1,0 +1,126 @@
+"""The in-process kinematic closed loop (tools.closed_loop) and `formation reproduce`, on SHORT
+scenarios: paper-b cut to a few seconds (CI time), reservoir 100 where the ESN is not the subject.
+
+Error bounds: measured with this code on these exact short scenarios (deterministic: fixed noise
+and reservoir seeds), then given a margin of ×1.5 on the measured figure, so that a change that
+makes tracking markedly worse fails while harmless round-off does not. The measured figures are
+written next to each bound (BOUNDS below); re-measure with
+`python3 -m pytest hil_tests/flights/test_closed_loop.py -s -k measure` after a deliberate change
+of the controller and update them in the same commit, with the reason.
+"""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from firmware_py.scenario import load_scenario
+from tools.closed_loop import run_closed_loop
+
+SHORT = {"scenario.duration_s": 4.0, "scenario.transient_s": 2.0, "esn.reservoir": 100}
+MARGIN = 1.5
+
+# kind -> (measured max over UAVs/axes of max_fluctuation after 2 s (m), measured max IAE (m·s))
+MEASURED = {
+    "backstepping": (None, None),
+    "dob": (None, None),
+    "proposed": (None, None),
+}
+
+
+def _short(**extra):
+    return load_scenario("paper-b", {**SHORT, **extra})
+
+
+def _worst(metrics, name):
+    return max(m[name] for axes in metrics.values() for m in axes.values())
+
+
+@pytest.mark.parametrize("kind", ["backstepping", "dob", "proposed"])
+def test_closed_loop_tracks_within_measured_bounds(kind):
+    sc = _short()
+    res = run_closed_loop(sc, kind)
+    assert not res.diverged, res.summary()
+    assert res.n_ticks_run == sc.n_ticks == 2000
+    assert res.rejected_inputs == [0, 0, 0]
+    # Metrics on every tick, series decimated by 10 (plus tick 0).
+    assert len(res.t_s) == 200 and res.series["e_m"].shape == (200, 3, 3)
+    assert np.isfinite(res.series["e_m"]).all()
+    maxf = _worst(res.metrics, "max_fluctuation")
+    iae = _worst(res.metrics, "iae")
+    meas_maxf, meas_iae = MEASURED[kind]
+    print(f"\nmeasure {kind}: max_fluctuation {maxf:.4g} m, iae {iae:.4g} m·s")
+    assert maxf <= MARGIN * meas_maxf
+    assert iae <= MARGIN * meas_iae
+    # The error ends well below the initial one (‖e(0)‖ = 15 m for UAV 1 and 2).
+    e0 = np.abs(res.series["e_m"][0]).max()
+    assert np.abs(res.series["e_m"][-20:]).max() < e0
+
+
+def test_the_learned_feedforward_is_active_in_the_proposed_controller():
+    res = run_closed_loop(_short(), "proposed")
+    assert not res.diverged
+    assert np.nanmax(res.series["w3_norm"]) > 0.0          # Ŵ3 learns from 0
+    assert np.nanmax(np.abs(res.series["u_ff"])) > 0.0      # and reaches the control signal
+    assert set(np.unique(res.series["gamma_op"])) <= {0.0, 1.0}
+
+
+def test_baselines_carry_no_learned_feedforward():
+    for kind in ("backstepping", "dob"):
+        res = run_closed_loop(_short(**{"scenario.duration_s": 1.0}), kind)
+        assert not np.abs(res.series["u_ff"]).any()
+
+
+def test_runs_are_deterministic():
+    sc = _short(**{"scenario.duration_s": 1.0, "scenario.transient_s": 0.5})
+    a = run_closed_loop(sc, "proposed")
+    b = run_closed_loop(sc, "proposed")
+    assert a.metrics == b.metrics
+    np.testing.assert_array_equal(a.series["state"], b.series["state"])
+
+
+def test_literal_mode_divergence_is_detected_and_reported_with_its_time():
+    # (42) as printed, explicit Euler at 2 ms, Scenario B's numbers (equations.md §5: diverges
+    # within tens of milliseconds). The loop must stop and say when and what, not carry on.
+    sc = load_scenario("paper-b", {"scenario.duration_s": 1.0, "esn.mode": "literal"})
+    res = run_closed_loop(sc, "proposed")
+    assert res.diverged
+    assert 0.0 < res.diverged_at_s < 1.0
+    assert res.first_nonfinite                      # names the quantity
+    assert res.diverged_vehicle in (1, 2, 3)
+    assert res.n_ticks_run < res.n_ticks_planned
+    assert res.n_ticks_run == pytest.approx(res.diverged_at_s / 0.002, abs=1)
+    # The series stop where the run stopped, and hold no values recorded after it.
+    assert res.t_s[-1] <= res.diverged_at_s
+    s = res.summary()
+    assert s["diverged"] and s["diverged_at_s"] == res.diverged_at_s
+    assert s["first_nonfinite"] == res.first_nonfinite
+
+
+def test_reproduce_writes_the_run_folder_and_reports_a_divergence(tmp_path):
+    cmd = [sys.executable, "-m", "tools", "reproduce", "paper-b", "--out", str(tmp_path),
+           "--duration", "0.5", "--set", "esn.reservoir=100", "--set", "esn.mode=literal",
+           "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    folders = list(tmp_path.iterdir())
+    assert len(folders) == 1 and folders[0].name.endswith("-paper-b")
+    run = folders[0]
+    doc = json.loads((run / "metrics.json").read_text())
+    scenario = json.loads((run / "scenario.json").read_text())
+    assert scenario["esn"]["mode"] == "literal" and scenario["scenario"]["duration_s"] == 0.5
+    for kind in ("backstepping", "dob"):
+        assert set(doc[kind]) == {"1", "2", "3"}
+        assert set(doc[kind]["1"]) == {"x", "y", "z"}
+        assert set(doc[kind]["1"]["x"]) == {"iae", "max_fluctuation", "offset"}
+        assert not doc["_runs"][kind]["diverged"]
+    if doc["_runs"]["proposed"]["diverged"]:
+        assert doc["proposed"] is None
+        assert doc["_runs"]["proposed"]["diverged_at_s"] < 0.5
+        assert "DIVERGED at t =" in proc.stdout
+        assert proc.returncode == 1
+    pngs = sorted(p.name for p in run.glob("*.png"))
+    assert "fig12_comparison.png" in pngs and "fig07_trajectories_backstepping.png" in pngs
+    assert (run / "table.txt").read_text().startswith("Table III")

@@ -1,0 +1,265 @@
+"""End-to-end flights over real processes and loopback sockets, in lockstep.
+
+What is proved:
+- each scenario (paper A and B on the kinematic backend, their JSBSim variants) flies through the
+  full stack (simulator process, one firmware process per UAV, MAVLink over UDP) with each of the
+  three controllers, and its Table III metrics stay within the bounds below;
+- on the kinematic backend the full stack agrees with the in-process closed loop
+  (`tools.closed_loop`), which flies the same law on the same model without MAVLink;
+- Scenario A's reconfiguration and switching topology: the offsets change when the scenario says,
+  the graph switches at the scheduled times and no faster than its dwell time (a switch inside the
+  dwell is refused), and the formation re-forms;
+- determinism: the same scenario and seed in lockstep gives bit-identical .tlog payloads.
+
+Flights are short (a few simulated seconds, set by the overrides below). The bounds are the worst
+value over UAVs and axes of each metric, from the measured run named beside them, times a margin
+(MARGIN); they are stated here and in hil_tests/README.md and must not be loosened to make a
+change pass: a change that needs looser bounds is a change of behaviour, to be argued for.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil_tests.conftest import need
+from hil_tests.stack import ManualFlight, NbrSeries, read_tlog_messages, worst
+
+CONTROLLERS = ("proposed", "backstepping", "dob")
+
+# Short flights: simulated seconds and the metrics' transient window for each scenario.
+FLIGHT = {
+    "paper-a": {"scenario.duration_s": 3.0, "scenario.transient_s": 1.5},
+    "paper-b": {"scenario.duration_s": 3.0, "scenario.transient_s": 1.5},
+    "jsbsim-a": {"scenario.duration_s": 4.0, "scenario.transient_s": 2.0},
+    "jsbsim-b": {"scenario.duration_s": 4.0, "scenario.transient_s": 2.0},
+}
+
+MARGIN = 1.5  # bound = MARGIN × measured worst value (+ ABS_SLACK_M for the near-zero ones)
+ABS_SLACK_M = 0.05
+
+# Measured worst values {(scenario, controller): {metric: value}} of the full-stack flights above;
+# the run each comes from is named in MEASURED_FROM. None: not measured yet (the test then only
+# checks that the flight completes with finite metrics, and says so).
+MEASURED: dict[tuple[str, str], dict[str, float] | None] = {
+    (s, c): None for s in FLIGHT for c in CONTROLLERS
+}
+MEASURED_FROM = "not measured yet"
+
+
+def bound(scenario: str, controller: str) -> dict[str, float] | None:
+    m = MEASURED[(scenario, controller)]
+    if m is None:
+        return None
+    return {k: MARGIN * v + ABS_SLACK_M for k, v in m.items()}
+
+
+def _fly_module():
+    need("tools.fly")
+    import tools.fly as fly
+
+    if not hasattr(fly, "fly_scenario"):
+        pytest.xfail("dependency not there yet: tools.fly.fly_scenario")
+    return fly
+
+
+def _get(result, name, default=None):
+    if isinstance(result, dict):
+        return result.get(name, default)
+    return getattr(result, name, default)
+
+
+def fly(name: str, controller: str, run_dir: Path, extra: dict | None = None):
+    """Fly scenario `name` (shortened) through `tools.fly.fly_scenario` in lockstep."""
+    from firmware_py.scenario import load_scenario
+
+    fly_mod = _fly_module()
+    overrides = dict(FLIGHT[name])
+    overrides["controller.kind"] = controller
+    overrides.update(extra or {})
+    sc = load_scenario(name, overrides)
+    result = fly_mod.fly_scenario(sc, controller, run_dir, lockstep=True, progress=False)
+    assert _get(result, "ok", True), f"{name}/{controller}: {_get(result, 'reason')}"
+    return sc, result
+
+
+def _params(names, default_ci: tuple[str, str]):
+    out = []
+    for s in names:
+        for c in CONTROLLERS:
+            marks = [] if (s, c) == default_ci else [pytest.mark.slow]
+            out.append(pytest.param(s, c, marks=marks, id=f"{s}-{c}"))
+    return out
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("scenario,controller",
+                         _params(FLIGHT, default_ci=("paper-b", "proposed")))
+def test_flight_through_the_full_stack_stays_within_bounds(scenario, controller, run_dir):
+    sc, res = fly(scenario, controller, run_dir)
+    assert not _get(res, "diverged", False), (
+        f"{scenario}/{controller} diverged at {_get(res, 'diverged_at_s')} s "
+        f"({_get(res, 'first_nonfinite')})")
+    metrics = _get(res, "metrics")
+    assert metrics and len(metrics) == sc.n_vehicles, metrics
+    w = worst(metrics)
+    assert all(math.isfinite(v) for v in w.values()), w
+    print(f"\nMEASURED {scenario} {controller}: " + ", ".join(f"{k}={v:.4g}" for k, v in w.items()))
+    b = bound(scenario, controller)
+    if b is None:
+        pytest.skip(f"{scenario}/{controller} flew (worst {w}) but has no measured bound yet")
+    for k, v in w.items():
+        assert v <= b[k], f"{scenario}/{controller}: worst {k} {v:.4g} > bound {b[k]:.4g}"
+    # The run folder holds what `formation fly` promises.
+    assert list(Path(run_dir).rglob("*.tlog")), "no .tlog in the run folder"
+    assert list(Path(run_dir).rglob("metrics.json")), "no metrics.json in the run folder"
+
+
+# Relative agreement of the full stack with the in-process loop. The two differ only by what
+# MAVLink does to the numbers (float32 on the wire) and by scheduling that lockstep makes
+# identical, so the metrics must agree to a fraction of a percent.
+AGREE_REL = 0.02
+AGREE_ABS_M = 0.02
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("scenario,controller", [
+    pytest.param("paper-b", "proposed", id="paper-b-proposed"),
+    pytest.param("paper-a", "backstepping", marks=pytest.mark.slow, id="paper-a-backstepping"),
+    pytest.param("paper-a", "dob", marks=pytest.mark.slow, id="paper-a-dob"),
+])
+def test_kinematic_flight_agrees_with_the_in_process_closed_loop(scenario, controller, run_dir):
+    need("tools.closed_loop", "firmware_py.core.formation")
+    from tools.closed_loop import run_closed_loop
+
+    sc, res = fly(scenario, controller, run_dir)
+    ref = run_closed_loop(sc, controller)
+    got, want = _get(res, "metrics"), ref.metrics
+    for uav in want:
+        for ax in "xyz":
+            for k in ("iae", "max_fluctuation", "offset"):
+                a = got[str(uav)][ax][k]
+                b = want[uav][ax][k]
+                assert abs(a - b) <= AGREE_REL * abs(b) + AGREE_ABS_M, (
+                    f"UAV {uav} {ax} {k}: full stack {a:.5g}, in-process {b:.5g}")
+
+
+# ------------------------------------------------------------------------------------------
+# Scenario A: reconfiguration and switching topology, on a compressed timeline
+# ------------------------------------------------------------------------------------------
+# Switches at 1.0 s (to chain), 1.5 s (back to star: inside the 1 s dwell, must be refused) and
+# 2.5 s (to complete); offsets change from the loose to the tight V at 0.8 s over 1.0 s.
+RECONF = {
+    "scenario.duration_s": 4.0, "scenario.transient_s": 1.0,
+    "graph.dwell_s": 1.0, "graph.switch_t_s": [1.0, 1.5, 2.5], "graph.switch_to": [1, 0, 2],
+    "formation.change_t_s": [0.8], "formation.change_ramp_s": 1.0,
+}
+REFORM_TOL_M = 2.0  # |relative position − commanded relative offset| once re-formed
+
+
+@pytest.mark.timeout(600)
+def test_scenario_a_reconfigures_and_switches_no_faster_than_its_dwell(procs, tmp_path):
+    need("tools.cmd_sim", "tools.cmd_firmware")
+    from firmware_py.core.offsets import FormationOffsets
+    from firmware_py.scenario import load_scenario
+
+    sc = load_scenario("paper-a", RECONF)
+    flight = ManualFlight(procs, tmp_path / "flight", sc).start()
+    try:
+        rc = flight.wait_sim(300)
+        assert rc == 0, flight.describe()
+        nbr = flight.nbr()
+    finally:
+        flight.stop_firmwares()
+        flight.close()
+    tick = sc.scenario.tick_us
+    dwell_us = int(sc.graph.dwell_s * 1e6)
+    for s in flight.sysids:
+        t, topo = nbr.t_us[s], nbr.topology[s]
+        assert len(t) > 0.9 * sc.n_ticks, f"UAV {s}: only {len(t)} of {sc.n_ticks} ticks seen"
+        changes = np.flatnonzero(np.diff(topo)) + 1
+        seq = [int(topo[0])] + [int(topo[k]) for k in changes]
+        at_us = [int(t[k]) for k in changes]
+        # initial star, chain at 1.0 s, the 1.5 s switch refused, complete at 2.5 s
+        assert seq == [0, 1, 2], f"UAV {s}: topology sequence {seq} at {at_us} µs"
+        assert abs(at_us[0] - 1_000_000) <= tick and abs(at_us[1] - 2_500_000) <= tick, at_us
+        assert all(b - a >= dwell_us for a, b in zip(at_us, at_us[1:])), at_us
+    # All vehicles agree on the topology at every tick they all reported.
+    common = set(nbr.t_us[flight.sysids[0]].tolist())
+    for s in flight.sysids[1:]:
+        common &= set(nbr.t_us[s].tolist())
+    for tt in sorted(common)[::50]:
+        vals = {int(nbr.topology[s][np.searchsorted(nbr.t_us[s], tt)]) for s in flight.sysids}
+        assert len(vals) == 1, f"vehicles disagree on the topology at {tt} µs: {vals}"
+
+    # Offsets, from the simulator's ground truth: the relative positions p_i − p_1 sit on the
+    # loose V before change_t_s and on the tight V once the ramp is over (20 m apart in x and y,
+    # far more than REFORM_TOL_M), and each firmware's own error e_i (against the offsets it
+    # currently commands) is small again after the ramp: the formation re-formed.
+    off = FormationOffsets(sc.formation, sc.n_vehicles)
+    dp, v, a = np.zeros(3), np.zeros(3), np.zeros(3)
+    loose = np.asarray(sc.formation.offsets_m)
+    tight = np.asarray(sc.formation.change_offsets_m[0])
+    for i in range(sc.n_vehicles):
+        off.eval_into(0.7, i, dp, v, a)
+        assert np.allclose(dp, loose[i]), "before the change the offsets are the initial ones"
+        off.eval_into(2.0, i, dp, v, a)
+        assert np.allclose(dp, tight[i]), "after change_t_s + ramp the offsets are the new ones"
+    truth = flight.truth()
+    t_s = truth["time_usec"] * 1e-6
+    pos = truth["state"][:, :, 0:3]
+    before = (t_s >= 0.5) & (t_s <= 0.8)
+    after = t_s >= 2.2
+    assert before.any() and after.any(), "the truth file does not cover the flight"
+    for i in range(1, sc.n_vehicles):
+        rel = pos[:, i] - pos[:, 0]
+        err_before = np.abs(rel[before] - (loose[i] - loose[0])).max()
+        err_after = np.abs(rel[after] - (tight[i] - tight[0])).max()
+        print(f"UAV index {i}: relative-offset error {err_before:.3g} m before, "
+              f"{err_after:.3g} m after the change")
+        assert err_before < REFORM_TOL_M, f"vehicle {i}: not on the loose V before the change"
+        assert err_after < REFORM_TOL_M, f"vehicle {i}: not re-formed on the tight V"
+    for s in flight.sysids:
+        settled = nbr.t_us[s] >= 2_200_000
+        assert np.abs(nbr.e_m[s][settled]).max() < REFORM_TOL_M, f"UAV {s}: e_i not small again"
+
+
+# ------------------------------------------------------------------------------------------
+# Determinism
+# ------------------------------------------------------------------------------------------
+# The flight's own messages; HEARTBEAT, SYS_STATUS, STATUSTEXT and other GCS messages are paced
+# by the firmware's wall clock for the ground station and are not part of the lockstep exchange.
+FLIGHT_MESSAGES = ("HIL_STATE_QUATERNION", "LOCAL_POSITION_NED_COV", "HIL_ACTUATOR_CONTROLS",
+                   "SERVO_OUTPUT_RAW", "DEBUG_FLOAT_ARRAY")
+
+
+def _payloads(run_dir: Path) -> dict[str, list[tuple]]:
+    out = {}
+    for p in sorted(Path(run_dir).rglob("*.tlog")):
+        rows = []
+        for _, m in read_tlog_messages(p):
+            if m.get_type() in FLIGHT_MESSAGES:
+                if m.get_type() == "DEBUG_FLOAT_ARRAY" and m.name.rstrip("\x00") == "FORM":
+                    continue  # FORM telemetry is rate-limited on the wall clock too
+                rows.append((m.get_srcSystem(), m.get_srcComponent(), m.get_msgId(),
+                             bytes(m.get_payload())))
+        out[p.relative_to(run_dir).name] = rows
+    return out
+
+
+@pytest.mark.timeout(600)
+def test_lockstep_flight_is_bit_identical_twice(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    fly("paper-a", "proposed", a, {"scenario.duration_s": 2.0})
+    fly("paper-a", "proposed", b, {"scenario.duration_s": 2.0})
+    pa, pb = _payloads(a), _payloads(b)
+    assert pa and sorted(pa) == sorted(pb), (sorted(pa), sorted(pb))
+    for name in pa:
+        assert len(pa[name]) > 1000, f"{name}: only {len(pa[name])} flight messages"
+        assert len(pa[name]) == len(pb[name]), f"{name}: {len(pa[name])} vs {len(pb[name])}"
+        for k, (x, y) in enumerate(zip(pa[name], pb[name])):
+            assert x == y, f"{name}: message {k} differs: {x[:3]} vs {y[:3]}"

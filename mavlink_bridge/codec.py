@@ -1,0 +1,383 @@
+"""The one typed translation between the project's structs and MAVLink 2 messages (common dialect).
+
+Layouts (also in docs/mavlink.md); every float on the wire is float32 unless said otherwise.
+
+Simulator → firmware, one `VehicleState` = two messages with the same `time_usec`, sent in one
+datagram, `LOCAL_POSITION_NED_COV` first and `HIL_STATE_QUATERNION` last (the state is complete,
+and handed over, when the HIL_STATE_QUATERNION arrives):
+
+  HIL_STATE_QUATERNION (115)   PX4's simulator convention, integer precision, for GCS / other tools
+    time_usec                  state time (µs, exact)
+    attitude_quaternion        [w, x, y, z] from roll, pitch, yaw (ZYX, NED→FRD)
+    roll/pitch/yawspeed        body FRD rates, rad/s
+    lat, lon                   degE7 (int32, ~1.1 cm), alt mm MSL (int32)
+    vx, vy, vz                 ground velocity NED, cm/s (int16: clamped to ±327.67 m/s)
+    ind_airspeed, true_airspeed cm/s (uint16: clamped to 0..655.35 m/s); ind = true here
+    xacc, yacc, zacc           0 (no accelerations are carried)
+  LOCAL_POSITION_NED_COV (64)  the float channel the controller reads
+    time_usec                  same as the HIL_STATE_QUATERNION
+    x, y, z                    float32 NED position about the scenario origin, m (z = −altitude)
+    vx, vy, vz                 float32 NED ground velocity, m/s
+    ax, ay, az                 0
+    covariance[0]              STATE_LAYOUT_VERSION (1.0): marks this project's slot use
+    covariance[1]              γ, flight-path angle, rad (not in HIL_STATE_QUATERNION at all)
+    covariance[2]              true airspeed V, m/s (float32 instead of uint16 cm/s)
+    covariance[3..5]           roll, pitch, yaw (= ψ, not wrapped) rad, float32: exact at pitch ±90°
+                               where the quaternion loses precision, and ψ keeps its turns
+    covariance[6]              the vehicle's system id (the state is sent by the simulator)
+    covariance[7..44]          0;  estimator_type 0 (so MAVLink 2 trims the trailing zeros)
+
+Firmware → simulator, one `ActuatorCommand` = `SERVO_OUTPUT_RAW` then `HIL_ACTUATOR_CONTROLS`
+(the lockstep token), in one datagram:
+
+  SERVO_OUTPUT_RAW (36)        time_usec = low 32 bits of the answered state's time_usec (uint32),
+                               servo1..8_raw = pwm_us[0..7], port 0, servo9..16 = 0
+  HIL_ACTUATOR_CONTROLS (93)   time_usec = the answered state's time_usec
+    controls[0..3]             aileron, elevator, throttle, rudder (normalised)
+    controls[4], controls[5]   φ_c, γ_c in rad (read by the kinematic backend)
+    controls[6..15]            0
+    mode                       MAV_MODE_FLAG_HIL_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED when armed
+    flags                      bit 0 = lockstep (HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
+
+Firmware → firmware, `NeighbourState` = DEBUG_FLOAT_ARRAY (350), name "NBR",
+array_id = NBR_LAYOUT_VERSION (1), time_usec = the sender's tick time, sysid = header source:
+  data[0..2] e_m, [3..5] ftilde_m_s, [6..8] edot_m_s, [9..11] ftilde_dot_m_s2,
+  [12] θ high part (float32(θ)), [13] topology, [14] valid (1.0/0.0),
+  [15] θ low part (θ − float32(θ)): θ grows without bound, float32 alone would lose 1e-4 rad
+  at θ ≈ 1000; the pair carries ~1e-12 relative.  data[16..57] = 0 (trimmed on the wire).
+
+Firmware → GCS, `FormationTelemetry` = DEBUG_FLOAT_ARRAY name "FORM", array_id = FORM_LAYOUT_VERSION:
+  data[0..2] e_m, [3..5] ftilde_m_s, [6] w3_norm, [7] e_h, [8] gamma_op, [9] ff_share,
+  [10] controller (0 proposed, 1 backstepping, 2 dob), [11] failsafe (1.0/0.0).
+
+Receive checks (a failing message is dropped, counted under the reason, never returned):
+`non_finite` (any NaN/Inf float), `out_of_range` (see the `_check_*` bounds below), `bad_layout`
+(an unknown layout version / name), `incomplete` (a HIL_STATE_QUATERNION whose float channel of the
+same time_usec did not arrive first).
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .structs import ActuatorCommand, FormationTelemetry, NeighbourState, VehicleState
+
+STATE_LAYOUT_VERSION = 1.0
+NBR_LAYOUT_VERSION = 1
+FORM_LAYOUT_VERSION = 1
+NBR_NAME = b"NBR"
+FORM_NAME = b"FORM"
+
+MSG_HIL_STATE_QUATERNION = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+MSG_LOCAL_POSITION_NED_COV = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV
+MSG_HIL_ACTUATOR_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+MSG_SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
+MSG_DEBUG_FLOAT_ARRAY = mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+
+MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+MODE_HIL = mavlink.MAV_MODE_FLAG_HIL_ENABLED
+FLAG_LOCKSTEP = 1
+
+# Receive bounds, with the margins that let float32 rounding and a saturating firmware through.
+SURFACE_LIMIT = 1.05  # |aileron|, |elevator|, |rudder| ≤ 1 plus 5 % margin
+THROTTLE_MIN, THROTTLE_MAX = -0.05, 1.05
+PWM_MIN_US, PWM_MAX_US = 800, 2200
+ROLL_LIMIT_RAD = math.pi + 1e-3
+PITCH_LIMIT_RAD = math.pi / 2 + 1e-3
+PHI_C_LIMIT_RAD = math.pi
+GAMMA_C_LIMIT_RAD = math.pi / 2
+AIRSPEED_MAX_M_S = 600.0
+
+_F32 = struct.Struct("<f")
+
+# Wire-order packers (field order = pymavlink's unpacker format of each message).
+_HSQ = mavlink.MAVLink_hil_state_quaternion_message.unpacker  # <Q4ffffiiihhhHHhhh
+_LPNC = mavlink.MAVLink_local_position_ned_cov_message.unpacker  # <Qfffffffff45fB
+_HAC = mavlink.MAVLink_hil_actuator_controls_message.unpacker  # <QQ16fB
+_SOR = mavlink.MAVLink_servo_output_raw_message.unpacker  # <IHHHHHHHHBHHHHHHHH
+_DFA = mavlink.MAVLink_debug_float_array_message.unpacker  # <QH10s58f
+_COV_ZEROS = (0.0,) * 38
+_CTRL_ZEROS = (0.0,) * 10
+_SERVO_HI_ZEROS = (0,) * 8
+_NBR_ZEROS = (0.0,) * (58 - 16)
+_FORM_ZEROS = (0.0,) * (58 - 12)
+
+# the reasons a typed message is dropped (keys of Counters.dropped, with the link-level ones)
+DROP_NON_FINITE = "non_finite"
+DROP_OUT_OF_RANGE = "out_of_range"
+DROP_BAD_LAYOUT = "bad_layout"
+DROP_INCOMPLETE = "incomplete"
+
+
+def f32(x: float) -> float:
+    """The float32 value `x` becomes on the wire (for tests and for precision reasoning)."""
+    return _F32.unpack(_F32.pack(x))[0]
+
+
+def _clamp_int(x: float, lo: int, hi: int) -> int:
+    v = int(round(x))
+    return lo if v < lo else hi if v > hi else v
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+# ---------------------------------------------------------------------------------------------
+# encode: struct → wire payloads (fast path used by Link) and → pymavlink messages (for tools)
+# ---------------------------------------------------------------------------------------------
+
+def state_payloads(s: VehicleState) -> tuple:
+    """(LOCAL_POSITION_NED_COV payload, HIL_STATE_QUATERNION payload), wire order, untrimmed.
+
+    The caller has checked `s.is_finite()` (the integer fields cannot carry NaN)."""
+    q = euler_to_quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad)
+    lpnc = _LPNC.pack(s.time_usec, s.x_m, s.y_m, -s.z_m, s.vx_m_s, s.vy_m_s, -s.vz_m_s,
+                      0.0, 0.0, 0.0,
+                      STATE_LAYOUT_VERSION, s.gamma_rad, s.airspeed_m_s,
+                      s.roll_rad, s.pitch_rad, s.yaw_rad, float(s.sysid), *_COV_ZEROS, 0)
+    tas = _clamp_int(s.airspeed_m_s * 100.0, 0, 65535)
+    hsq = _HSQ.pack(s.time_usec, q[0], q[1], q[2], q[3],
+                    s.rollspeed_rad_s, s.pitchspeed_rad_s, s.yawspeed_rad_s,
+                    _clamp_int(s.lat_deg * 1e7, -2**31, 2**31 - 1),
+                    _clamp_int(s.lon_deg * 1e7, -2**31, 2**31 - 1),
+                    _clamp_int(s.alt_m * 1000.0, -2**31, 2**31 - 1),
+                    _clamp_int(s.vx_m_s * 100.0, -32767, 32767),
+                    _clamp_int(s.vy_m_s * 100.0, -32767, 32767),
+                    _clamp_int(-s.vz_m_s * 100.0, -32767, 32767),
+                    tas, tas, 0, 0, 0)
+    return lpnc, hsq
+
+
+def actuator_payloads(a: ActuatorCommand) -> tuple:
+    """(SERVO_OUTPUT_RAW payload, HIL_ACTUATOR_CONTROLS payload), wire order."""
+    p = a.pwm_us
+    sor = _SOR.pack(a.time_usec & 0xFFFFFFFF,
+                    _clamp_int(p[0], 0, 65535), _clamp_int(p[1], 0, 65535),
+                    _clamp_int(p[2], 0, 65535), _clamp_int(p[3], 0, 65535),
+                    _clamp_int(p[4], 0, 65535), _clamp_int(p[5], 0, 65535),
+                    _clamp_int(p[6], 0, 65535), _clamp_int(p[7], 0, 65535),
+                    0, *_SERVO_HI_ZEROS)
+    hac = _HAC.pack(a.time_usec, FLAG_LOCKSTEP if a.lockstep else 0,
+                    a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
+                    *_CTRL_ZEROS, MODE_HIL | (MODE_ARMED if a.armed else 0))
+    return sor, hac
+
+
+def neighbour_payload(n: NeighbourState) -> bytes:
+    e, f, ed, fd = n.e_m, n.ftilde_m_s, n.edot_m_s, n.ftilde_dot_m_s2
+    th = n.theta_rad
+    th_hi = f32(th) if math.isfinite(th) else th
+    th_lo = th - th_hi if math.isfinite(th) else 0.0
+    return _DFA.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
+                     e[0], e[1], e[2], f[0], f[1], f[2], ed[0], ed[1], ed[2], fd[0], fd[1], fd[2],
+                     th_hi, float(n.topology), 1.0 if n.valid else 0.0, th_lo, *_NBR_ZEROS)
+
+
+def telemetry_payload(t: FormationTelemetry) -> bytes:
+    e, f = t.e_m, t.ftilde_m_s
+    return _DFA.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME,
+                     e[0], e[1], e[2], f[0], f[1], f[2], t.w3_norm, t.e_h, float(t.gamma_op),
+                     t.ff_share, float(t.controller), 1.0 if t.failsafe else 0.0, *_FORM_ZEROS)
+
+
+def _msg_from_payload(cls, payload: bytes):
+    """Build the pymavlink message of `payload` (wire order) the way pymavlink's decoder does."""
+    t = cls.unpacker.unpack(payload)
+    values, k = {}, 0
+    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths):  # both in wire order
+        if n == 0 or isinstance(t[k], bytes):
+            v = t[k]
+            k += 1
+        else:
+            v = list(t[k:k + n])
+            k += n
+        values[name] = v.rstrip(b"\x00") if isinstance(v, bytes) else v
+    out = [values[n] for n in cls.fieldnames]
+    return cls(*out)
+
+
+def encode_state(s: VehicleState) -> tuple:
+    """(LOCAL_POSITION_NED_COV, HIL_STATE_QUATERNION) pymavlink messages; ValueError if non-finite."""
+    if not s.is_finite():
+        raise ValueError("VehicleState has a non-finite field")
+    lpnc, hsq = state_payloads(s)
+    return (_msg_from_payload(mavlink.MAVLink_local_position_ned_cov_message, lpnc),
+            _msg_from_payload(mavlink.MAVLink_hil_state_quaternion_message, hsq))
+
+
+def encode_actuator(a: ActuatorCommand) -> tuple:
+    """(SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS) pymavlink messages."""
+    sor, hac = actuator_payloads(a)
+    return (_msg_from_payload(mavlink.MAVLink_servo_output_raw_message, sor),
+            _msg_from_payload(mavlink.MAVLink_hil_actuator_controls_message, hac))
+
+
+def encode_neighbour(n: NeighbourState):
+    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message, neighbour_payload(n))
+
+
+def encode_telemetry(t: FormationTelemetry):
+    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message, telemetry_payload(t))
+
+
+# ---------------------------------------------------------------------------------------------
+# decode: pymavlink message → struct, in place; returns None when fine, else a drop reason
+# ---------------------------------------------------------------------------------------------
+
+def _all_finite(values) -> bool:
+    isf = math.isfinite
+    for v in values:
+        if not isf(v):
+            return False
+    return True
+
+
+def decode_local_position_into(msg, s: VehicleState):
+    """Fill the float channel part of `s` from LOCAL_POSITION_NED_COV."""
+    c = msg.covariance
+    if c[0] != STATE_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    if not (_all_finite((msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)) and _all_finite(c[1:7])):
+        return DROP_NON_FINITE
+    if not (0.0 <= c[2] <= AIRSPEED_MAX_M_S and abs(c[3]) <= ROLL_LIMIT_RAD
+            and abs(c[4]) <= PITCH_LIMIT_RAD and abs(c[1]) <= PITCH_LIMIT_RAD
+            and 0.0 <= c[6] <= 255.0 and c[6] == int(c[6])):
+        return DROP_OUT_OF_RANGE
+    s.time_usec = msg.time_usec
+    s.sysid = int(c[6])
+    s.x_m = msg.x
+    s.y_m = msg.y
+    s.z_m = -msg.z
+    s.vx_m_s = msg.vx
+    s.vy_m_s = msg.vy
+    s.vz_m_s = -msg.vz
+    s.gamma_rad = c[1]
+    s.airspeed_m_s = c[2]
+    s.roll_rad = c[3]
+    s.pitch_rad = c[4]
+    s.yaw_rad = c[5]
+    return None
+
+
+def decode_hil_state_into(msg, s: VehicleState):
+    """Fill the rest of `s` from HIL_STATE_QUATERNION (the float channel must be in `s` already)."""
+    q = msg.attitude_quaternion
+    if not (_all_finite(q) and _all_finite((msg.rollspeed, msg.pitchspeed, msg.yawspeed))):
+        return DROP_NON_FINITE
+    qn = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    if not (abs(qn - 1.0) < 1e-3 and abs(msg.lat) <= 900000000 and abs(msg.lon) <= 1800000000):
+        return DROP_OUT_OF_RANGE
+    if msg.time_usec != s.time_usec:
+        return DROP_INCOMPLETE
+    s.rollspeed_rad_s = msg.rollspeed
+    s.pitchspeed_rad_s = msg.pitchspeed
+    s.yawspeed_rad_s = msg.yawspeed
+    s.lat_deg = msg.lat * 1e-7
+    s.lon_deg = msg.lon * 1e-7
+    s.alt_m = msg.alt * 1e-3
+    return None
+
+
+def decode_servo_into(msg, a: ActuatorCommand):
+    p = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw,
+         msg.servo5_raw, msg.servo6_raw, msg.servo7_raw, msg.servo8_raw)
+    for v in p:
+        if v < PWM_MIN_US or v > PWM_MAX_US:
+            return DROP_OUT_OF_RANGE
+    pw = a.pwm_us
+    for i in range(8):
+        pw[i] = p[i]
+    return None
+
+
+def decode_actuator_into(msg, a: ActuatorCommand):
+    c = msg.controls
+    if not _all_finite(c[:6]):
+        return DROP_NON_FINITE
+    if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
+            and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
+            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD):
+        return DROP_OUT_OF_RANGE
+    a.sysid = msg.get_srcSystem()
+    a.time_usec = msg.time_usec
+    a.lockstep = bool(msg.flags & FLAG_LOCKSTEP)
+    a.armed = bool(msg.mode & MODE_ARMED)
+    a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad = c[:6]
+    return None
+
+
+def decode_neighbour_into(msg, n: NeighbourState):
+    d = msg.data
+    if msg.array_id != NBR_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    if not _all_finite(d[:16]):
+        return DROP_NON_FINITE
+    topo, valid = d[13], d[14]
+    if not (0.0 <= topo <= 255.0 and topo == int(topo) and (valid == 0.0 or valid == 1.0)):
+        return DROP_OUT_OF_RANGE
+    n.sysid = msg.get_srcSystem()
+    n.time_usec = msg.time_usec
+    e, f, ed, fd = n.e_m, n.ftilde_m_s, n.edot_m_s, n.ftilde_dot_m_s2
+    e[0], e[1], e[2] = d[0], d[1], d[2]
+    f[0], f[1], f[2] = d[3], d[4], d[5]
+    ed[0], ed[1], ed[2] = d[6], d[7], d[8]
+    fd[0], fd[1], fd[2] = d[9], d[10], d[11]
+    n.theta_rad = d[12] + d[15]
+    n.topology = int(topo)
+    n.valid = valid == 1.0
+    return None
+
+
+def decode_telemetry_into(msg, t: FormationTelemetry):
+    d = msg.data
+    if msg.array_id != FORM_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    if not _all_finite(d[:12]):
+        return DROP_NON_FINITE
+    g, ctl, fs = d[8], d[10], d[11]
+    if not (g >= 0.0 and g == int(g) and ctl in (0.0, 1.0, 2.0) and fs in (0.0, 1.0)
+            and d[6] >= 0.0):
+        return DROP_OUT_OF_RANGE
+    t.sysid = msg.get_srcSystem()
+    t.time_usec = msg.time_usec
+    e, f = t.e_m, t.ftilde_m_s
+    e[0], e[1], e[2] = d[0], d[1], d[2]
+    f[0], f[1], f[2] = d[3], d[4], d[5]
+    t.w3_norm, t.e_h = d[6], d[7]
+    t.gamma_op = int(g)
+    t.ff_share = d[9]
+    t.controller = int(ctl)
+    t.failsafe = fs == 1.0
+    return None
+
+
+def decode_into(msg, struct_obj):
+    """Checked public entry: fill `struct_obj` from `msg`; returns None or the drop reason.
+
+    VehicleState needs both messages, LOCAL_POSITION_NED_COV first; SERVO_OUTPUT_RAW fills only the
+    PWM of an ActuatorCommand and HIL_ACTUATOR_CONTROLS the rest."""
+    mid = msg.get_msgId()
+    if isinstance(struct_obj, VehicleState):
+        if mid == MSG_LOCAL_POSITION_NED_COV:
+            return decode_local_position_into(msg, struct_obj)
+        if mid == MSG_HIL_STATE_QUATERNION:
+            return decode_hil_state_into(msg, struct_obj)
+    elif isinstance(struct_obj, ActuatorCommand):
+        if mid == MSG_HIL_ACTUATOR_CONTROLS:
+            return decode_actuator_into(msg, struct_obj)
+        if mid == MSG_SERVO_OUTPUT_RAW:
+            return decode_servo_into(msg, struct_obj)
+    elif mid == MSG_DEBUG_FLOAT_ARRAY:
+        if isinstance(struct_obj, NeighbourState) and msg.name == "NBR":
+            return decode_neighbour_into(msg, struct_obj)
+        if isinstance(struct_obj, FormationTelemetry) and msg.name == "FORM":
+            return decode_telemetry_into(msg, struct_obj)
+    raise TypeError(f"no translation of {msg.get_type()} into {type(struct_obj).__name__}")

@@ -1,0 +1,117 @@
+"""A MAVLink router between links, by system and component id (like mavlink-router / MAVProxy).
+
+Rules (MAVLink's routing spec): a message with a non-zero `target_system` goes only to the links
+where that system (and component, when given and known) has been heard; a broadcast (no target,
+or target 0) goes to every other link whose `broadcast_msgids` filter admits it (None = all).
+Nothing is sent back where it came from. Frames are forwarded as received (sender, sequence and
+signature unchanged), batched per output link and flushed once per `poll`, so a tick's forwarded
+messages to one vehicle leave as one datagram, in arrival order, before that link's next send.
+The routing table is two dicts updated per message: no scan over links or systems per message.
+"""
+from __future__ import annotations
+
+import selectors
+
+from .frames import CLASSES
+
+# untargeted messages the simulator's vehicle links should receive from other vehicles
+VEHICLE_BROADCAST_MSGIDS = frozenset({350})  # DEBUG_FLOAT_ARRAY: "NBR" and "FORM"
+
+# msgid → True when that message type has target_system (computed once)
+_TARGETED = {mid: ("target_system" in cls.fieldnames) for mid, cls in CLASSES.items()}
+_HAS_TCOMP = {mid: ("target_component" in cls.fieldnames) for mid, cls in CLASSES.items()}
+
+
+class Router:
+    def __init__(self) -> None:
+        self.links: list = []
+        self._filters: dict = {}  # id(link) → frozenset of msgids or None
+        self._names: dict = {}
+        self.seen_sys: dict = {}  # sysid → set of links it was heard on
+        self.seen_comp: dict = {}  # (sysid, compid) → link last heard on
+        self.forwarded = 0
+        self.no_route = 0
+        self._sel = selectors.DefaultSelector()
+        self._dirty: dict = {}
+        self._always_poll: list = []
+
+    def add_link(self, link, *, name=None, broadcast_msgids=None) -> None:
+        """Route through `link`; `broadcast_msgids`: which untargeted message ids it is sent."""
+        self.links.append(link)
+        self._filters[id(link)] = None if broadcast_msgids is None else frozenset(broadcast_msgids)
+        self._names[id(link)] = name or link.url
+        if link.kind == "tcpin":  # its fds change as clients come and go
+            self._always_poll.append(link)
+        else:
+            for fd in link.fds():
+                self._sel.register(fd, selectors.EVENT_READ, link)
+
+    def close(self) -> None:
+        self._sel.close()
+
+    def route(self, src, msg) -> int:
+        """Forward `msg`, received on link `src`; returns how many links it was queued to."""
+        mid = msg.get_msgId()
+        sysid = msg.get_srcSystem()
+        compid = msg.get_srcComponent()
+        links = self.seen_sys.get(sysid)
+        if links is None:
+            links = self.seen_sys[sysid] = set()
+        if src not in links:
+            links.add(src)
+        self.seen_comp[(sysid, compid)] = src
+        frame = msg.get_msgbuf()
+        n = 0
+        tsys = msg.target_system if _TARGETED.get(mid) else 0
+        if tsys:
+            tcomp = msg.target_component if _HAS_TCOMP.get(mid) else 0
+            dst = self.seen_comp.get((tsys, tcomp)) if tcomp else None
+            outs = (dst,) if dst is not None else self.seen_sys.get(tsys, ())
+            for out in outs:
+                if out is not src:
+                    out.send_raw(frame, mid, flush=False)
+                    self._dirty[id(out)] = out
+                    n += 1
+            if n == 0:
+                self.no_route += 1
+        else:
+            filters = self._filters
+            for out in self.links:
+                if out is src:
+                    continue
+                f = filters[id(out)]
+                if f is None or mid in f:
+                    out.send_raw(frame, mid, flush=False)
+                    self._dirty[id(out)] = out
+                    n += 1
+        self.forwarded += n
+        return n
+
+    def flush(self) -> None:
+        for out in self._dirty.values():
+            out.flush()
+        self._dirty.clear()
+
+    def poll(self, handler=None, timeout_s: float = 0.0) -> int:
+        """Wait up to `timeout_s` for input, drain every readable link, route each message, then
+        call `handler(link, msg, struct_or_None)` for local use; flush the outputs. Returns the
+        number of messages received."""
+        total = 0
+        ready = self._sel.select(timeout_s) if self.links else []
+        todo = [key.data for key, _ in ready]
+        todo.extend(self._always_poll)
+        seen = set()
+        for link in todo:
+            if id(link) in seen:
+                continue
+            seen.add(id(link))
+            route = self.route
+            if handler is None:
+                total += link.poll(lambda m, s, link=link: route(link, m))
+            else:
+                def h(m, s, link=link):
+                    route(link, m)
+                    handler(link, m, s)
+                total += link.poll(h)
+        self.flush()
+        return total

@@ -1,0 +1,224 @@
+""".tlog files: the format MAVProxy, Mission Planner and QGroundControl write.
+
+A record is an 8-byte big-endian timestamp (µs since the Unix epoch, wall clock) followed by one
+raw MAVLink frame (v1 or v2, signed or not). No file header. pymavlink's
+`mavutil.mavlink_connection("x.tlog")` and `mavlogdump.py` read it.
+"""
+from __future__ import annotations
+
+import os
+import struct
+import time
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from tools.errors import UserError
+
+from .frames import CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN, crc_with_extra
+
+_TS = struct.Struct(">Q")
+_MAX_ERRORS_KEPT = 100
+# resync accepts a candidate record only if its timestamp is this close to the last good one
+_RESYNC_WINDOW_US = 3600 * 1_000_000
+
+
+class TlogWriter:
+    """Appends (timestamp, frame) records; buffered, flushed on close."""
+
+    def __init__(self, path) -> None:
+        self.path = os.fspath(path)
+        try:
+            self._f = open(self.path, "wb", buffering=1 << 16)
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot write tlog: {e.strerror}") from None
+        self.records = 0
+
+    def write(self, frame, t_us: int | None = None) -> None:
+        if t_us is None:
+            t_us = time.time_ns() // 1000
+        self._f.write(_TS.pack(t_us))
+        self._f.write(frame)
+        self.records += 1
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_foreign = None
+
+
+def _foreign_dialect():
+    """ardupilotmega's crc_extra and names, to check and name frames common does not define."""
+    global _foreign
+    if _foreign is None:
+        from pymavlink.dialects.v20 import ardupilotmega as apm
+        _foreign = ({mid: bytes((c.crc_extra,)) for mid, c in apm.mavlink_map.items()},
+                    {mid: c.msgname for mid, c in apm.mavlink_map.items()})
+    return _foreign
+
+
+class TlogReader:
+    """Iterate (timestamp_us, pymavlink message) in file order; never raises on bad content.
+
+    After (or during) iteration:
+      `records`        records read (decoded + undecoded + bad CRC)
+      `decoded`        messages yielded
+      `undecoded`      {name or msgid: count} of valid frames the common dialect does not define
+                       (named from ardupilotmega where it knows them)
+      `crc_errors`     records whose frame CRC is wrong (skipped)
+      `errors`         [(byte offset, reason)] of corruption met (first 100 kept), `n_errors` all
+      `end_offset`     byte offset just after the last good record
+      `stop_reason`    None after a clean end of file, else why reading stopped (truncation)
+    With `resync` (default) a corrupt region is skipped to the next plausible record; without,
+    reading stops at the first corruption.
+    """
+
+    def __init__(self, path, *, resync: bool = True) -> None:
+        self.path = os.fspath(path)
+        try:
+            with open(self.path, "rb") as f:
+                self._data = f.read()
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot read tlog: {e.strerror}") from None
+        self.resync = resync
+        self.records = 0
+        self.decoded = 0
+        self.undecoded: dict = {}
+        self.crc_errors = 0
+        self.errors: list = []
+        self.n_errors = 0
+        self.end_offset = 0
+        self.stop_reason = None
+        self.size = len(self._data)
+
+    def _error(self, offset: int, reason: str) -> None:
+        self.n_errors += 1
+        if len(self.errors) < _MAX_ERRORS_KEPT:
+            self.errors.append((offset, reason))
+
+    def _frame_len(self, data, p):
+        """(header len, payload len, msgid, frame len) of a frame at p, or None if no start."""
+        n = len(data)
+        if p >= n:
+            return None
+        m = data[p]
+        if m == MAGIC_V2:
+            if p + HDR_V2 > n:
+                return (HDR_V2, 0, -1, HDR_V2)
+            plen, incompat = data[p + 1], data[p + 2]
+            if incompat & ~IFLAG_SIGNED:
+                return None
+            msgid = data[p + 7] | (data[p + 8] << 8) | (data[p + 9] << 16)
+            return HDR_V2, plen, msgid, HDR_V2 + plen + 2 + (SIG_LEN if incompat & 1 else 0)
+        if m == MAGIC_V1:
+            if p + HDR_V1 > n:
+                return (HDR_V1, 0, -1, HDR_V1)
+            return HDR_V1, data[p + 1], data[p + 5], HDR_V1 + data[p + 1] + 2
+        return None
+
+    def _crc_state(self, data, p, hdr, plen, msgid):
+        """True good CRC, False bad CRC, None unknown message (no crc_extra to check with)."""
+        extra = CRC_EXTRA.get(msgid)
+        if extra is None:
+            extra = _foreign_dialect()[0].get(msgid)
+            if extra is None:
+                return None
+        end = p + hdr + plen
+        crc = crc_with_extra(data[p + 1:end], extra)
+        return data[end] == (crc & 0xFF) and data[end + 1] == (crc >> 8)
+
+    def _resync_from(self, data, o, last_ts):
+        """The offset of the next record that looks real (CRC-valid frame, plausible time)."""
+        n = len(data)
+        p = o + 1
+        while p + 8 < n:
+            q2 = data.find(b"\xfd", p + 8)
+            q1 = data.find(b"\xfe", p + 8)
+            cands = [q for q in (q2, q1) if q >= 0]
+            if not cands:
+                return None
+            q = min(cands)
+            r = q - 8
+            fl = self._frame_len(data, q)
+            if fl is not None and fl[2] >= 0 and q + fl[3] <= n:
+                ts = _TS.unpack_from(data, r)[0]
+                if last_ts is None or abs(ts - last_ts) <= _RESYNC_WINDOW_US:
+                    if self._crc_state(data, q, fl[0], fl[1], fl[2]):
+                        return r
+            p = r + 1
+        return None
+
+    def __iter__(self):
+        data = self._data
+        n = len(data)
+        mav = mavlink.MAVLink(None)
+        o = 0
+        last_ts = None
+        while o < n:
+            if o + 8 >= n:
+                self.stop_reason = f"truncated record at byte {o}: {n - o} bytes left, no frame"
+                return
+            fl = self._frame_len(data, o + 8)
+            if fl is None:
+                self._error(o, "corrupt: no MAVLink frame start after the timestamp")
+                if not self.resync:
+                    self.stop_reason = f"corrupt record at byte {o}"
+                    return
+                r = self._resync_from(data, o, last_ts)
+                if r is None:
+                    self.stop_reason = f"corrupt from byte {o} to the end of the file"
+                    return
+                o = r
+                continue
+            hdr, plen, msgid, flen = fl
+            if msgid < 0 or o + 8 + flen > n:
+                self.stop_reason = (f"truncated record at byte {o}: frame needs {flen} bytes, "
+                                    f"{n - o - 8} left")
+                return
+            ts = _TS.unpack_from(data, o)[0]
+            p = o + 8
+            self.records += 1
+            ok = self._crc_state(data, p, hdr, plen, msgid)
+            if ok is False:
+                self.crc_errors += 1
+                self._error(o, f"CRC error in message id {msgid}")
+                if not self.resync:
+                    self.stop_reason = f"CRC error at byte {o}"
+                    return
+                r = self._resync_from(data, o, last_ts)
+                if r is None:
+                    self.stop_reason = f"corrupt from byte {o} to the end of the file"
+                    return
+                o = r
+                continue
+            last_ts = ts
+            self.end_offset = o + 8 + flen
+            if msgid not in CRC_EXTRA:
+                name = _foreign_dialect()[1].get(msgid, msgid)
+                self.undecoded[name] = self.undecoded.get(name, 0) + 1
+                o += 8 + flen
+                continue
+            try:
+                msg = mav.decode(bytearray(data[p:p + flen]))
+            except Exception as e:  # a frame pymavlink refuses although its CRC is right
+                self._error(o, f"undecodable message id {msgid}: {e}")
+                o += 8 + flen
+                continue
+            o += 8 + flen
+            self.decoded += 1
+            yield ts, msg
+
+
+def read_tlog(path, *, resync: bool = True) -> TlogReader:
+    """`for t_us, msg in read_tlog(path): ...`; the returned reader holds the counts afterwards."""
+    return TlogReader(path, resync=resync)

@@ -1,0 +1,265 @@
+"""The JSBSim backend: one `jsbsim.FGFDMExec` per vehicle, trimmed at the scenario's initial state.
+
+Aircraft: the scenario's `jsbsim.aircraft`, default `J3Cub`, one of the aircraft the `jsbsim`
+package ships (`<jsbsim root>/aircraft/NAME/NAME.xml`). Why the J3Cub (measured with this
+package, JSBSim 1.3.3, 500 m, still air; see docs/sitl.md): it trims level at the paper's 30 m/s
+with throttle 0.57 and α ≈ −0.5°, well above its stall (it still trims at 18.5 m/s, so a 30 m/s
+turn may pull n = (30/18.5)² ≈ 2.6 g), it reaches 46 m/s level at full throttle (climb margin:
++5° at 30 m/s needs throttle 0.89), and it holds a −3° glide with throttle 0.23 (−6° is beyond its
+idle glide: trim fails). The c172p also trims at 30 m/s but at α ≈ 8°, 6° from its stall angle
+(it needs α ≈ 14° at 25.7 m/s): 30 m/s is the bottom of its speed range, not its cruise.
+
+Stepping: `physics_hz` must be a whole multiple of the tick rate (500 Hz at the 2 ms tick);
+each `step(dt_us)` runs dt_us·physics_hz/10⁶ JSBSim frames. Anything else is refused.
+
+Trim: `simulation/do_simple_trim = 1` (JSBSim's full trim) at the initial airspeed, heading and
+flight-path angle, in still air, engines running (`propulsion/set-running = -1`). JSBSim's
+`run_ic()` clears the atmosphere's wind, so the disturbance (64) starts at t = 0 after the trim, as
+a gust on a trimmed aircraft. A trim failure means the aircraft cannot fly that state: a one-line
+`UserError`, never a flight. The trim's pitch-trim setting stays in place like a trim tab; the
+firmware's elevator command adds to it, so elevator 0 is trimmed.
+
+Commands (the ActuatorCommand convention, PX4's): aileron +1 rolls right, elevator +1 pitches the
+nose up, rudder +1 yaws the nose right, throttle 0..1. JSBSim's own signs differ for elevator and
+rudder (measured: +`fcs/elevator-cmd-norm` pitches down, +`fcs/rudder-cmd-norm` yaws left), so
+those two are negated here, in one place.
+
+Wind: the paper's disturbance (64) from `sitl.disturbance.Disturbance`, paper frame (z up), set
+every tick as `atmosphere/wind-north-fps`, `-east-fps`, `-down-fps` (down = −z).
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from mavlink_bridge.structs import ActuatorCommand, VehicleState
+from sitl.backend import Backend, CommandGuard
+from sitl.geo import LocalFrame
+from tools.errors import UserError
+
+FT = 0.3048  # m per ft
+
+# (ActuatorCommand attribute, lo, hi) in the order of the command buffer's columns.
+CHANNELS = (("aileron", -1.0, 1.0), ("elevator", -1.0, 1.0),
+            ("throttle", 0.0, 1.0), ("rudder", -1.0, 1.0))
+# JSBSim property and sign per channel (see the module docstring for the measured signs).
+_CMD_PROPS = (("fcs/aileron-cmd-norm", 1.0), ("fcs/elevator-cmd-norm", -1.0),
+              ("fcs/throttle-cmd-norm", 1.0), ("fcs/rudder-cmd-norm", -1.0))
+_STATE_PROPS = (
+    "position/lat-geod-deg", "position/long-gc-deg", "position/h-sl-ft",
+    "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
+    "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+    "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
+    "velocities/vt-fps", "position/h-agl-ft",
+)
+_WIND_PROPS = ("atmosphere/wind-north-fps", "atmosphere/wind-east-fps", "atmosphere/wind-down-fps")
+
+
+def jsbsim_root() -> str:
+    import jsbsim
+
+    return jsbsim.get_default_root_dir()
+
+
+def check_aircraft(name: str) -> None:
+    """Refuse an aircraft that the jsbsim package does not ship, before JSBSim prints anything."""
+    root = jsbsim_root()
+    if (not name or "/" in name or "\\" in name or name.startswith(".")
+            or not os.path.isfile(os.path.join(root, "aircraft", name, name + ".xml"))):
+        raise UserError(f"unknown JSBSim aircraft {name!r}: not in {os.path.join(root, 'aircraft')}"
+                        " (J3Cub is the default; c172p, pa28 also fit 30 m/s)")
+
+
+def substeps_per_tick(physics_hz: int, dt_us: int) -> int:
+    """JSBSim frames per dt_us; refuses a rate that is not a whole multiple of 1/dt."""
+    frames = physics_hz * dt_us
+    if physics_hz <= 0 or dt_us <= 0 or frames % 1_000_000:
+        raise UserError(f"jsbsim.physics_hz = {physics_hz} is not a whole multiple of the "
+                        f"{dt_us} µs tick ({1e6 / dt_us:g} Hz)")
+    return frames // 1_000_000
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """JSBSim's C++ side prints to fd 1 (banner, 'Trim Failed' chatter): silence it here so a
+    failure is the one line we raise. Python's own stdout is flushed first."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no fd 1 (unusual embedding): nothing to silence
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+class JSBSimBackend(Backend):
+    name = "jsbsim"
+
+    def __init__(self, scenario, disturbance=None) -> None:
+        super().__init__(scenario)
+        import jsbsim
+
+        js = scenario.jsbsim
+        self.aircraft = js.aircraft
+        check_aircraft(self.aircraft)
+        self.physics_hz = int(js.physics_hz)
+        self.frames_per_tick = substeps_per_tick(self.physics_hz, self.tick_us)
+        self.do_trim = bool(js.trim)
+        self.frame = LocalFrame.from_origin(scenario.origin)
+        if disturbance is None:
+            from sitl.disturbance import Disturbance
+
+            disturbance = Disturbance(scenario.disturbance, self.n)
+        self.disturbance = disturbance
+        self.wind = np.zeros((self.n, 3))  # paper frame, m/s, at the current step
+        self.guard = CommandGuard(CHANNELS, self.sysids)
+        self.cmd = np.zeros((self.n, len(CHANNELS)))  # last good command per vehicle
+        self.trim_cmd = np.zeros((self.n, len(CHANNELS)))  # the trim, ActuatorCommand signs
+        self._raw = [[0.0] * len(_STATE_PROPS) for _ in range(self.n)]  # last JSBSim read-out
+        self._truth_list = self.truth.tolist()  # the same rows as plain floats
+
+        jsbsim.FGJSBBase().debug_lvl = 0  # no banner per FGFDMExec
+        root = jsbsim_root()
+        self.fdms = []
+        with _quiet_stdout():
+            for _ in range(self.n):
+                fdm = jsbsim.FGFDMExec(root, None)
+                fdm.set_debug_level(0)
+                if not fdm.load_model(self.aircraft):
+                    raise UserError(f"JSBSim could not load aircraft {self.aircraft!r}")
+                fdm.set_dt(1.0 / self.physics_hz)
+                self.fdms.append(fdm)
+        pm = [f.get_property_manager() for f in self.fdms]
+        # Property nodes resolved once: the hot loop does no string look-ups.
+        self._cmd_nodes = [[p.get_node(name, True) for name, _ in _CMD_PROPS] for p in pm]
+        self._state_nodes = [[p.get_node(name, True) for name in _STATE_PROPS] for p in pm]
+        self._wind_nodes = [[p.get_node(name, True) for name in _WIND_PROPS] for p in pm]
+        self._cmd_sign = tuple(s for _, s in _CMD_PROPS)
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        import jsbsim
+
+        self.time_usec = 0
+        self.fault = None
+        self.guard.rejected[:] = 0
+        self.guard.clamped[:] = 0
+        for i, (fdm, v) in enumerate(zip(self.fdms, self.scenario.vehicles)):
+            lat, lon, alt = self.frame.geodetic_from_paper(*v.position_m)
+            fdm["ic/lat-geod-deg"] = lat
+            fdm["ic/long-gc-deg"] = lon
+            fdm["ic/h-sl-ft"] = alt / FT
+            fdm["ic/vt-fps"] = v.airspeed_m_s / FT
+            fdm["ic/psi-true-rad"] = v.psi_rad
+            fdm["ic/gamma-rad"] = v.gamma_rad
+            fdm["ic/phi-rad"] = 0.0
+            with _quiet_stdout():
+                fdm["propulsion/set-running"] = -1  # every engine running, as in flight
+                fdm["fcs/mixture-cmd-norm"] = 1.0
+                if not fdm.run_ic():
+                    raise UserError(f"vehicle {v.sysid}: JSBSim refused the initial conditions")
+                if self.do_trim:
+                    try:
+                        fdm["simulation/do_simple_trim"] = 1
+                    except jsbsim.TrimFailureError:
+                        raise UserError(
+                            f"vehicle {v.sysid}: {self.aircraft} cannot fly the initial state "
+                            f"(V = {v.airspeed_m_s:g} m/s, gamma = {math.degrees(v.gamma_rad):.2f} "
+                            f"deg, z = {v.position_m[2]:g} m): JSBSim trim failed") from None
+                else:
+                    fdm["fcs/throttle-cmd-norm"] = self.scenario.inner_loop.throttle_trim
+            for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
+                self.trim_cmd[i, k] = sign * node.get_double_value()
+        self.cmd[:] = self.trim_cmd
+        # The aircraft is trimmed in still air; the wind of (64) is applied from the first step
+        # on (JSBSim integrates the ground velocity, so the wind arrives as a gust on the airspeed).
+        self.wind[:] = 0.0
+        self.disturbance.reset()
+        self._read_truth()
+
+    def _apply_wind(self) -> None:
+        for i, (wx, wy, wz) in enumerate(self.wind.tolist()):
+            wn, we, wd = self._wind_nodes[i]
+            wn.set_double_value(wx / FT)
+            we.set_double_value(wy / FT)
+            wd.set_double_value(-wz / FT)  # paper z up → NED down
+
+    def step(self, dt_us: int, commands: Sequence[ActuatorCommand], each=None) -> None:
+        frames = (self.frames_per_tick if dt_us == self.tick_us
+                  else substeps_per_tick(self.physics_hz, dt_us))
+        # Wind of (64) at the start of the step, held over it (its fastest term is 0.5 rad/s).
+        self.disturbance.eval_into(self.time_usec, self.wind)
+        self._apply_wind()
+        self.time_usec += dt_us
+        wind = self.wind.tolist()
+        for i in range(self.n):
+            self.guard.apply(i, commands[i], self.cmd[i])
+            row = self.cmd[i].tolist()
+            for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
+                node.set_double_value(sign * row[k])
+            fdm = self.fdms[i]
+            for _ in range(frames):
+                fdm.run()
+            self._read_vehicle(i, wind[i])
+            if each is not None:
+                each(i)
+
+    # ------------------------------------------------------------------------------------------
+    def _read_truth(self) -> None:
+        wind = self.wind.tolist()
+        for i in range(self.n):
+            self._read_vehicle(i, wind[i])
+
+    def _read_vehicle(self, i: int, w) -> None:
+        # Plain floats here (numpy scalar arithmetic costs ~10x more per operation); the numpy
+        # `truth` row is written once.
+        s = [node.get_double_value() for node in self._state_nodes[i]]
+        self._raw[i] = s
+        x, y, z = self.frame.paper_from_geodetic(s[0], s[1], s[2] * FT)
+        vn, ve, vd = s[3] * FT, s[4] * FT, s[5] * FT
+        v_air = s[12] * FT
+        # Air-relative flight-path angle (model (1)'s γ: the wind adds to the ground velocity).
+        climb_air = -vd - w[2]
+        gamma = math.asin(max(-1.0, min(1.0, climb_air / v_air))) if v_air > 1e-6 else 0.0
+        row = (x, y, z, s[8], gamma, v_air, vn, ve, -vd, s[6], s[7], w[0], w[1], w[2])
+        self.truth[i] = row
+        self._truth_list[i] = row
+        if self.fault is None:
+            if not all(map(math.isfinite, s)):
+                self.fault = (f"vehicle {self.sysids[i]}: non-finite JSBSim state at "
+                              f"t = {self.time_usec / 1e6:.3f} s")
+            elif s[13] * FT <= 0.0:
+                self.fault = (f"vehicle {self.sysids[i]}: hit the ground at "
+                              f"t = {self.time_usec / 1e6:.3f} s")
+
+    def write_state(self, i: int, st: VehicleState) -> None:
+        s = self._raw[i]
+        t = self._truth_list[i]
+        st.sysid = self.sysids[i]
+        st.time_usec = self.time_usec
+        st.x_m, st.y_m, st.z_m = t[0], t[1], t[2]
+        st.vx_m_s, st.vy_m_s, st.vz_m_s = t[6], t[7], t[8]
+        st.roll_rad, st.pitch_rad, st.yaw_rad = t[9], t[10], t[3]
+        st.gamma_rad = t[4]
+        st.rollspeed_rad_s, st.pitchspeed_rad_s, st.yawspeed_rad_s = s[9], s[10], s[11]
+        st.airspeed_m_s = t[5]
+        st.lat_deg, st.lon_deg, st.alt_m = s[0], s[1], s[2] * FT
+
+    def counters(self) -> dict:
+        out = super().counters()
+        out["aircraft"] = self.aircraft
+        out["trim_command"] = {str(s): dict(zip([c[0] for c in CHANNELS], map(float, self.trim_cmd[i])))
+                               for i, s in enumerate(self.sysids)}
+        return out

@@ -1,0 +1,694 @@
+"""The simulator process: N vehicles on one backend, one MAVLink link per firmware, paced.
+
+    links      one `udpin:127.0.0.1:(base_port + i)` per vehicle i (i from 0, scenario order),
+               opened through `mavlink_bridge.open_link`; base_port 0 = any free ports
+               (`--ports-file` tells which, as `{"vehicles": {"SYSID": PORT, ...}}`).
+    start      waits for every firmware's first HEARTBEAT on its link (as PX4's simulator does),
+               then sends the state of t = 0.
+    lockstep   state k goes to every vehicle; the backend steps only when every vehicle answered
+               tick k with an ActuatorCommand whose `time_usec` is the state's (PX4's lockstep:
+               the firmware's clock is the simulator's `time_usec`); as fast as the machine allows.
+    realtime   tick k starts at the absolute deadline t0 + k·tick on `time.monotonic_ns()`; the
+               newest command of each vehicle is used; a tick that starts more than
+               `late_threshold_us` (100 µs) after its deadline is counted late.
+    timeout    a vehicle that has not answered within `sitl.vehicle_timeout_ms` is reported by
+               system id; `sitl.on_timeout = "hold"` keeps its last command and flies on (lockstep
+               no longer waits for it until it answers a current tick again), `"stop"` ends the
+               flight with status 1.
+    router     every message a firmware sends, other than its actuator answer, is forwarded
+               unchanged to every other vehicle's link and to every `--gcs` output (neighbour
+               states, telemetry, heartbeats); a GCS's messages go to the vehicle they target
+               (`target_system`), or to all of them. Forwarded frames are queued and go out ahead
+               of the next state in the same datagram, so in lockstep every firmware has its
+               neighbours' tick-k states before the state of tick k + 1.
+    truth      ground truth (backend.truth, paper frame) every `truth_every` ticks, saved as npz.
+    ends       at the scenario's end time (status 0), on SIGINT (130) or SIGTERM (143) (a clean
+               exit: truth and tlogs written), or on a fatal fault (status 1: a backend fault such
+               as a crash into the ground, or a vehicle timeout with on_timeout = "stop").
+
+Bad commands: non-finite or out-of-range actuator values are dropped by the link (counted in its
+`counters.dropped`) or clamped by the backend's guard; either way the vehicle's tick counts as
+answered with its last good command, the event is counted per vehicle and logged, and the flight
+goes on.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import math
+import os
+import selectors
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from mavlink_bridge.structs import ActuatorCommand, VehicleState
+from sitl.backend import TRUTH_FIELDS, Backend
+from tools.errors import UserError
+
+log = logging.getLogger("sitl")
+
+EXIT_DONE = 0
+EXIT_FAULT = 1
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
+
+SIM_COMPID = 51  # the simulator's component id on each vehicle link (a private link, any id works)
+GCS_SYSID = 250  # the simulator's identity on GCS outputs (it forwards; it sends nothing itself)
+
+_MSG_HEARTBEAT = 0
+_MSG_SERVO_OUTPUT_RAW = 36
+_MSG_HIL_ACTUATOR_CONTROLS = 93
+_NO_FORWARD = frozenset((_MSG_HIL_ACTUATOR_CONTROLS, _MSG_SERVO_OUTPUT_RAW))
+
+
+def make_backend(scenario, name: str | None = None) -> Backend:
+    """The backend named (or the scenario's `scenario.backend`)."""
+    name = name or scenario.scenario.backend
+    if name == "jsbsim":
+        from sitl.jsbsim_backend import JSBSimBackend
+
+        return JSBSimBackend(scenario)
+    if name == "kinematic":
+        from sitl.kinematic_backend import KinematicBackend
+
+        return KinematicBackend(scenario)
+    raise UserError(f"unknown backend {name!r}: expected jsbsim or kinematic")
+
+
+# ---------------------------------------------------------------------------------------------
+# pacing: pure bookkeeping with an injectable clock (unit tests drive a fake one)
+# ---------------------------------------------------------------------------------------------
+
+class RealtimePacer:
+    """Absolute deadlines t0 + k·tick on a nanosecond clock; counts ticks that start late."""
+
+    def __init__(self, tick_us: int, *, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 late_threshold_us: int = 100) -> None:
+        self.tick_ns = int(tick_us) * 1000
+        self.clock_ns = clock_ns
+        self.late_threshold_ns = int(late_threshold_us) * 1000
+        self.t0_ns = 0
+        self.ticks = 0
+        self.late_ticks = 0
+        self.worst_late_ns = 0
+        self.sum_late_ns = 0
+
+    def start(self) -> None:
+        self.t0_ns = self.clock_ns()
+        self.ticks = self.late_ticks = self.worst_late_ns = self.sum_late_ns = 0
+
+    def deadline_ns(self, k: int) -> int:
+        return self.t0_ns + k * self.tick_ns
+
+    def remaining_ns(self, k: int) -> int:
+        return self.deadline_ns(k) - self.clock_ns()
+
+    def mark(self, k: int) -> int:
+        """Tick k starts now: returns its lateness (ns, ≥ 0) and counts it."""
+        late = self.clock_ns() - self.deadline_ns(k)
+        if late < 0:
+            late = 0
+        self.ticks += 1
+        self.sum_late_ns += late
+        if late > self.late_threshold_ns:
+            self.late_ticks += 1
+        if late > self.worst_late_ns:
+            self.worst_late_ns = late
+        return late
+
+    def summary(self) -> dict:
+        return {"ticks": self.ticks, "late_ticks": self.late_ticks,
+                "late_share": self.late_ticks / self.ticks if self.ticks else 0.0,
+                "late_threshold_us": self.late_threshold_ns / 1000,
+                "worst_late_us": self.worst_late_ns / 1000,
+                "mean_late_us": self.sum_late_ns / self.ticks / 1000 if self.ticks else 0.0}
+
+
+class LockstepGate:
+    """Which vehicles answered the current tick, and which are overdue.
+
+    `begin(time_usec)` opens a tick; `answer(i, time_usec)` records vehicle i's answer when its
+    time matches (else it is stale and counted); `overdue()` lists the vehicles that have not
+    answered `timeout_ns` after the vehicle's last answer (or the tick's start). A vehicle marked
+    `lost` (timed out, commands held) is not waited for until it answers a current tick again.
+    """
+
+    def __init__(self, n: int, timeout_ms: int, clock_ns: Callable[[], int] = time.monotonic_ns):
+        self.n = n
+        self.timeout_ns = int(timeout_ms) * 1_000_000
+        self.clock_ns = clock_ns
+        self.answered = [False] * n
+        self.lost = [False] * n
+        self.time_usec = -1
+        self.opened_ns = 0
+        self.waiting = n
+        self.stale = [0] * n
+
+    def begin(self, time_usec: int) -> None:
+        self.time_usec = time_usec
+        self.opened_ns = self.clock_ns()
+        self.answered = list(self.lost)  # lost vehicles count as answered (held)
+        self.waiting = self.n - sum(self.answered)
+
+    def answer(self, i: int, time_usec: int) -> bool:
+        if time_usec != self.time_usec:
+            self.stale[i] += 1
+            return False
+        if self.lost[i]:
+            self.lost[i] = False
+            log.warning("vehicle %d answers again at t = %.3f s", i, time_usec / 1e6)
+        if not self.answered[i]:
+            self.answered[i] = True
+            self.waiting -= 1
+        return True
+
+    def accept_held(self, i: int) -> None:
+        """Vehicle i's tick counts as answered with its last command (a rejected answer)."""
+        if not self.answered[i]:
+            self.answered[i] = True
+            self.waiting -= 1
+
+    @property
+    def complete(self) -> bool:
+        return self.waiting == 0
+
+    def overdue(self) -> list[int]:
+        if self.clock_ns() - self.opened_ns < self.timeout_ns:
+            return []
+        return [i for i in range(self.n) if not self.answered[i]]
+
+    def mark_lost(self, i: int) -> None:
+        self.lost[i] = True
+        self.accept_held(i)
+
+
+# ---------------------------------------------------------------------------------------------
+# ground truth
+# ---------------------------------------------------------------------------------------------
+
+class TruthRecorder:
+    """Preallocated ground-truth buffer: one row per recorded tick, saved as npz.
+
+    File layout (`np.load(path)`): `time_usec` int64[T], `state` float64[T, N, F] with the columns
+    `fields` (TRUTH_FIELDS: paper frame x north, y east, z up, ψ, γ, V, ground velocity, roll,
+    pitch, wind), `sysids` int64[N], `meta` (a JSON string: scenario, backend, pacing, counters).
+    """
+
+    def __init__(self, n_vehicles: int, max_ticks: int, every: int = 1) -> None:
+        if every < 1:
+            raise UserError(f"--truth-every must be >= 1, got {every}")
+        self.every = int(every)
+        rows = max_ticks // self.every + 2
+        self.time_usec = np.zeros(rows, dtype=np.int64)
+        self.state = np.zeros((rows, n_vehicles, len(TRUTH_FIELDS)))
+        self.count = 0
+
+    def record(self, tick: int, time_usec: int, truth: np.ndarray) -> None:
+        if tick % self.every or self.count >= len(self.time_usec):
+            return
+        self.time_usec[self.count] = time_usec
+        self.state[self.count] = truth
+        self.count += 1
+
+    def save(self, path: Path, sysids: Sequence[int], meta: dict) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, time_usec=self.time_usec[:self.count], state=self.state[:self.count],
+                 fields=np.array(TRUTH_FIELDS), sysids=np.array(sysids, dtype=np.int64),
+                 meta=np.array(json.dumps(meta, default=str)))
+        os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# the simulator
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class SimResult:
+    status: int
+    reason: str
+    ticks: int = 0
+    time_usec: int = 0
+    wall_s: float = 0.0
+    counters: dict = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return (self.time_usec / 1e6) / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _set_timer_slack_ns(ns: int) -> None:
+    """Linux rounds sleeps up by the timer slack (50 µs by default); a real-time pacer wants ~1 µs."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+class Simulator:
+    """Runs a backend against one link per vehicle. Build with `open_links`, then `run()`."""
+
+    def __init__(self, scenario, backend: Backend, links: Sequence, *, pacing: str = "lockstep",
+                 gcs_links: Sequence = (), end_usec: int | None = None,
+                 truth: TruthRecorder | None = None, late_threshold_us: int = 100,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        if pacing not in ("lockstep", "realtime"):
+            raise UserError(f"unknown pacing {pacing!r}: expected lockstep or realtime")
+        if len(links) != backend.n:
+            raise UserError(f"{len(links)} links for {backend.n} vehicles")
+        self.scenario = scenario
+        self.backend = backend
+        self.links = list(links)
+        self.gcs_links = list(gcs_links)
+        self.pacing = pacing
+        self.n = backend.n
+        self.sysids = backend.sysids
+        self.index_of = {s: i for i, s in enumerate(self.sysids)}
+        self.tick_us = backend.tick_us
+        self.end_usec = int(end_usec if end_usec is not None
+                            else scenario.n_ticks * scenario.scenario.tick_us)
+        self.truth = truth
+        self.clock_ns = clock_ns
+        self.timeout_ms = int(scenario.sitl.vehicle_timeout_ms)
+        self.on_timeout = scenario.sitl.on_timeout
+        self.late_threshold_us = late_threshold_us
+        self.states = [VehicleState(s) for s in self.sysids]
+        self.commands = [ActuatorCommand(s) for s in self.sysids]
+        self._init_commands()
+        self.heard = [False] * self.n
+        self.gate = LockstepGate(self.n, self.timeout_ms, clock_ns)
+        self.pacer = RealtimePacer(self.tick_us, clock_ns=clock_ns,
+                                   late_threshold_us=late_threshold_us)
+        # counters, per vehicle
+        self.answers = [0] * self.n
+        self.rejected_answers = [0] * self.n  # actuator messages the link dropped (NaN, range)
+        self.foreign_answers = [0] * self.n  # an actuator from another sysid on this link
+        self.timeouts = [0] * self.n
+        self.forwarded = 0
+        self.last_answer_ns = [0] * self.n  # realtime: wall time of each vehicle's newest answer
+        self._reported = [False] * self.n
+        self._act_seen = [0] * self.n  # HIL_ACTUATOR_CONTROLS counted in by the link
+        self._act_delivered = [0] * self.n  # of which the link delivered (passed its checks)
+        self._act_ok = [0] * self.n
+        self.stop_signal: int | None = None
+        # The mavlink_bridge router: vehicle links receive the other vehicles' DEBUG_FLOAT_ARRAY
+        # (neighbour states "NBR", telemetry "FORM") and what a GCS sends them; GCS outputs receive
+        # everything the firmwares send except the per-tick actuator answers.
+        from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router
+
+        self.router = Router()
+        for s_, ln in zip(self.sysids, self.links):
+            self.router.add_link(ln, name=f"vehicle{s_}", broadcast_msgids=VEHICLE_BROADCAST_MSGIDS)
+        for k, ln in enumerate(self.gcs_links):
+            self.router.add_link(ln, name=f"gcs{k}")
+        self._handlers = [self._make_handler(i) for i in range(self.n)]
+        self._gcs_handlers = [self._make_gcs_handler(k) for k in range(len(self.gcs_links))]
+        self._sel = selectors.DefaultSelector()
+        for i, ln in enumerate(self.links + self.gcs_links):
+            for fd in ln.fds():
+                self._sel.register(fd, selectors.EVENT_READ, i)
+
+    def _init_commands(self) -> None:
+        """Before a vehicle's first answer its command is the trim (JSBSim) or level flight."""
+        trim = getattr(self.backend, "trim_cmd", None)
+        for i, c in enumerate(self.commands):
+            if trim is not None:
+                c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in trim[i])
+            c.gamma_c_rad = float(self.scenario.vehicles[i].gamma_rad)
+            c.time_usec = -1
+
+    # -- message handling ---------------------------------------------------------------------
+    def _make_handler(self, i: int):
+        cmd = self.commands[i]
+        sysid = self.sysids[i]
+        link = self.links[i]
+        router = self.router
+        gate = self.gate
+        lockstep = self.pacing == "lockstep"
+
+        def handler(msg, obj) -> None:
+            mid = msg.get_msgId()
+            if mid == _MSG_HIL_ACTUATOR_CONTROLS:
+                self._act_delivered[i] += 1
+                if obj.sysid != sysid:
+                    self.foreign_answers[i] += 1
+                    return
+                if lockstep:
+                    if not gate.answer(i, obj.time_usec):
+                        return
+                elif obj.time_usec < cmd.time_usec or obj.time_usec > self.backend.time_usec:
+                    return  # realtime: keep the newest answer to a state already sent
+                cmd.time_usec = obj.time_usec
+                cmd.lockstep = obj.lockstep
+                cmd.armed = obj.armed
+                cmd.aileron = obj.aileron
+                cmd.elevator = obj.elevator
+                cmd.throttle = obj.throttle
+                cmd.rudder = obj.rudder
+                cmd.phi_c_rad = obj.phi_c_rad
+                cmd.gamma_c_rad = obj.gamma_c_rad
+                cmd.pwm_us[:] = obj.pwm_us
+                self.answers[i] += 1
+                self.last_answer_ns[i] = self.clock_ns()
+                return
+            if mid == _MSG_HEARTBEAT and not self.heard[i]:
+                if msg.get_srcSystem() == sysid:
+                    self.heard[i] = True
+                else:
+                    log.warning("port of vehicle %d: heartbeat from system %d ignored",
+                                sysid, msg.get_srcSystem())
+            if mid in _NO_FORWARD:
+                return  # the lockstep answers stay here (each firmware's own tlog has them)
+            self.forwarded += router.route(link, msg)
+
+        return handler
+
+    def _make_gcs_handler(self, k: int):
+        link = self.gcs_links[k]
+        router = self.router
+
+        def handler(msg, obj) -> None:
+            self.forwarded += router.route(link, msg)
+
+        return handler
+
+    def poll_all(self) -> None:
+        for i, ln in enumerate(self.links):
+            ln.poll(self._handlers[i])
+            # Actuator messages the link refused (NaN, out of range) are answers all the same:
+            # counted as rejected, the vehicle keeps its last good command.
+            seen = ln.counters.in_by_type.get("HIL_ACTUATOR_CONTROLS", 0)
+            if seen != self._act_seen[i]:
+                dropped = (seen - self._act_seen[i]) - (self._act_delivered[i] - self._act_ok[i])
+                self._act_seen[i] = seen
+                self._act_ok[i] = self._act_delivered[i]
+                if dropped > 0:
+                    self._rejected(i, dropped)
+        for k, ln in enumerate(self.gcs_links):
+            ln.poll(self._gcs_handlers[k])
+
+    def _rejected(self, i: int, dropped: int) -> None:
+        self.rejected_answers[i] += dropped
+        if self.rejected_answers[i] == dropped:
+            log.warning("vehicle %d: actuator message with non-finite or out-of-range values "
+                        "rejected (last command held; further ones counted)", self.sysids[i])
+        if self.pacing == "lockstep":
+            self.gate.accept_held(i)
+        self.last_answer_ns[i] = self.clock_ns()
+
+    def flush_all(self) -> None:
+        for ln in self.links:
+            ln.flush()
+        self.flush_gcs()
+
+    def flush_gcs(self) -> None:
+        for ln in self.gcs_links:
+            ln.flush()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        self._sel.select(max(0.0, timeout_s))
+
+    # -- start -------------------------------------------------------------------------------------
+    def wait_heartbeats(self, timeout_s: float = 0.0) -> None:
+        """Block until every vehicle's firmware sent a HEARTBEAT (timeout 0: wait for ever)."""
+        t_end = time.monotonic() + timeout_s if timeout_s > 0 else math.inf
+        last_note = time.monotonic()
+        while not all(self.heard):
+            if self.stop_signal is not None:
+                return
+            now = time.monotonic()
+            if now > t_end:
+                missing = [s for s, h in zip(self.sysids, self.heard) if not h]
+                raise UserError(f"no HEARTBEAT from vehicle(s) {', '.join(map(str, missing))} "
+                                f"within {timeout_s:g} s")
+            if now - last_note > 10.0:
+                missing = [s for s, h in zip(self.sysids, self.heard) if not h]
+                log.info("waiting for the HEARTBEAT of vehicle(s) %s", missing)
+                last_note = now
+            self.wait_readable(min(0.1, t_end - now))
+            self.poll_all()
+            self.flush_all()
+
+    # -- the loop -----------------------------------------------------------------------------
+    def _send_states(self) -> None:
+        for i in range(self.n):
+            self._send_state(i)
+        self.flush_gcs()
+
+    def _send_state(self, i: int) -> None:
+        st = self.states[i]
+        self.backend.write_state(i, st)
+        # Sent with the forwarded frames queued ahead of it on this link, in one datagram.
+        self.links[i].send_state(st)
+
+    def _record(self, tick: int) -> None:
+        if self.truth is not None:
+            self.truth.record(tick, self.backend.time_usec, self.backend.truth)
+
+    def _timeout(self, i: int, waited_ms: float) -> bool:
+        """Vehicle i is overdue: report it; returns True when the flight must stop."""
+        self.timeouts[i] += 1
+        if not self._reported[i]:
+            log.warning("vehicle %d did not answer within %d ms (t = %.3f s): %s", self.sysids[i],
+                        self.timeout_ms, self.backend.time_usec / 1e6,
+                        "stopping the flight" if self.on_timeout == "stop" else "holding its last command")
+            self._reported[i] = True
+        return self.on_timeout == "stop"
+
+    def run(self) -> SimResult:
+        t_wall0 = time.perf_counter()
+        tick = 0
+        self._record(0)
+        try:
+            if self.pacing == "lockstep":
+                status, reason, tick = self._run_lockstep()
+            else:
+                _set_timer_slack_ns(1000)
+                status, reason, tick = self._run_realtime()
+        finally:
+            self.flush_all()
+        wall = time.perf_counter() - t_wall0
+        return SimResult(status, reason, tick, self.backend.time_usec, wall, self.counters())
+
+    def _stop_status(self):
+        if self.stop_signal == signal.SIGTERM:
+            return EXIT_SIGTERM, "stopped by SIGTERM"
+        return EXIT_SIGINT, "stopped by SIGINT"
+
+    def _run_lockstep(self):
+        backend, gate, tick_us = self.backend, self.gate, self.tick_us
+        commands = self.commands
+        send_state = self._send_state
+        tick = 0
+        self._send_states()
+        gate.begin(backend.time_usec)
+        while True:
+            self.poll_all()
+            if gate.complete:
+                # Each vehicle's new state goes out as soon as it is stepped (its firmware then
+                # computes while the others are stepped); the last tick sends nothing.
+                last = backend.time_usec + tick_us >= self.end_usec
+                backend.step(tick_us, commands, None if last else send_state)
+                tick += 1
+                self._record(tick)
+                if backend.fault is not None:
+                    return EXIT_FAULT, backend.fault, tick
+                if last:
+                    return EXIT_DONE, "end of scenario", tick
+                self.flush_gcs()
+                gate.begin(backend.time_usec)
+                if self.stop_signal is not None:
+                    return (*self._stop_status(), tick)
+                continue
+            if self.stop_signal is not None:
+                return (*self._stop_status(), tick)
+            late = gate.overdue()
+            if late:
+                for i in late:
+                    if self._timeout(i, self.timeout_ms):
+                        return (EXIT_FAULT, f"vehicle {self.sysids[i]} did not answer within "
+                                f"{self.timeout_ms} ms at t = {backend.time_usec / 1e6:.3f} s", tick)
+                    gate.mark_lost(i)
+                continue
+            self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
+            remaining_ns = gate.timeout_ns - (self.clock_ns() - gate.opened_ns)
+            self.wait_readable(min(0.05, remaining_ns / 1e9))
+
+    def _run_realtime(self):
+        backend, pacer, tick_us = self.backend, self.pacer, self.tick_us
+        commands = self.commands
+        timeout_ns = self.timeout_ms * 1_000_000
+        tick = 0
+        pacer.start()
+        now = self.clock_ns()
+        self.last_answer_ns = [now] * self.n
+        pacer.mark(0)
+        self._send_states()
+        while True:
+            # Wait for the next deadline: block on the sockets until ~1 ms before it (epoll has
+            # ms resolution), then sleep the rest precisely (timer slack set to 1 µs).
+            k = tick + 1
+            while True:
+                rem = pacer.remaining_ns(k)
+                if rem <= 0:
+                    break
+                if rem > 1_500_000:
+                    self.wait_readable((rem - 1_200_000) / 1e9)
+                    self.poll_all()
+                    self.flush_all()
+                else:
+                    time.sleep(rem / 1e9)
+            pacer.mark(k)
+            self.poll_all()
+            last = backend.time_usec + tick_us >= self.end_usec
+            backend.step(tick_us, commands, None if last else self._send_state)
+            tick = k
+            self._record(tick)
+            if backend.fault is not None:
+                return EXIT_FAULT, backend.fault, tick
+            if backend.time_usec >= self.end_usec:
+                return EXIT_DONE, "end of scenario", tick
+            if self.stop_signal is not None:
+                return (*self._stop_status(), tick)
+            now = self.clock_ns()
+            for i in range(self.n):
+                if now - self.last_answer_ns[i] > timeout_ns:
+                    if self._timeout(i, (now - self.last_answer_ns[i]) / 1e6):
+                        return (EXIT_FAULT, f"vehicle {self.sysids[i]} did not answer within "
+                                f"{self.timeout_ms} ms at t = {backend.time_usec / 1e6:.3f} s", tick)
+                    self.last_answer_ns[i] = now  # report again only after another timeout
+            self.flush_gcs()
+
+    # -- report ----------------------------------------------------------------------------------
+    def counters(self) -> dict:
+        per = {}
+        bc = self.backend.counters()
+        guard = bc.get("commands", {})
+        for i, s in enumerate(self.sysids):
+            g = guard.get(str(s), {})
+            per[str(s)] = {
+                "answers": self.answers[i],
+                "rejected_messages": self.rejected_answers[i],
+                "rejected_values": g.get("rejected", 0),
+                "clamped_values": g.get("clamped", 0),
+                "stale_answers": self.gate.stale[i],
+                "foreign_answers": self.foreign_answers[i],
+                "timeouts": self.timeouts[i],
+                "link": {"dropped": dict(self.links[i].counters.dropped),
+                         "msgs_in": self.links[i].counters.msgs_in,
+                         "msgs_out": self.links[i].counters.msgs_out},
+            }
+        out = {"pacing": self.pacing, "backend": self.backend.name, "vehicles": per,
+               "forwarded": self.forwarded}
+        if self.pacing == "realtime":
+            out["realtime"] = self.pacer.summary()
+        for k, v in bc.items():
+            if k != "commands":
+                out[k] = v
+        return out
+
+    def close(self) -> None:
+        self._sel.close()
+        self.router.close()
+        for ln in self.links + self.gcs_links:
+            ln.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the process
+# ---------------------------------------------------------------------------------------------
+
+def open_links(scenario, *, base_port: int, host: str = "127.0.0.1", tlog_dir: Path | None = None,
+               gcs_urls: Sequence[str] = ()):
+    """One udpin link per vehicle at host:(base_port + i) (0: any free port), plus GCS outputs."""
+    from mavlink_bridge import open_link
+
+    links, gcs = [], []
+    try:
+        for i, v in enumerate(scenario.vehicles):
+            port = 0 if base_port == 0 else base_port + i
+            if port > 65535:
+                raise UserError(f"port {port} for vehicle {v.sysid} is above 65535 "
+                                f"(--base-port {base_port} with {scenario.n_vehicles} vehicles)")
+            tlog = None if tlog_dir is None else Path(tlog_dir) / f"sim-vehicle{v.sysid}.tlog"
+            try:
+                links.append(open_link(f"udpin:{host}:{port}", sysid=v.sysid, compid=SIM_COMPID,
+                                       tlog_path=tlog))
+            except UserError as exc:
+                raise UserError(f"vehicle {v.sysid}: cannot open its simulator link on "
+                                f"{host}:{port}: {exc}") from None
+        for k, url in enumerate(gcs_urls):
+            tlog = None if tlog_dir is None else Path(tlog_dir) / f"sim-gcs{k}.tlog"
+            gcs.append(open_link(url, sysid=GCS_SYSID, compid=SIM_COMPID, tlog_path=tlog))
+    except BaseException:
+        for ln in links + gcs:
+            ln.close()
+        raise
+    return links, gcs
+
+
+def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc))
+    os.replace(tmp, path)  # appears complete, never half written
+
+
+def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockstep",
+            base_port: int | None = None, ports_file: Path | None = None,
+            gcs_urls: Sequence[str] = (), truth_path: Path | None = None, truth_every: int = 1,
+            tlog_dir: Path | None = None, duration_s: float | None = None,
+            connect_timeout_s: float = 0.0, summary_path: Path | None = None) -> SimResult:
+    """The whole process: backend, links, heartbeats, loop, files. Returns the result."""
+    backend = make_backend(scenario, backend_name)
+    backend.reset()
+    base = scenario.sitl.base_port if base_port is None else base_port
+    end_usec = (scenario.n_ticks * scenario.scenario.tick_us if duration_s is None
+                else int(round(duration_s * 1e6)) // backend.tick_us * backend.tick_us)
+    if end_usec <= 0:
+        raise UserError(f"duration {duration_s} s is shorter than one tick")
+    truth = (TruthRecorder(backend.n, end_usec // backend.tick_us, truth_every)
+             if truth_path is not None else None)
+    if tlog_dir is not None:
+        Path(tlog_dir).mkdir(parents=True, exist_ok=True)
+    links, gcs = open_links(scenario, base_port=base, tlog_dir=tlog_dir, gcs_urls=gcs_urls)
+    sim = Simulator(scenario, backend, links, pacing=pacing, gcs_links=gcs, end_usec=end_usec,
+                    truth=truth)
+
+    def on_signal(signum, frame):
+        sim.stop_signal = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if ports_file is not None:
+            write_ports_file(ports_file, backend.sysids, links)
+        log.info("simulator: %d vehicles (%s, %s) on ports %s; waiting for heartbeats",
+                 backend.n, backend.name, pacing, [ln.local_port for ln in links])
+        sim.wait_heartbeats(connect_timeout_s)
+        if sim.stop_signal is not None:
+            status, reason = sim._stop_status()
+            result = SimResult(status, reason + " (before the flight)", 0, 0, 0.0, sim.counters())
+        else:
+            result = sim.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        sim.close()
+    meta = {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
+            "pacing": pacing, "status": result.status, "reason": result.reason,
+            "ticks": result.ticks, "time_usec": result.time_usec, "wall_s": result.wall_s,
+            "counters": result.counters}
+    if truth is not None:
+        truth.save(truth_path, backend.sysids, meta)
+    if summary_path is not None:
+        Path(summary_path).write_text(json.dumps(meta, indent=1, default=str))
+    return result

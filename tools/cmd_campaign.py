@@ -1,0 +1,72 @@
+"""`formation campaign SPEC.toml`: run every combination of a spec's swept axes × controllers.
+
+Rows go to DIR/results.jsonl as runs finish; `--resume DIR` runs only the runs without a row.
+Runs on a local process pool, or on an existing Dask cluster with `--scheduler tcp://HOST:PORT`.
+See docs/campaign.md for the spec format.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tools.errors import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="Monte Carlo sweep over seeds, disturbances, gains, "
+                       "controllers (local pool or Dask cluster)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("spec", nargs="?", help="campaign spec (TOML); optional with --resume")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing Dask scheduler (tcp://HOST:PORT); default: local processes")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (default: the number of cores)")
+    p.add_argument("--resume", metavar="DIR", help="continue the campaign in DIR: run only the "
+                   "runs without a row in DIR/results.jsonl")
+    p.add_argument("--out", metavar="DIR",
+                   help="campaign folder (default: runs/campaign-NAME-UTCSTAMP)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="check the spec and every run's scenario, print the plan, run nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tools import campaign
+
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers: expected 1 or more, got {args.workers}")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        raise UserError(f"--scheduler: expected an address like tcp://HOST:PORT, got "
+                        f"{args.scheduler!r}")
+    if args.resume:
+        if args.out:
+            raise UserError("--out and --resume: give one (a resumed campaign stays in its DIR)")
+        plan = campaign.load_campaign_dir(args.resume, args.spec)
+        out = args.resume
+    else:
+        if not args.spec:
+            raise UserError("a campaign SPEC.toml is needed (or --resume DIR)")
+        plan = campaign.load_plan(args.spec)
+        out = args.out or str(campaign.default_out_dir(plan))
+
+    axes = ", ".join(f"{a.name} ({len(a.values)})" for a in plan.axes) or "no axes"
+    print(f"campaign {plan.name}: {len(plan.runs)} runs = {len(plan.controllers)} controllers × "
+          f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}", file=sys.stderr)
+    if args.dry_run:
+        return 0
+    try:
+        outcome = campaign.run_campaign(plan, out, workers=args.workers,
+                                        scheduler=args.scheduler, resume=bool(args.resume),
+                                        progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"campaign {plan.name}: stopped; every finished run is in {out}/"
+              f"{campaign.RESULTS_NAME}; continue with: formation campaign --resume {out}",
+              file=sys.stderr)
+        raise
+    rate = (len(outcome.executed) / outcome.wall_s * 60.0) if outcome.wall_s > 0 else 0.0
+    print(f"campaign {plan.name}: {len(outcome.executed)} runs in {outcome.wall_s:.1f} s "
+          f"({rate:.1f} runs/min): {outcome.n_ok} ok, {outcome.n_diverged} diverged, "
+          f"{outcome.n_failed} failed; {outcome.n_skipped} already done", file=sys.stderr)
+    print(outcome.out_dir)
+    return 0

@@ -47,7 +47,7 @@ def measure(spec: Path, workdir: Path, label: str, **kw) -> tuple[float, float]:
     n = len(res.executed)
     rate = n / wall * 60.0
     bad = res.n_failed + res.n_diverged
-    print(f"{label:>10}: {n} runs in {wall:6.1f} s = {rate:6.1f} runs/min; per-run "
+    print(f"{label:>12}: {n} runs in {wall:6.1f} s = {rate:6.1f} runs/min; per-run "
           f"{per_run:5.2f} s in a worker" + (f"; {bad} failed or diverged" if bad else ""))
     return rate, per_run
 
@@ -58,6 +58,9 @@ def main() -> int:
     ap.add_argument("--duration-s", type=float, default=3.0)
     ap.add_argument("--reservoir", type=int, default=100)
     ap.add_argument("--dask", action="store_true", help="also a Dask LocalCluster, 2 workers")
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="rounds, 1 and 2 workers interleaved; the best round of each is kept "
+                         "(the machine is shared: the best is the least disturbed)")
     args = ap.parse_args()
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -72,8 +75,14 @@ def main() -> int:
                                     duration=args.duration_s,
                                     transient=min(1.0, args.duration_s / 2),
                                     reservoir=args.reservoir, seeds=args.seeds))
-        r1, p1 = measure(spec, tmp, "1 worker", workers=1)
-        r2, p2 = measure(spec, tmp, "2 workers", workers=2)
+        best: dict[int, tuple[float, float]] = {}
+        for k in range(args.repeat):
+            for w in (1, 2):
+                rate, per = measure(spec, tmp, f"{w} worker{'s' if w > 1 else ''}#{k}", workers=w)
+                if w not in best or rate > best[w][0]:
+                    best[w] = (rate, per)
+        (r1, p1), (r2, p2) = best[1], best[2]
+        print(f"best: 1 worker {r1:.1f} runs/min, 2 workers {r2:.1f} runs/min")
         print(f"scaling 1 → 2 workers: × {r2 / r1:.2f} (efficiency {r2 / r1 / 2 * 100:.0f} %); "
               f"per-run time × {p2 / p1:.2f} with 2 workers sharing the machine")
         if args.dask:

@@ -67,6 +67,7 @@ def main(argv=None) -> int:
     bad_us = int(args.bad_from_s * 1e6)
     silent_us = int(args.silent_from_s * 1e6)
     answered = [0] * len(links)
+    nbr_in = [0] * len(links)  # neighbour states of the other vehicles, forwarded by the sim
     got_state = [False] * len(links)
     last_hb = 0.0
     last_state = None
@@ -80,7 +81,11 @@ def main(argv=None) -> int:
 
         def on_msg(msg, obj):
             nonlocal last_state
-            if msg.get_msgId() != 115 or obj is None:  # HIL_STATE_QUATERNION completes a state
+            mid = msg.get_msgId()
+            if mid == 350 and msg.get_srcSystem() != sysid:
+                nbr_in[k] += 1
+                return
+            if mid != 115 or obj is None:  # HIL_STATE_QUATERNION completes a state
                 return
             got_state[k] = True
             last_state = time.monotonic()
@@ -127,7 +132,7 @@ def main(argv=None) -> int:
     finally:
         for ln in links:
             ln.close()
-    print(f"responder: answered {answered}", file=sys.stderr)
+    print(f"responder: answered {answered} nbr_in {nbr_in}", file=sys.stderr)
     return 0
 
 

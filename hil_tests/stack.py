@@ -206,7 +206,7 @@ class ManualFlight:
         ports_file = self.folder / "ports.json"
         self.truth_path = self.folder / "truth.npz"
         self.summary_path = self.folder / "sim-summary.json"
-        self.tlog_dir = self.folder / "tlogs"
+        self.tlog_dir = self.folder  # the layout of a `formation fly` run folder
         args = formation_cmd("sim", "--scenario", str(self.scenario_path),
                              "--lockstep" if self.lockstep else "--realtime",
                              "--base-port", "0", "--ports-file", str(ports_file),
@@ -236,6 +236,8 @@ class ManualFlight:
         args = formation_cmd("firmware", "--sysid", str(sysid), "--scenario",
                              str(self.scenario_path), "--sim", f"udpout:127.0.0.1:{port}",
                              "--gcs", f"udpout:127.0.0.1:{self.fw_gcs[sysid].port}",
+                             "--lockstep" if self.lockstep else "--realtime",
+                             "--report", str(self.folder / f"firmware-{sysid}.json"),
                              *self.fw_args.get(sysid, ()))
         self.fw[sysid] = self.procs.start(args, name=f"fw{sysid}")
         return self.fw[sysid]
@@ -263,6 +265,17 @@ class ManualFlight:
 
     def summary(self) -> dict:
         return json.loads(self.summary_path.read_text())
+
+    def report(self, sysid: int) -> dict:
+        """The firmware's --report JSON (written when it stops)."""
+        return json.loads((self.folder / f"firmware-{sysid}.json").read_text())[str(sysid)]
+
+    def metrics(self) -> dict:
+        """Table III of the flight from the recordings, as `formation fly` computes them."""
+        from tools.fly import analyse_run
+
+        doc = analyse_run(self.folder, plots=False)
+        return doc[self.scenario.controller.kind]
 
     def nbr(self) -> NbrSeries:
         return NbrSeries(self.gcs.of("DEBUG_FLOAT_ARRAY"), self.sysids)

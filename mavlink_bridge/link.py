@@ -655,7 +655,7 @@ class Link:
             return nxt
         key = (sysid << 8) | compid
         last = self._last_seq.get(key)
-        if last is not None:
+        if last is not None and seq != last:  # the same seq again is a duplicate, not a loss
             c.seq_gaps += (seq - last - 1) & 0xFF
         self._last_seq[key] = seq
         try:
@@ -663,6 +663,9 @@ class Link:
         except Exception:  # pymavlink refusing a frame we passed (e.g. a bad string field)
             c.parse_errors += 1
             return nxt
+        if self._key is not None:  # verified above (pymavlink's decoder here holds no key)
+            msg._signed = True
+            msg._link_id = frame[-13]
         c.msgs_in += 1
         name = NAMES[msgid]
         c.in_by_type[name] = c.in_by_type.get(name, 0) + 1

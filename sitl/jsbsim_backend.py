@@ -30,6 +30,8 @@ every tick as `atmosphere/wind-north-fps`, `-east-fps`, `-down-fps` (down = −z
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import io
 import math
 import os
 import sys
@@ -84,6 +86,13 @@ def substeps_per_tick(physics_hz: int, dt_us: int) -> int:
     return frames // 1_000_000
 
 
+def _libc_fflush() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
 @contextlib.contextmanager
 def _quiet_stdout():
     """JSBSim's C++ side prints to fd 1 (banner, 'Trim Failed' chatter): silence it here so a
@@ -95,10 +104,14 @@ def _quiet_stdout():
         yield
         return
     devnull = os.open(os.devnull, os.O_WRONLY)
+    py_stdout = sys.stdout
     try:
         os.dup2(devnull, 1)
+        sys.stdout = io.StringIO()  # the jsbsim module may print through Python's sys.stdout too
         yield
     finally:
+        sys.stdout = py_stdout
+        _libc_fflush()  # std::cout goes through C stdio's buffer: empty it into /dev/null first
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
@@ -165,21 +178,27 @@ class JSBSimBackend(Backend):
             fdm["ic/psi-true-rad"] = v.psi_rad
             fdm["ic/gamma-rad"] = v.gamma_rad
             fdm["ic/phi-rad"] = 0.0
+            trim_failed = ic_failed = False
             with _quiet_stdout():
                 fdm["propulsion/set-running"] = -1  # every engine running, as in flight
                 fdm["fcs/mixture-cmd-norm"] = 1.0
-                if not fdm.run_ic():
-                    raise UserError(f"vehicle {v.sysid}: JSBSim refused the initial conditions")
-                if self.do_trim:
+                ic_failed = not fdm.run_ic()
+                if self.do_trim and not ic_failed:
                     try:
                         fdm["simulation/do_simple_trim"] = 1
                     except jsbsim.TrimFailureError:
-                        raise UserError(
-                            f"vehicle {v.sysid}: {self.aircraft} cannot fly the initial state "
-                            f"(V = {v.airspeed_m_s:g} m/s, gamma = {math.degrees(v.gamma_rad):.2f} "
-                            f"deg, z = {v.position_m[2]:g} m): JSBSim trim failed") from None
-                else:
+                        # JSBSim prints its own report when this exception object is freed: let
+                        # that happen here, inside the silenced block, and raise afterwards.
+                        trim_failed = True
+                elif not self.do_trim:
                     fdm["fcs/throttle-cmd-norm"] = self.scenario.inner_loop.throttle_trim
+            if ic_failed:
+                raise UserError(f"vehicle {v.sysid}: JSBSim refused the initial conditions")
+            if trim_failed:
+                raise UserError(
+                    f"vehicle {v.sysid}: {self.aircraft} cannot fly the initial state "
+                    f"(V = {v.airspeed_m_s:g} m/s, gamma = {math.degrees(v.gamma_rad):.2f} "
+                    f"deg, z = {v.position_m[2]:g} m): JSBSim trim failed")
             for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
                 self.trim_cmd[i, k] = sign * node.get_double_value()
         self.cmd[:] = self.trim_cmd

@@ -238,6 +238,7 @@ class SimResult:
     time_usec: int = 0
     wall_s: float = 0.0
     counters: dict = field(default_factory=dict)
+    cpu_s: float = 0.0  # this process's CPU time over the flight (load-independent cost)
 
     @property
     def realtime_factor(self) -> float:
@@ -380,19 +381,35 @@ class Simulator:
         return handler
 
     def poll_all(self) -> None:
-        for i, ln in enumerate(self.links):
-            ln.poll(self._handlers[i])
-            # Actuator messages the link refused (NaN, out of range) are answers all the same:
-            # counted as rejected, the vehicle keeps its last good command.
-            seen = ln.counters.in_by_type.get("HIL_ACTUATOR_CONTROLS", 0)
-            if seen != self._act_seen[i]:
-                dropped = (seen - self._act_seen[i]) - (self._act_delivered[i] - self._act_ok[i])
-                self._act_seen[i] = seen
-                self._act_ok[i] = self._act_delivered[i]
-                if dropped > 0:
-                    self._rejected(i, dropped)
+        """Drain every link (start-up and tests; the loops use `poll_ready`)."""
+        for i in range(self.n):
+            self._poll_vehicle(i)
         for k, ln in enumerate(self.gcs_links):
             ln.poll(self._gcs_handlers[k])
+
+    def poll_ready(self, timeout_s: float) -> None:
+        """Wait up to timeout_s for input, then drain only the links that have some: the cost
+        per wake-up is that of the ready links, not of all N (no scanning)."""
+        n = self.n
+        for key, _ in self._sel.select(max(0.0, timeout_s)):
+            k = key.data
+            if k < n:
+                self._poll_vehicle(k)
+            else:
+                self.gcs_links[k - n].poll(self._gcs_handlers[k - n])
+
+    def _poll_vehicle(self, i: int) -> None:
+        ln = self.links[i]
+        ln.poll(self._handlers[i])
+        # Actuator messages the link refused (NaN, out of range) are answers all the same:
+        # counted as rejected, the vehicle keeps its last good command.
+        seen = ln.counters.in_by_type.get("HIL_ACTUATOR_CONTROLS", 0)
+        if seen != self._act_seen[i]:
+            dropped = (seen - self._act_seen[i]) - (self._act_delivered[i] - self._act_ok[i])
+            self._act_seen[i] = seen
+            self._act_ok[i] = self._act_delivered[i]
+            if dropped > 0:
+                self._rejected(i, dropped)
 
     def _rejected(self, i: int, dropped: int) -> None:
         self.rejected_answers[i] += dropped
@@ -412,9 +429,6 @@ class Simulator:
         for ln in self.gcs_links:
             ln.flush()
 
-    def wait_readable(self, timeout_s: float) -> None:
-        self._sel.select(max(0.0, timeout_s))
-
     # -- start -------------------------------------------------------------------------------------
     def wait_heartbeats(self, timeout_s: float = 0.0) -> None:
         """Block until every vehicle's firmware sent a HEARTBEAT (timeout 0: wait for ever)."""
@@ -432,8 +446,7 @@ class Simulator:
                 missing = [s for s, h in zip(self.sysids, self.heard) if not h]
                 log.info("waiting for the HEARTBEAT of vehicle(s) %s", missing)
                 last_note = now
-            self.wait_readable(min(0.1, t_end - now))
-            self.poll_all()
+            self.poll_ready(min(0.1, t_end - now))
             self.flush_all()
 
     # -- the loop -----------------------------------------------------------------------------
@@ -464,6 +477,7 @@ class Simulator:
 
     def run(self) -> SimResult:
         t_wall0 = time.perf_counter()
+        t_cpu0 = time.process_time()
         tick = 0
         self._record(0)
         try:
@@ -475,7 +489,8 @@ class Simulator:
         finally:
             self.flush_all()
         wall = time.perf_counter() - t_wall0
-        return SimResult(status, reason, tick, self.backend.time_usec, wall, self.counters())
+        return SimResult(status, reason, tick, self.backend.time_usec, wall, self.counters(),
+                         time.process_time() - t_cpu0)
 
     def _stop_status(self):
         if self.stop_signal == signal.SIGTERM:
@@ -490,7 +505,6 @@ class Simulator:
         self._send_states()
         gate.begin(backend.time_usec)
         while True:
-            self.poll_all()
             if gate.complete:
                 # Each vehicle's new state goes out as soon as it is stepped (its firmware then
                 # computes while the others are stepped); the last tick sends nothing.
@@ -519,7 +533,7 @@ class Simulator:
                 continue
             self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
             remaining_ns = gate.timeout_ns - (self.clock_ns() - gate.opened_ns)
-            self.wait_readable(min(0.05, remaining_ns / 1e9))
+            self.poll_ready(min(0.05, remaining_ns / 1e9))
 
     def _run_realtime(self):
         backend, pacer, tick_us = self.backend, self.pacer, self.tick_us
@@ -540,13 +554,12 @@ class Simulator:
                 if rem <= 0:
                     break
                 if rem > 1_500_000:
-                    self.wait_readable((rem - 1_200_000) / 1e9)
-                    self.poll_all()
+                    self.poll_ready((rem - 1_200_000) / 1e9)
                     self.flush_all()
                 else:
                     time.sleep(rem / 1e9)
             pacer.mark(k)
-            self.poll_all()
+            self.poll_ready(0.0)
             last = backend.time_usec + tick_us >= self.end_usec
             backend.step(tick_us, commands, None if last else self._send_state)
             tick = k
@@ -581,12 +594,13 @@ class Simulator:
                 "stale_answers": self.gate.stale[i],
                 "foreign_answers": self.foreign_answers[i],
                 "timeouts": self.timeouts[i],
-                "link": {"dropped": dict(self.links[i].counters.dropped),
-                         "msgs_in": self.links[i].counters.msgs_in,
-                         "msgs_out": self.links[i].counters.msgs_out},
+                # Every link counter (a superset of dropped / msgs_in / msgs_out): CRC, parse and
+                # truncation errors too, so a test can account for every rejected input.
+                "link": self.links[i].counters.as_dict(),
             }
         out = {"pacing": self.pacing, "backend": self.backend.name, "vehicles": per,
-               "forwarded": self.forwarded}
+               "forwarded": self.forwarded,
+               "gcs_links": [ln.counters.as_dict() for ln in self.gcs_links]}
         if self.pacing == "realtime":
             out["realtime"] = self.pacer.summary()
         for k, v in bc.items():
@@ -686,6 +700,7 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
     meta = {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
             "pacing": pacing, "status": result.status, "reason": result.reason,
             "ticks": result.ticks, "time_usec": result.time_usec, "wall_s": result.wall_s,
+            "cpu_s": result.cpu_s,
             "counters": result.counters}
     if truth is not None:
         truth.save(truth_path, backend.sysids, meta)

@@ -401,7 +401,7 @@ def _flatten(d: Mapping[str, Any], prefix: str = "", stop_at_ranges: bool = Fals
     out: dict[str, Any] = {}
     for k, v in d.items():
         name = f"{prefix}{k}"
-        if isinstance(v, dict) and not (stop_at_ranges and "start" in v):
+        if isinstance(v, dict) and v and not (stop_at_ranges and "start" in v):
             out.update(_flatten(v, name + ".", stop_at_ranges))
         else:
             out[name] = v
@@ -621,41 +621,77 @@ def _worker_init() -> None:
 def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, dict]]:
     """A process pool (spawned workers: no state inherited from the parent, one BLAS thread).
 
-    A worker that dies (a crash in native code, the OOM killer) breaks the pool: the runs still
-    out are put in a fresh pool once; a run that was out at two breaks is recorded as failed."""
+    At most `workers` runs are in flight, so when a worker dies (a crash in native code, the OOM
+    killer) and breaks the pool, the suspects are only the runs that were in flight. They are
+    rerun one at a time in a fresh pool: a run that breaks the pool again alone is recorded as
+    failed ("worker process died"), the others go on as usual."""
     import multiprocessing as mp
+    from collections import deque
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
     saved = {k: os.environ.get(k) for k in _ONE_THREAD_ENV}
     os.environ.update(_ONE_THREAD_ENV)  # inherited by the spawned workers
-    breaks: dict[str, int] = {}
-    pending = list(tasks)
+    queue = deque(tasks)
+    suspects: deque[RunTask] = deque()
     try:
-        while pending:
+        while queue or suspects:
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                        initializer=_worker_init)
+            inflight: dict[Any, tuple[RunTask, bool]] = {}  # future -> (task, run alone?)
             broken = False
             try:
-                futs = {pool.submit(execute_run, t): t for t in pending}
-                pending = []
-                not_done = set(futs)
-                while not_done:
-                    done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
+                while not broken and (queue or suspects or inflight):
+                    # Fill: a suspect runs alone; otherwise up to `workers` runs at once.
+                    while True:
+                        if suspects:
+                            if inflight:
+                                break
+                            source, alone = suspects, True
+                        elif queue and len(inflight) < workers:
+                            source, alone = queue, False
+                        else:
+                            break
+                        t = source.popleft()
+                        try:
+                            inflight[pool.submit(execute_run, t)] = (t, alone)
+                        except (BrokenProcessPool, OSError, RuntimeError):
+                            # The pool broke before a future told us (CPython may then fail
+                            # while spawning a replacement worker with OSError).
+                            source.appendleft(t)
+                            broken = True
+                            break
+                        if alone:
+                            break
+                    if broken and not inflight:
+                        break
+                    done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
                     for fut in done:
-                        task = futs[fut]
+                        task, alone = inflight.pop(fut)
                         try:
                             row = fut.result()
                         except BrokenProcessPool:
                             broken = True
-                            n = breaks[task.run.run_id] = breaks.get(task.run.run_id, 0) + 1
-                            if n >= 2:
-                                yield task, failed_row(task, "worker process died (twice)")
+                            if alone:
+                                yield task, failed_row(task, "worker process died")
                             else:
-                                pending.append(task)
+                                suspects.append(task)
                             continue
                         except Exception as exc:  # pickling errors and the like
+                            row = failed_row(task, _one_line(exc))
+                        yield task, row
+                if broken:
+                    # The pool fails every run still in flight at once; those that finished
+                    # before the break keep their rows.
+                    for fut in list(inflight):
+                        task, alone = inflight.pop(fut)
+                        try:
+                            row = fut.result(timeout=60)
+                        except BrokenProcessPool:
+                            suspects.append(task)
+                            continue
+                        except Exception as exc:
                             row = failed_row(task, _one_line(exc))
                         yield task, row
             finally:

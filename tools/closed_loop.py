@@ -67,6 +67,14 @@ class ClosedLoopResult:
             return series[name]
         raise AttributeError(name)
 
+    def save_series(self, path) -> None:
+        """The decimated time series as a compressed .npz (t_s, sysids and every SERIES array)."""
+        from tools.errors import UserError
+        try:
+            np.savez_compressed(path, t_s=self.t_s, sysids=np.array(self.sysids), **self.series)
+        except OSError as exc:
+            raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
+
     def summary(self) -> dict:
         """JSON-ready divergence and bookkeeping facts (what metrics.json records beside metrics)."""
         return {

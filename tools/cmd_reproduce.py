@@ -3,8 +3,9 @@
 Runs the in-process kinematic closed loop (`tools.closed_loop`) once per controller, writes a run
 folder `runs/<YYYYmmdd-HHMMSS>-<scenario>/` with `scenario.json`, `metrics.json` (Table III,
 keyed controller → UAV → axis → {iae, max_fluctuation, offset}; a diverged controller maps to
-null, its partial figures and the divergence facts are under `_runs`), `table.txt` and the PNG
-plots of Figs. 7–12, prints the table and shows a progress bar.
+null, its partial figures and the divergence facts are under `_runs`), `table.txt`, the
+decimated time series `series_<controller>.npz` and the PNG plots of Figs. 7–12, prints the table
+and shows a progress bar.
 """
 from __future__ import annotations
 
@@ -99,6 +100,8 @@ def run(args) -> int:
                         "transient_s": sc.scenario.transient_s,
                         "tick_us": sc.scenario.tick_us, "wall_s_total": round(wall_total, 3)}
     folder.write_metrics(doc)
+    for kind, res in results.items():  # the decimated time series, for offline analysis
+        res.save_series(folder.file(f"series_{kind}.npz"))
 
     table = format_table({k: doc[k] for k in kinds},
                          title=f"Table III, {sc.scenario.name} ({sc.scenario.duration_s:g} s, "

@@ -68,7 +68,8 @@ class FlyResult:
 
 def load_for_flight(scenario, controller: str | None, overrides: dict | None):
     """A checked Scenario from a name, a path or a Scenario, with the controller and overrides."""
-    from firmware_py.scenario import CONTROLLERS, Scenario, load_scenario, scenario_from_dict
+    from firmware_py.scenario import CONTROLLERS, Scenario, load_scenario
+    from tools.scenario_toml import rebuild
 
     ov = dict(overrides or {})
     if controller is not None:
@@ -77,7 +78,7 @@ def load_for_flight(scenario, controller: str | None, overrides: dict | None):
                             f"{controller!r}")
         ov["controller.kind"] = controller
     if isinstance(scenario, Scenario):
-        return scenario_from_dict(scenario.raw, scenario.path, ov) if ov else scenario
+        return rebuild(scenario, ov) if ov else scenario
     return load_scenario(str(scenario), ov)
 
 
@@ -266,7 +267,7 @@ class FlightRecord:
     time_usec: np.ndarray  # int64[T]
     truth: np.ndarray  # float64[T, N, F]
     fields: tuple[str, ...]
-    theta_rad: np.ndarray  # float64[T, N], NaN where the firmware sent nothing for that tick
+    theta_rad: np.ndarray  # float64[T, N]: θ_i the firmware used at each tick (NaN: unknown)
     e_fw_m: np.ndarray  # float64[T, N, 3]: the error the firmware itself reported (NBR e_m)
     tlog_notes: dict  # per sysid: reader counts and any error
 
@@ -317,8 +318,11 @@ def load_record(folder: Path | str) -> FlightRecord:
             k = row_of.get(int(ns.time_usec))
             if k is None:
                 continue
-            theta[k, i] = ns.theta_rad
-            e_fw[k, i] = ns.e_m
+            # The NBR of tick k carries e_k and the θ_k it was computed on. In failsafe (valid
+            # False) the law did not run: θ is the last one, held, and is not this tick's.
+            if ns.valid:
+                e_fw[k, i] = ns.e_m
+                theta[k, i] = ns.theta_rad
         notes[str(sysid)] = {"records": reader.records, "decoded": reader.decoded,
                              "errors": reader.n_errors, "stop_reason": reader.stop_reason}
     return FlightRecord(sc, sysids, t_us, truth, fields, theta, e_fw, notes)

@@ -67,6 +67,25 @@ def dumps(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def document(scenario) -> dict[str, Any]:
+    """`scenario.raw` as a document the loader takes back (unset optional fields left out)."""
+    def strip(v):
+        if isinstance(v, dict):
+            return {k: strip(x) for k, x in v.items() if x is not None}
+        if isinstance(v, list):
+            return [strip(x) for x in v]
+        return v
+
+    return strip(json.loads(json.dumps(scenario.raw)))
+
+
+def rebuild(scenario, overrides: dict[str, Any] | None = None):
+    """The scenario again, with dotted overrides applied and checked like a file's."""
+    from firmware_py.scenario import scenario_from_dict
+
+    return scenario_from_dict(document(scenario), scenario.path, overrides)
+
+
 def write_scenario_toml(scenario, path: Path | str) -> Path:
     """Write `scenario.raw` as TOML at `path` (reads back with `load_scenario` to the same raw)."""
     path = Path(path)

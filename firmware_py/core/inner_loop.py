@@ -6,8 +6,10 @@ held airspeed V. A 6-DoF aircraft needs four surfaces for that:
     aileron  = kp_φ eφ + ∫ki_φ eφ − kd_φ p                  roll-angle hold   (eφ = φ_c − φ)
     elevator = trim + kp_γ eγ + ∫ki_γ eγ − kd_γ q + ff (1/cosφ − 1)
                                                             flight-path hold  (eγ = γ_c − γ)
-    throttle = trim + ff_γ γ_c + kp_V eV + ∫ki_V eV         airspeed hold     (eV = V_ref − V)
-               (trim: level flight at V_ref; ff_γ: the throttle a climb of γ_c adds)
+    throttle = trim + ff_γ (γ_c − γ_trim) + kp_V eV + ∫ki_V eV
+                                                            airspeed hold     (eV = V_ref − V)
+               (trim: the throttle that trims the aircraft at V_ref on the flight path γ_trim,
+               the vehicle's initial γ; ff_γ: the extra throttle per rad of climb)
     rudder   = −k_r r_hp + k_ar · aileron                   yaw damper (washed-out yaw rate r_hp)
                                                             plus aileron-rudder interconnect
 
@@ -86,7 +88,8 @@ class InnerLoop:
                    "altitude_hold_1_s")
 
     def __init__(self, inner_loop_section: Any, airspeed_ref_m_s: float,
-                 passthrough: bool = False, gamma_max_rad: float = 0.5236) -> None:
+                 passthrough: bool = False, gamma_max_rad: float = 0.5236,
+                 gamma_trim_rad: float = 0.0) -> None:
         get = (inner_loop_section.get if isinstance(inner_loop_section, dict)
                else lambda k, d=None: getattr(inner_loop_section, k, d))
         defaults = {"turn_pitch_ff": 0.0, "throttle_gamma_ff": 0.0, "yaw_washout_s": 1.0, "aileron_rudder": 0.0,
@@ -99,6 +102,7 @@ class InnerLoop:
         self.airspeed_ref_m_s = float(airspeed_ref_m_s)
         self.passthrough = bool(passthrough)
         self.gamma_max_rad = float(gamma_max_rad)
+        self.gamma_trim_rad = float(gamma_trim_rad)
         self.rejected_inputs = 0
         self.reset()
 
@@ -164,7 +168,7 @@ class InnerLoop:
 
         # Airspeed hold.
         e_v = self.airspeed_ref_m_s - v
-        t_raw = (self.throttle_trim + self.throttle_gamma_ff * gamma_c_rad + self.speed_kp * e_v
+        t_raw = (self.throttle_trim + self.throttle_gamma_ff * (gamma_c_rad - self.gamma_trim_rad) + self.speed_kp * e_v
                  + self.speed_int)
         thr = _clamp(t_raw, 0.0, 1.0)
         if integrate and not ((t_raw >= 1.0 and e_v > 0.0) or (t_raw <= 0.0 and e_v < 0.0)):

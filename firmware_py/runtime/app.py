@@ -244,4 +244,13 @@ def perf_dict(loop) -> dict:
         "neighbours_received": loop.neighbours.received,
         "neighbour_dropouts": loop.neighbours.dropouts, "gc_collections": loop.gc.collections,
         "inner_rejected": loop.inner.rejected_inputs, "law_rejections": loop.law_rejections,
+        "params_accepted": loop.store.accepted, "params_refused": loop.store.refused,
+        # Per link what it refused (CRC, parse, signature, unknown sender, …): hil_tests count it.
+        "links": {p.name: p.link.counters.as_dict() for p in loop.ports if hasattr(p, "link")},
+        "tracking": {"ticks": loop.track_n, "after_s": loop.transient_us / 1e6,
+                     "max": dict(zip(("phi_rad", "gamma_rad", "airspeed_m_s"), loop.track_max)),
+                     "rms": dict(zip(("phi_rad", "gamma_rad", "airspeed_m_s"),
+                                     [(x / loop.track_n) ** 0.5 if loop.track_n else 0.0
+                                      for x in loop.track_sumsq]))},
+        "last_error": loop.last_error,
     }

@@ -130,7 +130,8 @@ class VehicleLoop:
         self.jsbsim = scenario.scenario.backend == "jsbsim"
         self.inner = InnerLoop(scenario.inner_loop, vehicle.airspeed_m_s,
                                passthrough=not self.jsbsim,
-                               gamma_max_rad=scenario.limits.gamma_max_rad)
+                               gamma_max_rad=scenario.limits.gamma_max_rad,
+                               gamma_trim_rad=vehicle.gamma_rad)
         self.airspeed_ref_m_s = float(vehicle.airspeed_m_s)
         self.iout = InnerLoopOutput()
         self.neighbours = NeighbourGraph(sysids, self.index, self.params.FW_NBR_TMO_MS * 1000)
@@ -174,6 +175,12 @@ class VehicleLoop:
         self.errors = 0
         self.last_error = ""
         self.param_queue: list[tuple[Any, int]] = []  # (port, index) PARAM_VALUEs to stream
+        # Inner-loop tracking after the scenario's transient: [φ, γ, V] max |e| and Σe² (the
+        # flight tests hold these to the bounds of docs/firmware.md).
+        self.transient_us = int(round(scenario.scenario.transient_s * 1e6))
+        self.track_max = [0.0, 0.0, 0.0]
+        self.track_sumsq = [0.0, 0.0, 0.0]
+        self.track_n = 0
         self.stop = False
         self._last_tick_usec = -1
         self._last_rx_us = 0  # own clock, µs, of the last good state
@@ -304,6 +311,12 @@ class VehicleLoop:
         self.poll()
         now_us = t0 // 1000
         new_state = self.have_new_state
+        if new_state and timer:
+            # A state that arrived between the host's poll and this timer tick's own poll: answer
+            # it now (a timer tick would consume it unanswered, and the lockstep would stall into
+            # the failsafe 200 ms later).
+            timer = False
+            time_usec = self.rx_state.time_usec
         if new_state:
             self.have_new_state = False
             if not self._rx_bad:
@@ -351,7 +364,15 @@ class VehicleLoop:
         # Inner loop and mixing.
         pi.begin(t2)
         io = self.iout
-        self.inner.update(self._dt_us(sim_time), phi_c, gamma_c, st, io, integrate=not fs)
+        rc = self.inner.update(self._dt_us(sim_time), phi_c, gamma_c, st, io, integrate=not fs)
+        if rc == 0 and new_state and not fs and self.jsbsim and sim_time >= self.transient_us:
+            tm, ts = self.track_max, self.track_sumsq
+            for k, e in enumerate((io.e_phi_rad, io.e_gamma_rad, io.e_airspeed_m_s)):
+                ae = -e if e < 0.0 else e
+                if ae > tm[k]:
+                    tm[k] = ae
+                ts[k] += e * e
+            self.track_n += 1
         cmd = self.cmd
         cmd.phi_c_rad = phi_c
         cmd.gamma_c_rad = gamma_c
@@ -535,6 +556,12 @@ class VehicleLoop:
                      f"failsafe entries {self.failsafe.entries}; params set "
                      f"{self.store.accepted} refused {self.store.refused}; gc "
                      f"{self.gc.mode} collections {self.gc.collections}; errors {self.errors}")
+        if self.track_n:
+            r = [(x / self.track_n) ** 0.5 for x in self.track_sumsq]
+            m = self.track_max
+            lines.append(f"inner loop after {self.transient_us / 1e6:g} s ({self.track_n} ticks): "
+                         f"roll rms {r[0]:.4f} max {m[0]:.4f} rad, flight path rms {r[1]:.4f} "
+                         f"max {m[1]:.4f} rad, airspeed rms {r[2]:.3f} max {m[2]:.3f} m/s")
         from firmware_py.runtime.pixhawk_fit import fit_lines
 
         lines.extend(fit_lines(self.scenario))

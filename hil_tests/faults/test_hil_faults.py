@@ -24,7 +24,7 @@ import pytest
 
 from hil_tests.conftest import need, wait_for
 from hil_tests.lossy_proxy import LossyProxy
-from hil_tests.stack import ManualFlight, worst
+from hil_tests.stack import ManualFlight, read_tlog_messages, worst
 
 SCENARIO = "paper-b"
 BASE = {"scenario.duration_s": 3.0, "scenario.transient_s": 1.5}
@@ -164,20 +164,35 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
                                                         t_cont - 0.01),
                                 10, what=f"firmware {s} leaving failsafe")
         alive = {s: p.alive() for s, p in flight.fw.items()}
+        wall_minus_mono = time.time() - time.monotonic()
     finally:
         flight.sim.signal(signal.SIGCONT)
+        flight.sim.stop()  # SIGINT: it writes its tlogs
         flight.stop_firmwares()
         flight.close()
+    # State is back when the simulator sends its first state after SIGCONT (its tlog stamps
+    # each frame with the wall clock, µs).
+    t_back = {}
+    for s in flight.sysids:
+        for ts, m in read_tlog_messages(flight.folder / f"sim-vehicle{s}.tlog"):
+            t = ts * 1e-6 - wall_minus_mono
+            if m.get_type() == "HIL_STATE_QUATERNION" and t > t_cont:
+                t_back[s] = t
+                break
     assert all(alive.values()), alive
     lat = {s: (entries[s] - last_gcs) * 1e3 for s in flight.sysids}
-    back = {s: (exits[s] - t_cont) * 1e3 for s in flight.sysids}
-    print(f"\nFAILSAFE entry after last state (ms): {lat}; exit after state returned (ms): {back}")
+    back = {s: (exits[s] - t_back[s]) * 1e3 for s in flight.sysids}
+    print(f"\nFAILSAFE entry after last state (ms): "
+          + ", ".join(f"UAV{s} {v:.1f}" for s, v in lat.items())
+          + "; exit after state returned (ms): " + ", ".join(f"UAV{s} {v:.1f}" for s, v in back.items())
+          + "; the simulator's first state after SIGCONT came after (ms): "
+          + ", ".join(f"UAV{s} {1e3 * (t_back[s] - t_cont):.1f}" for s in flight.sysids))
     for s in flight.sysids:
         assert lat[s] >= timeout_ms - 5, f"firmware {s} entered failsafe early: {lat[s]:.0f} ms"
         assert lat[s] <= timeout_ms + FAILSAFE_SLACK_MS, (
             f"firmware {s} entered failsafe {lat[s]:.0f} ms after the last state "
             f"(timeout {timeout_ms} ms + {FAILSAFE_SLACK_MS:g} ms slack)")
-        assert 0 <= back[s] <= EXIT_AFTER_STATE_MS, f"firmware {s} left failsafe after {back[s]:.0f} ms"
+        assert -1.0 <= back[s] <= EXIT_AFTER_STATE_MS, f"firmware {s} left failsafe after {back[s]:.0f} ms"
 
 
 # ------------------------------------------------------------------------------------------

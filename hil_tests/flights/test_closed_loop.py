@@ -22,20 +22,17 @@ from tools.closed_loop import run_closed_loop
 SHORT = {"scenario.duration_s": 4.0, "scenario.transient_s": 2.0, "esn.reservoir": 100}
 MARGIN = 1.5
 
-# kind -> (measured max over UAVs/axes of max_fluctuation after 2 s (m), measured max IAE (m·s))
+# kind -> axis -> (measured worst-UAV max_fluctuation after 2 s (m), measured worst-UAV IAE (m·s)),
+# measured on 2026-12-13 with the code of that day; `pytest … -s -k measure` prints them.
 MEASURED = {
-    "backstepping": (None, None),
-    "dob": (None, None),
-    "proposed": (None, None),
+    "backstepping": {"x": (10.1098, 25.1624), "y": (2.9085, 7.0977), "z": (2.4133, 14.8745)},
+    "dob": {"x": (10.0407, 25.0533), "y": (2.8321, 7.0357), "z": (2.4645, 14.9209)},
+    "proposed": {"x": (10.0915, 25.1608), "y": (1.5662, 1.2464), "z": (2.4133, 14.8709)},
 }
 
 
 def _short(**extra):
     return load_scenario("paper-b", {**SHORT, **extra})
-
-
-def _worst(metrics, name):
-    return max(m[name] for axes in metrics.values() for m in axes.values())
 
 
 @pytest.mark.parametrize("kind", ["backstepping", "dob", "proposed"])
@@ -48,12 +45,13 @@ def test_closed_loop_tracks_within_measured_bounds(kind):
     # Metrics on every tick, series decimated by 10 (plus tick 0).
     assert len(res.t_s) == 200 and res.series["e_m"].shape == (200, 3, 3)
     assert np.isfinite(res.series["e_m"]).all()
-    maxf = _worst(res.metrics, "max_fluctuation")
-    iae = _worst(res.metrics, "iae")
-    meas_maxf, meas_iae = MEASURED[kind]
-    print(f"\nmeasure {kind}: max_fluctuation {maxf:.4g} m, iae {iae:.4g} m·s")
-    assert maxf <= MARGIN * meas_maxf
-    assert iae <= MARGIN * meas_iae
+    for axis in "xyz":
+        maxf = max(res.metrics[u][axis]["max_fluctuation"] for u in res.metrics)
+        iae = max(res.metrics[u][axis]["iae"] for u in res.metrics)
+        meas_maxf, meas_iae = MEASURED[kind][axis]
+        print(f"\nmeasure {kind} {axis}: max_fluctuation {maxf:.4f} m, iae {iae:.4f} m·s")
+        assert maxf <= MARGIN * meas_maxf, (axis, maxf, meas_maxf)
+        assert iae <= MARGIN * meas_iae, (axis, iae, meas_iae)
     # The error ends well below the initial one (‖e(0)‖ = 15 m for UAV 1 and 2).
     e0 = np.abs(res.series["e_m"][0]).max()
     assert np.abs(res.series["e_m"][-20:]).max() < e0

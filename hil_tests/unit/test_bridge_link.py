@@ -86,11 +86,11 @@ def test_two_links_exchange_10000_messages_none_lost(pair):
             st.time_usec = j
             st.airspeed_m_s = 20.0
             a.send_state(st)  # two frames, one datagram
-        _drain_until(a, lambda out: len(out) >= 1 + k + burst, sink=got_a)
+        _drain_until(a, lambda out: len(out) >= k + burst, sink=got_a)
         _drain_until(b, lambda out: len(out) >= 2 * (k + burst), sink=got_b)
     times_a = [m.time_usec for m, s in got_a if m.get_type() == "DEBUG_FLOAT_ARRAY"]
     assert times_a == list(range(n_total))
-    states = [s.time_usec for m, s in got_b if s is not None]
+    states = [m.time_usec for m, s in got_b if s is not None]  # s is the reused buffer
     assert states == list(range(n_total))
     assert a.counters.seq_gaps == 0 and b.counters.seq_gaps == 0
     assert a.counters.rejected() == 0 and b.counters.rejected() == 0
@@ -170,7 +170,9 @@ def test_serial_link_over_a_pty():
 def _good_nbr(seq_mav, t):
     n = NeighbourState(seq_mav.srcSystem)
     n.time_usec = t
-    return encode_neighbour(n).pack(seq_mav)
+    frame = encode_neighbour(n).pack(seq_mav)
+    seq_mav.seq = (seq_mav.seq + 1) & 0xFF  # pack() alone does not advance it (send() does)
+    return frame
 
 
 def test_each_kind_of_bad_input_is_dropped_counted_and_the_next_good_message_comes_through():
@@ -234,8 +236,7 @@ def test_sequence_gaps_count_lost_messages():
         mav.seq = 255
         rx2 = open_link("udpin:127.0.0.1:0", sysid=250, compid=1)
         rx2.feed(_good_nbr(mav, 1))
-        mav.seq = 0
-        rx2.feed(_good_nbr(mav, 2))
+        rx2.feed(_good_nbr(mav, 2))  # seq 0
         assert rx2.counters.seq_gaps == 0
         rx2.close()
 

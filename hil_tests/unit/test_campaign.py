@@ -32,11 +32,14 @@ CONTROLLER_GAIN = {"proposed": 1.0, "backstepping": 1.7, "dob": 1.3}
 def stand_in(scenario, controller, run_dir):
     """A deterministic 'flight': metrics from the scenario's seeds, scale and initial errors.
 
-    disturbance.scale ≥ 50 diverges; scenario.seed = 13 under dob raises (a failed run)."""
+    disturbance.scale ≥ 50 diverges; scenario.seed = 13 under dob raises (a failed run);
+    scenario.seed = 66 kills its worker process."""
     delay = float(os.environ.get("CAMPAIGN_TEST_SLEEP_S", "0"))
     if delay:
         time.sleep(delay)
     seed = scenario.scenario.seed
+    if seed == 66:
+        os._exit(3)  # a worker that dies (as in a native crash): the pool breaks
     if seed == 13 and controller == "dob":
         raise RuntimeError("stand-in failure\nsecond line that must not reach the row")
     scale = scenario.disturbance.scale
@@ -273,6 +276,30 @@ seed = [12, 13]
     # The folder is self-contained: the spec and the scenario as they were.
     assert (out / "spec.toml").read_bytes() == spec.read_bytes()
     assert (out / "scenario.toml").read_text() == plan.scenario_text
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_run_that_kills_its_worker_is_failed_and_the_others_go_on(tmp_path, workers):
+    spec = write_spec(tmp_path, BASE + """
+[axes]
+seed = [1, 2, 66, 3, 4]
+""")
+    plan = campaign.load_plan(spec)
+    res = campaign.run_campaign(plan, tmp_path / "c", workers=workers, runner=stand_in,
+                                progress=False)
+    rows = campaign.read_rows(tmp_path / "c" / campaign.RESULTS_NAME)
+    assert len(rows) == 10 and len({r["run_id"] for r in rows}) == 10
+    for r in rows:
+        if r["point"]["seed"] == 66:
+            assert r["status"] == "failed" and r["reason"] == "worker process died"
+        else:
+            assert r["status"] == "ok", r
+    assert res.n_failed == 2
+
+
+def test_empty_range_table_is_an_empty_axis(tmp_path):
+    with pytest.raises(UserError, match="axes.seed.start"):
+        campaign.load_plan(write_spec(tmp_path, BASE + "[axes]\nseed = {}\n"))
 
 
 def test_out_dir_with_a_campaign_is_not_overwritten(tmp_path):

@@ -32,7 +32,7 @@ def test_sinusoid_has_no_offset_and_iae_two_over_pi():
     m = metrics_from_series(t, e, DT, 1.0, [7])["7"]["x"]
     assert m["offset"] == pytest.approx(0.25, abs=1e-6)
     assert m["max_fluctuation"] == pytest.approx(a + 0.25, abs=1e-3)
-    # ∫|A sin + c| over whole periods, c < A: (2/π)·A·T·(√(1−r²) + r·asin r)·… ≈ checked numerically
+    # reference: the same left Riemann sum computed directly
     ref = np.abs(a * np.sin(w * t) + 0.25).sum() * DT
     assert m["iae"] == pytest.approx(ref, rel=1e-12)
     assert m["iae"] == pytest.approx(2 * a / math.pi * 21.0, rel=0.02)

@@ -262,7 +262,7 @@ def _bad_file(tmp_path, old, new):
 
 CLI_CASES = [
     ("k1 = 100.0 ", 'k1 = "fast" ', "controller.k1", "a number"),
-    ("duration_s = 60.0", "duration_s = -3.0", "scenario.duration_s", "a value > 0"),
+    ("duration_s = 120.0", "duration_s = -3.0", "scenario.duration_s", "a value > 0"),
     ("reservoir = 1000", "reservoirs = 1000", "esn.reservoirs", "one of the fields"),
     ("offsets_m = [[0.0, 0.0, 0.0], ", "offsets_m = [", "formation.offsets_m",
      "3 rows of 3 numbers"),

@@ -1,0 +1,187 @@
+"""`formation fly` end to end over real processes and loopback sockets, then `formation replay`.
+
+One short flight of the default scenario (jsbsim-b: three JSBSim UAVs, lockstep) is flown once for
+the module with the real command; the tests read its run folder. A second flight is interrupted
+with SIGINT to check that nothing is left running and the folder is marked incomplete.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil_tests.conftest import formation_cmd, run_formation, wait_for
+
+pytestmark = pytest.mark.timeout(300)
+
+FLY_S = 3.0  # simulated seconds of the short flight
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    run = tmp_path_factory.mktemp("fly") / "run"
+    cp = run_formation(["fly", "--duration", str(FLY_S), "--set", "scenario.transient_s=1.0",
+                        "--run-dir", str(run), "--no-progress"], timeout_s=240)
+    return run, cp
+
+
+def test_short_flight_leaves_a_complete_run_folder(flight) -> None:
+    run, cp = flight
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    assert "Traceback" not in cp.stderr
+    status = json.loads((run / "status.json").read_text())
+    assert status["status"] == "complete" and status["reason"] is None
+    assert status["scenario"] == "jsbsim-b" and status["pacing"] == "lockstep"
+    for sysid in (1, 2, 3):
+        assert (run / f"sim-vehicle{sysid}.tlog").stat().st_size > 0
+        assert (run / f"firmware{sysid}_sim.tlog").stat().st_size > 0
+    for name in ("truth.npz", "metrics.json", "table.txt", "flight.acmi", "scenario.toml",
+                 "fig07_trajectories_proposed.png", "fig09_errors_proposed.png"):
+        assert (run / name).stat().st_size > 0, name
+    with np.load(run / "truth.npz") as z:
+        assert z["time_usec"][-1] == int(FLY_S * 1e6)
+        assert len(z["time_usec"]) == int(FLY_S * 1e6) // 2000 + 1
+    assert f"run folder: {run}" in cp.stdout
+
+
+def test_metrics_per_uav_and_axis_with_counters(flight) -> None:
+    run, _ = flight
+    doc = json.loads((run / "metrics.json").read_text())
+    m = doc["proposed"]
+    assert set(m) == {"1", "2", "3"}
+    for uav in m.values():
+        for axis in "xyz":
+            for name in ("iae", "max_fluctuation", "offset"):
+                assert isinstance(uav[axis][name], float) and uav[axis][name] >= 0.0
+            assert uav[axis]["max_fluctuation"] >= uav[axis]["offset"]
+    fly = doc["_fly"]
+    assert isinstance(fly["deadline_misses_total"], int)
+    for sysid in ("1", "2", "3"):
+        v = fly["vehicles"][sysid]
+        assert v["simulator_link"]["answers"] >= int(FLY_S * 1e6) // 2000
+        assert v["firmware"]["ticks"] > 0 and "misses" in v["firmware"]
+    # The error from the ground truth and the error the firmware computed itself agree to the
+    # float32 rounding of the state on the wire: the analysis pairs the right θ with each tick.
+    gap = doc["_runs"]["proposed"]["max_gap_truth_vs_firmware_error_m"]
+    assert gap is not None and gap < 1e-3
+
+
+def test_acmi_parses_and_matches_the_ground_truth(flight) -> None:
+    from sitl.geo import LocalFrame
+    from tools.acmi import parse_acmi
+    from tools.fly import load_record
+
+    run, _ = flight
+    acmi = parse_acmi(run / "flight.acmi")
+    assert acmi.globals["ReferenceTime"].endswith("Z")
+    assert np.all(np.diff(acmi.frame_times) > 0)
+    uavs = [o for o in acmi.objects.values() if o.props.get("Type") == "Air+FixedWing"]
+    assert sorted(o.props["Name"] for o in uavs) == ["UAV 1", "UAV 2", "UAV 3"]
+    assert [o.props["Name"] for o in acmi.objects.values()].count("virtual leader") == 1
+    rec = load_record(run)
+    frame = LocalFrame.from_origin(rec.scenario.origin)
+    row_of = {round(t, 6): k for k, t in enumerate(rec.t_s)}
+    checked = 0
+    for oid in (1, 2, 3):
+        i = rec.sysids.index(oid)
+        for t, lon, lat, alt, roll, pitch, yaw in acmi.objects[oid].track:
+            k = row_of[round(t, 6)]
+            x, y, z = frame.paper_from_geodetic(lat, lon, alt)
+            truth = rec.truth[k, i]
+            # 1e-7 degree of latitude is 1.1 cm: the file's resolution.
+            assert abs(x - truth[0]) < 0.02 and abs(y - truth[1]) < 0.02
+            assert abs(z - truth[2]) < 0.01
+            assert abs(roll - np.degrees(truth[rec.fields.index("roll_rad")])) <= 0.051
+            checked += 1
+    assert checked >= 3 * FLY_S * 10
+
+
+@pytest.mark.parametrize("sysid", [1, 2, 3])
+def test_replay_of_the_flight_reproduces_it_exactly(flight, sysid: int) -> None:
+    run, _ = flight
+    cp = run_formation(["replay", str(run / f"firmware{sysid}_sim.tlog")], timeout_s=120)
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    assert f"vehicle {sysid}: all " in cp.stdout and "reproduced exactly" in cp.stdout
+    n_logged = int(cp.stdout.split("all ", 1)[1].split()[0])
+    assert n_logged >= int(FLY_S * 1e6) // 2000
+
+
+def test_replay_with_a_changed_parameter_shows_both(flight) -> None:
+    run, _ = flight
+    cp = run_formation(["replay", str(run / "firmware1_sim.tlog"), "--param", "FORM_K2=0.5"],
+                       timeout_s=120)
+    assert cp.returncode == 0, cp.stderr
+    assert "controller.k2=0.5" in cp.stdout
+    assert "logged" in cp.stdout and "replayed" in cp.stdout and "IAE" in cp.stdout
+    assert "differs from actuator message" in cp.stdout  # the change changed the outputs
+
+
+def test_report_remakes_the_folder(flight, tmp_path) -> None:
+    import shutil
+
+    run, _ = flight
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    for name in ("metrics.json", "flight.acmi", "table.txt"):
+        (copy / name).unlink()
+    cp = run_formation(["report", str(copy), "--no-plots"], timeout_s=120)
+    assert cp.returncode == 0, cp.stderr
+    assert json.loads((copy / "metrics.json").read_text())["proposed"] == \
+        json.loads((run / "metrics.json").read_text())["proposed"]
+    assert (copy / "flight.acmi").read_text() == (run / "flight.acmi").read_text()
+    cp = run_formation(["compare", str(run), str(copy), "--out", str(tmp_path / "cmp")],
+                       timeout_s=120)
+    assert cp.returncode == 0, cp.stderr
+    assert (tmp_path / "cmp" / "compare.png").stat().st_size > 0
+    assert "run:proposed" in (tmp_path / "cmp" / "compare.txt").read_text()
+
+
+def _pids_mentioning(text: str) -> list[int]:
+    """Live processes whose command line mentions `text` (the run folder: ours only)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path) -> None:
+    run = tmp_path / "interrupted"
+    fly = procs.start(formation_cmd("fly", "--duration", "120", "--run-dir", str(run),
+                                    "--no-progress"), name="fly")
+    # Wait until the flight is under way: the firmwares are answering the simulator.
+    wait_for(lambda: (run / "sim-vehicle1.tlog").exists()
+             and (run / "sim-vehicle1.tlog").stat().st_size > 50_000, 120,
+             what="the flight to start")
+    children = [p for p in _pids_mentioning(str(run)) if p != fly.pid]
+    assert len(children) >= 4  # the simulator and three firmwares
+    fly.popen.send_signal(signal.SIGINT)  # to the fly process alone, as a terminal's Ctrl-C
+    rc = fly.wait(60)
+    assert rc == 130, fly.stderr()
+    assert "Traceback" not in fly.stderr()
+    deadline = time.monotonic() + 10
+    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _pids_mentioning(str(run)) == []
+    status = json.loads((run / "status.json").read_text())
+    assert status["status"] == "incomplete" and "interrupted" in status["reason"]
+    # What was recorded is kept: the tlogs and the ground truth of the part that was flown.
+    with np.load(run / "truth.npz") as z:
+        assert 0 < z["time_usec"][-1] < 120_000_000
+    for sysid in (1, 2, 3):
+        assert (run / f"sim-vehicle{sysid}.tlog").stat().st_size > 0
+    assert (run / "flight.acmi").exists() and (run / "metrics.json").exists()
+    assert "incomplete" in fly.stdout()
+    assert os.path.exists(run / "logs" / "sim.log")

@@ -1,0 +1,245 @@
+"""`formation sim` as a real process on real loopback sockets, answered by a minimal responder
+(`hil_tests.sim_responder`, one process for all vehicles): lockstep and real-time flights, the
+router, ground truth and tlogs, timeouts (hold and stop), signals, and bad input."""
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from firmware_py.scenario import SCENARIO_DIR
+from hil_tests.conftest import formation_cmd, run_formation, wait_for
+from sitl.backend import TRUTH_FIELDS
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _sim(procs, tmp_path, *args, scenario="jsbsim-b"):
+    ports = tmp_path / "ports.json"
+    summary = tmp_path / "summary.json"
+    cmd = formation_cmd("sim", "--scenario", scenario, "--base-port", "0", "--ports-file",
+                        str(ports), "--connect-timeout-s", "30", "--summary", str(summary), *args)
+    return procs.start(cmd, name="sim"), ports, summary
+
+
+def _responder(procs, ports, *args):
+    return procs.start([sys.executable, "-m", "hil_tests.sim_responder", "--ports-file",
+                        str(ports), *args], name="responder")
+
+
+def _finish(proc, timeout_s=90.0) -> int:
+    rc = proc.wait(timeout_s)
+    assert rc is not None, f"{proc.name} did not exit within {timeout_s} s:\n{proc.describe()}"
+    return rc
+
+
+def _one_line_error(stderr: str) -> str:
+    lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
+    assert "Traceback" not in stderr, stderr
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def test_lockstep_jsbsim_flight_runs_to_the_end_with_truth_tlogs_and_ports_file(procs, tmp_path):
+    truth = tmp_path / "truth.npz"
+    tlogs = tmp_path / "tlogs"
+    sim, ports, summary = _sim(procs, tmp_path, "--lockstep", "--duration-s", "2",
+                               "--truth", str(truth), "--tlog-dir", str(tlogs))
+    resp = _responder(procs, ports, "--throttle", "0.58")
+    assert _finish(sim) == 0, sim.describe()
+    doc = json.loads(ports.read_text())
+    assert sorted(doc["vehicles"]) == ["1", "2", "3"]
+    assert len(set(doc["vehicles"].values())) == 3
+    s = json.loads(summary.read_text())
+    assert s["status"] == 0 and s["ticks"] == 1000 and s["time_usec"] == 2_000_000
+    for v in s["counters"]["vehicles"].values():
+        assert v["answers"] == 1000  # every tick answered exactly once: lockstep
+        assert v["rejected_messages"] == v["clamped_values"] == v["timeouts"] == 0
+    d = np.load(truth)
+    assert d["state"].shape == (1001, 3, len(TRUTH_FIELDS))
+    assert d["time_usec"][0] == 0 and d["time_usec"][-1] == 2_000_000
+    assert np.all(np.diff(d["time_usec"]) == 2000)
+    # trimmed J3Cubs flying east at ~30 m/s at 1000 m: 2 s later ~60 m further east
+    y = d["state"][:, :, 1]
+    assert np.all(np.abs(y[-1] - y[0] - 60.0) < 4.0), y[-1] - y[0]
+    assert np.all(np.abs(d["state"][:, :, 2] - 1000.0) < 20.0)
+    for sysid in (1, 2, 3):
+        assert (tlogs / f"sim-vehicle{sysid}.tlog").stat().st_size > 1000
+    assert _finish(resp, 20) == 0
+
+
+def test_kinematic_backend_flies_behind_the_same_interface(procs, tmp_path):
+    truth = tmp_path / "truth.npz"
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "1",
+                               "--truth", str(truth), "--truth-every", "10", scenario="paper-b")
+    _responder(procs, ports)
+    assert _finish(sim) == 0, sim.describe()
+    d = np.load(truth)
+    assert d["state"].shape == (51, 3, len(TRUTH_FIELDS))
+    assert json.loads(str(d["meta"]))["backend"] == "kinematic"
+    # zero commands: φ_c = 0 and γ_c = 0 hold the heading; V = 30 m/s plus the wind
+    assert np.allclose(d["state"][:, :, 3], np.pi / 2)
+
+
+def test_router_forwards_neighbour_states_to_the_other_vehicles_and_to_the_gcs(procs, tmp_path):
+    from mavlink_bridge import open_link
+
+    with open_link("udpin:127.0.0.1:0", sysid=255, compid=190) as gcs:
+        sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s",
+                                   "0.5", "--gcs", f"udpout:127.0.0.1:{gcs.local_port}",
+                                   scenario="paper-b")
+        resp = _responder(procs, ports, "--nbr")
+        got = {}
+
+        def on(msg, obj):
+            if msg.get_msgId() == 350:
+                got[msg.get_srcSystem()] = got.get(msg.get_srcSystem(), 0) + 1
+
+        while sim.alive():
+            if gcs.wait(0.05):
+                gcs.poll(on)
+        gcs.poll(on)
+        assert _finish(sim) == 0, sim.describe()
+    assert _finish(resp, 20) == 0
+    # 250 ticks, one neighbour state per vehicle per tick, every one forwarded to the GCS
+    assert got == {1: 250, 2: 250, 3: 250}
+    # and each vehicle received the other two vehicles' states: 2 × 250 (the last tick's
+    # states ride with a next state that is never sent)
+    nbr_in = resp.stderr().split("nbr_in")[1]
+    counts = json.loads(nbr_in.strip())
+    assert all(498 <= c <= 500 for c in counts), counts
+
+
+@pytest.mark.parametrize("kind,counter", [("nan", "rejected_messages"),
+                                          ("range", "rejected_messages"),
+                                          ("clamp", "clamped_values")])
+def test_bad_actuator_values_are_counted_and_the_flight_goes_on(procs, tmp_path, kind, counter):
+    sim, ports, summary = _sim(procs, tmp_path, "--duration-s", "1.5")
+    _responder(procs, ports, "--throttle", "0.58", "--bad-sysid", "2", "--bad-kind", kind,
+               "--bad-from-s", "0.5")
+    assert _finish(sim) == 0, sim.describe()
+    v = json.loads(summary.read_text())["counters"]["vehicles"]
+    assert v["2"][counter] == 500  # every tick from 0.5 s to 1.5 s
+    assert v["1"][counter] == v["3"][counter] == 0
+    assert json.loads(summary.read_text())["ticks"] == 750
+    err = sim.stderr()
+    assert "vehicle 2:" in err and ("rejected" in err or "clamped" in err)
+    assert "Traceback" not in err
+
+
+def test_a_silent_vehicle_is_reported_and_its_command_held(procs, tmp_path):
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "2",
+                               "--param", "sitl.vehicle_timeout_ms=300",
+                               "--param", "sitl.on_timeout=hold", scenario="paper-b")
+    _responder(procs, ports, "--silent-sysid", "3", "--silent-from-s", "0.5")
+    assert _finish(sim) == 0, sim.describe()
+    s = json.loads(summary.read_text())
+    assert s["ticks"] == 1000
+    v = s["counters"]["vehicles"]
+    assert v["3"]["timeouts"] == 1 and v["3"]["answers"] == 250
+    assert v["1"]["answers"] == 1000 and v["1"]["timeouts"] == 0
+    assert "vehicle 3 did not answer within 300 ms" in sim.stderr()
+
+
+def test_a_silent_vehicle_stops_the_flight_when_asked(procs, tmp_path):
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "5",
+                               "--param", "sitl.vehicle_timeout_ms=300",
+                               "--param", "sitl.on_timeout=stop", scenario="paper-b")
+    _responder(procs, ports, "--silent-sysid", "2", "--silent-from-s", "0.5")
+    assert _finish(sim) == 1, sim.describe()
+    s = json.loads(summary.read_text())
+    assert s["status"] == 1 and "vehicle 2 did not answer within 300 ms" in s["reason"]
+    assert s["ticks"] == 250
+    assert "Traceback" not in sim.stderr()
+
+
+def test_realtime_flight_holds_wall_time_and_counts_late_ticks(procs, tmp_path):
+    sim, ports, summary = _sim(procs, tmp_path, "--realtime", "--backend", "kinematic",
+                               "--duration-s", "1", scenario="paper-b")
+    _responder(procs, ports)
+    assert _finish(sim) == 0, sim.describe()
+    s = json.loads(summary.read_text())
+    rt = s["counters"]["realtime"]
+    assert s["ticks"] == 500 and rt["ticks"] == 501  # tick 0 and 500 deadlines
+    assert s["wall_s"] >= 0.998  # never faster than real time: absolute deadlines
+    assert 0 <= rt["late_ticks"] <= rt["ticks"] and rt["worst_late_us"] >= 0.0
+    assert all(v["answers"] > 400 for v in s["counters"]["vehicles"].values())
+
+
+def test_sigterm_while_waiting_for_heartbeats_is_a_clean_exit(procs, tmp_path):
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", scenario="paper-b")
+    wait_for(ports.exists, 30, what="ports file")
+    sim.signal(signal.SIGTERM)
+    assert _finish(sim, 20) == 143
+    assert "Traceback" not in sim.stderr()
+    assert "SIGTERM" in json.loads(summary.read_text())["reason"]
+
+
+def test_sigint_during_a_flight_writes_the_truth_and_exits_130(procs, tmp_path):
+    truth = tmp_path / "truth.npz"
+    sim, ports, summary = _sim(procs, tmp_path, "--duration-s", "600", "--truth", str(truth))
+    _responder(procs, ports, "--throttle", "0.58")
+    wait_for(lambda: "waiting for heartbeats" in sim.stderr(), 30, what="sim start")
+    import time
+
+    time.sleep(1.5)
+    sim.signal(signal.SIGINT)
+    assert _finish(sim, 20) == 130
+    d = np.load(truth)
+    assert d["state"].shape[0] > 10 and d["state"].shape[0] == json.loads(
+        summary.read_text())["ticks"] + 1
+    assert "Traceback" not in sim.stderr()
+
+
+def test_no_heartbeat_within_the_connect_timeout_is_one_line(tmp_path):
+    r = run_formation(["sim", "--scenario", "paper-b", "--backend", "kinematic", "--base-port",
+                       "0", "--connect-timeout-s", "0.5", "-q"], timeout_s=60)
+    assert r.returncode == 2
+    line = _one_line_error(r.stderr)
+    assert "no HEARTBEAT from vehicle(s) 1, 2, 3 within 0.5 s" in line
+
+
+def test_a_port_already_in_use_is_one_line(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        r = run_formation(["sim", "--scenario", "paper-b", "--backend", "kinematic",
+                           "--base-port", str(port), "--connect-timeout-s", "1", "-q"],
+                          timeout_s=60)
+    assert r.returncode == 2
+    line = _one_line_error(r.stderr)
+    assert f"127.0.0.1:{port}" in line and "in use" in line and "vehicle 1" in line
+
+
+def test_unknown_aircraft_is_one_line(tmp_path):
+    r = run_formation(["sim", "--scenario", "jsbsim-b", "--param", "jsbsim.aircraft=Nope",
+                       "--base-port", "0", "--connect-timeout-s", "1", "-q"], timeout_s=60)
+    assert r.returncode == 2
+    assert "unknown JSBSim aircraft 'Nope'" in _one_line_error(r.stderr)
+
+
+def test_a_scenario_the_aircraft_cannot_fly_is_one_line(tmp_path):
+    text = (SCENARIO_DIR / "jsbsim-a.toml").read_text()
+    doc = tomllib.loads(text)
+    bad = tmp_path / "steep.toml"
+    # the paper's own descent, γ0 = −atan(2/3) = −33.7°: far beyond a J3Cub's glide
+    bad.write_text(text.replace("gamma_rad = -0.04330636", "gamma_rad = -0.5880026035475675"))
+    assert doc["vehicle"][0]["gamma_rad"] == pytest.approx(-0.04330636)
+    r = run_formation(["sim", "--scenario", str(bad), "--base-port", "0",
+                       "--connect-timeout-s", "1", "-q"], timeout_s=60)
+    assert r.returncode == 2
+    line = _one_line_error(r.stderr)
+    assert "vehicle 1" in line and "trim failed" in line
+    assert "Trim" not in r.stdout and "trimmable" not in r.stdout
+
+
+def test_bad_physics_rate_is_refused_by_the_scenario_check(tmp_path):
+    r = run_formation(["sim", "--scenario", "jsbsim-b", "--param", "jsbsim.physics_hz=700",
+                       "--base-port", "0", "--connect-timeout-s", "1", "-q"], timeout_s=60)
+    assert r.returncode == 2
+    assert "whole multiple" in _one_line_error(r.stderr)

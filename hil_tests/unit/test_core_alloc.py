@@ -1,0 +1,165 @@
+"""update() allocates no numpy array memory: 10,000 ticks at reservoir 100, a shorter run at 1000.
+
+Three detectors, each shown to catch a deliberately allocating variant:
+* live: after warm-up, no numpy data block (tracemalloc domain np.lib.tracemalloc_domain) that is
+  still alive was allocated from inside update() (a buffer replaced each tick, a growing list);
+* growth: the numpy-domain memory does not grow over the run;
+* transient: for a few ticks, an opcode-level trace snapshots the numpy domain between every
+  bytecode executed in firmware_py/core and records any moment where a numpy block exists that
+  did not exist at the start of the tick (temporaries such as `buf[:] = a + b`).
+"""
+import sys
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from firmware_py.core.formation import ControlOutput, FormationController
+from _core_scenarios import own_state, paper_b
+
+DOMAIN = np.lib.tracemalloc_domain
+CORE = "firmware_py/core/"
+
+
+class _Rig:
+    """One controller fed a slowly moving own state and fixed neighbours (no model needed)."""
+
+    def __init__(self, ctrl_cls=FormationController, reservoir=100, kind="proposed"):
+        sc = paper_b(reservoir)
+        self.c = ctrl_cls(sc, 0, kind)
+        self.out = ControlOutput()
+        self.own = own_state(sc, 0)
+        self.nbr = np.zeros((3, 4, 3))
+        self.nbr[1, 0] = [1.0, -2.0, 0.5]
+        self.nbr[2, 1] = [0.3, 0.1, -0.2]
+        self.valid = np.array([False, True, True])
+        self.adj = np.array([0.0, 1.0, 1.0])
+        self.k = 0
+
+    def tick(self):
+        self.own[1] += 0.06  # ~30 m/s east
+        rc = self.c.update(self.k * 2000, self.own, self.nbr, self.valid, self.adj, self.out)
+        self.k += 1
+        assert rc == 0
+        return rc
+
+
+def _numpy_blocks(snapshot):
+    return [t for t in snapshot.traces if t.domain == DOMAIN]
+
+
+def _from_update(trace):
+    """Allocated inside the controller's tick (not in __init__/reset)."""
+    frames = [(f.filename, f.lineno) for f in trace.traceback]
+    in_core = any(CORE in fn for fn, _ in frames)
+    return in_core
+
+
+def live_and_growth(rig, n_ticks):
+    for _ in range(20):
+        rig.tick()  # warm-up: lazily created objects (none expected) settle
+    tracemalloc.start(25)
+    try:
+        base = sum(t.size for t in _numpy_blocks(tracemalloc.take_snapshot()))
+        for _ in range(n_ticks):
+            rig.tick()
+        snap = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    blocks = _numpy_blocks(snap)
+    live = [b for b in blocks if _from_update(b)]
+    growth = sum(b.size for b in blocks) - base
+    return live, growth
+
+
+def transient_sites(rig, n_ticks=3):
+    """(file, line) of every bytecode in firmware_py/core at which a new numpy block was alive."""
+    for _ in range(20):
+        rig.tick()
+    sites = set()
+    tracemalloc.start(1)
+    try:
+        def local(frame, event, arg):
+            if event == "opcode":
+                snap = tracemalloc.take_snapshot()
+                if any(t.domain == DOMAIN for t in snap.traces):
+                    sites.add((frame.f_code.co_filename.split("/")[-1], frame.f_lineno))
+            return local
+
+        def glob(frame, event, arg):
+            if CORE in frame.f_code.co_filename:
+                frame.f_trace_opcodes = True
+                return local
+            return None
+
+        for _ in range(n_ticks):
+            tracemalloc.clear_traces()  # only blocks allocated during this tick are traced
+            sys.settrace(glob)
+            try:
+                rig.tick()
+            finally:
+                sys.settrace(None)
+    finally:
+        tracemalloc.stop()
+    return sites
+
+
+# ---- deliberately allocating variants (the detectors must catch them)
+class _ReplacesBuffer(FormationController):
+    def update(self, *a):
+        rc = super().update(*a)
+        self.fid_star = self.fid_star * 1.0  # a new array each tick, the old one freed
+        return rc
+
+
+class _Temporary(FormationController):
+    def update(self, *a):
+        rc = super().update(*a)
+        self.ff_filt[:] = self.ff_filt + 0.0  # a temporary each tick
+        return rc
+
+
+class _Grows(FormationController):
+    hist: list
+
+    def update(self, *a):
+        rc = super().update(*a)
+        self.__dict__.setdefault("hist", []).append(self.I.copy())
+        return rc
+
+
+def test_no_numpy_allocation_10000_ticks_reservoir_100():
+    live, growth = live_and_growth(_Rig(reservoir=100), 10_000)
+    assert live == [], [str(b.traceback) for b in live[:3]]
+    assert growth == 0
+
+
+def test_no_numpy_allocation_reservoir_1000():
+    live, growth = live_and_growth(_Rig(reservoir=1000), 500)
+    assert live == [] and growth == 0
+
+
+@pytest.mark.parametrize("kind", ["proposed", "backstepping", "dob"])
+def test_no_transient_numpy_blocks(kind):
+    assert transient_sites(_Rig(reservoir=100, kind=kind)) == set()
+
+
+def test_detectors_catch_allocating_variants():
+    live, _ = live_and_growth(_Rig(_ReplacesBuffer), 200)
+    assert live, "a buffer replaced every tick must be seen as a live block from update()"
+    live, growth = live_and_growth(_Rig(_Grows), 200)
+    assert live and growth >= 200 * 48
+    sites = transient_sites(_Rig(_Temporary))
+    assert any(f == "test_core_alloc.py" for f, _ in sites) is False  # only core frames traced
+    # the temporary is created in a test-module subclass: trace it as core by naming
+    assert transient_sites_in(_Rig(_Temporary), __file__)
+
+
+def transient_sites_in(rig, filename):
+    global CORE
+    old = CORE
+    CORE = filename.split("/")[-1]
+    try:
+        return transient_sites(rig)
+    finally:
+        CORE = old

@@ -1,0 +1,66 @@
+"""Leader paths: analytic p0', p0'' against finite differences, including across the kink."""
+import numpy as np
+import pytest
+
+from firmware_py.core.paths import make_path
+from firmware_py.scenario import PATH_PARAMS
+
+
+def _defaults(name):
+    return {k: f.default for k, f in PATH_PARAMS[name].items()}
+
+
+def _fd_check(path, thetas, h=1e-5, tol=1e-5):
+    p = np.zeros(3); dp = np.zeros(3); ddp = np.zeros(3)
+    for th in thetas:
+        path.eval_into(th, p, dp, ddp)
+        pp, dpp, _ = path.derivatives(th + h)
+        pm, dpm, _ = path.derivatives(th - h)
+        np.testing.assert_allclose(p, path.position(th))
+        scale = 1.0 + np.abs(dp).max()
+        assert np.abs((pp - pm) / (2 * h) - dp).max() < tol * scale, th
+        scale2 = 1.0 + np.abs(ddp).max()
+        assert np.abs((dpp - dpm) / (2 * h) - ddp).max() < tol * 10 * scale2, th
+
+
+@pytest.mark.parametrize("name", list(PATH_PARAMS))
+def test_derivatives_match_finite_differences(name):
+    path = make_path(name, _defaults(name))
+    _fd_check(path, np.linspace(-3.0, 9.0, 97))
+
+
+def test_kink_is_c2_and_level_altitude_exact():
+    prm = _defaults("paper_a_descent")
+    path = make_path("paper_a_descent", prm)
+    tk, b = prm["theta_kink_rad"], prm["kink_blend_rad"]
+    # derivatives right inside and across the blend edges and the kink itself
+    _fd_check(path, [tk - b - 1e-3, tk - b + 1e-3, tk - 0.2, tk, tk + 0.2, tk + b - 1e-3,
+                     tk + b + 1e-3], h=1e-6, tol=1e-4)
+    # continuity of p, p', p'' at the blend edges (C2): one-sided values agree
+    for edge in (tk - b, tk + b):
+        lo = path.derivatives(edge - 1e-9)
+        hi = path.derivatives(edge + 1e-9)
+        for a, c in zip(lo, hi):
+            np.testing.assert_allclose(a, c, atol=1e-6)
+    # before the blend: the paper's descent; after: level at z0 - descent * theta_kink
+    p = path.position(1.0)
+    assert p[2] == pytest.approx(prm["z0_m"] - prm["descent_m_per_rad"] * 1.0)
+    p = path.position(tk + b + 2.0)
+    assert p[2] == pytest.approx(prm["z0_m"] - prm["descent_m_per_rad"] * tk)
+    # p'' is bounded by descent/(2b)·max S' = descent·15/(16 b): no Dirac left
+    ddz = max(abs(path.derivatives(t)[2][2]) for t in np.linspace(tk - b, tk + b, 201))
+    assert ddz <= prm["descent_m_per_rad"] * 15.0 / (16.0 * b) + 1e-9
+
+
+def test_lissajous_tangent_scale():
+    path = make_path("paper_b_lissajous", _defaults("paper_b_lissajous"))
+    _, dp, _ = path.derivatives(0.0)
+    assert dp[1] == pytest.approx(3000.0)  # the ~3000 m/rad that makes P_tau badly scaled
+
+
+def test_unknown_path_and_zero_direction_are_refused():
+    with pytest.raises(ValueError, match="unknown leader path"):
+        make_path("nope", {})
+    prm = _defaults("line"); prm.update(dx=0.0, dy=0.0, dz=0.0)
+    with pytest.raises(ValueError, match="direction"):
+        make_path("line", prm)

@@ -1,0 +1,99 @@
+"""`formation replay LOG.tlog`: re-execute a logged flight through a fresh firmware, or play it back.
+
+    formation replay LOG.tlog [--sysid N] [--param NAME=VALUE …] [--scenario FILE]
+    formation replay LOG.tlog --to URL [--speed X] [--seconds S]
+
+Re-execution (default): the simulator-to-firmware messages of one vehicle are fed, in order and
+on the log's clock, to a fresh firmware with the logged parameters (the run folder's scenario and
+the log's PARAM_SETs), at full speed; its actuator messages are compared with the logged ones.
+With no --param every one must be reproduced exactly (exit 0), else the first differing tick is
+named (exit 1). With --param NAME=VALUE (a MAVLink id such as FORM_K1, or a scenario field such
+as esn.sigma) the new outputs' differences and the tracking-error metrics are shown beside the
+logged ones. Use the firmware's own log (`firmwareN_sim.tlog`) for an exact re-execution: it holds
+what the firmware received, in the order and at the time it did.
+
+Playback (--to): the log's messages go to a ground station at X times real time, with their
+original spacing. A damaged log is replayed as far as it can be, then one line names the byte
+offset and the reason (exit 1).
+"""
+from __future__ import annotations
+
+import sys
+
+from tools.errors import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("replay", help="re-execute a .tlog through a fresh firmware, or play it back",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("log", metavar="LOG.tlog", help="a .tlog (ideally a run folder's firmwareN_sim.tlog)")
+    p.add_argument("--sysid", type=int, default=None, metavar="N",
+                   help="the vehicle to re-execute (default: the log's only one)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="change a parameter for the re-execution; repeatable")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="the flight's scenario (default: scenario.toml of the log's run folder)")
+    p.add_argument("--to", default=None, metavar="URL",
+                   help="play the log back to this link (e.g. udpout:127.0.0.1:14550)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="playback speed, times real time (default 1)")
+    p.add_argument("--seconds", type=float, default=None, metavar="S",
+                   help="playback: only the first S seconds of the log")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the result as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from tools.replay import (comparison_table, find_scenario, param_overrides, pick_vehicle,
+                              playback, read_log, reexecute)
+
+    if not (args.speed > 0 and args.speed < 1e6):
+        raise UserError(f"--speed {args.speed}: expected a positive number")
+    log = read_log(args.log)
+    doc: dict = {"log": str(log.path), "records": log.records, "decoded": log.decoded,
+                 "undecoded": sum(log.undecoded.values()), "log_error": log.error_line()}
+    status = 0
+    if args.to is not None:
+        if args.param:
+            raise UserError("--param is for re-execution; it cannot change a playback")
+        res = playback(log, args.to, args.speed, max_s=args.seconds)
+        print(f"formation replay: sent {res.sent} messages spanning {res.log_span_s:.3f} s of the "
+              f"log in {res.wall_s:.3f} s ({args.speed:g}x); worst lateness "
+              f"{res.worst_late_s * 1e3:.1f} ms"
+              + (f"; {sum(log.undecoded.values())} frames of other dialects not sent"
+                 if log.undecoded else ""))
+        doc["playback"] = res.__dict__
+    else:
+        sysid = None
+        try:
+            sysid = pick_vehicle(log, args.sysid)
+        except UserError:
+            if log.error_line():  # nothing replayable, and the log is damaged: say both
+                print(f"formation replay: {log.error_line()}", file=sys.stderr)
+            raise
+        sc = find_scenario(log.path, args.scenario)
+        overrides = param_overrides(args.param)
+        rep = reexecute(log, sysid, sc, overrides=overrides)
+        print(f"formation replay: {rep.states_fed} states of vehicle {sysid} fed "
+              f"({rep.timer_ticks} timer ticks) in {rep.wall_s:.2f} s")
+        if overrides:
+            print("with " + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ":")
+            print(comparison_table(rep))
+            print(rep.verdict().replace("DIFFERS", "differs", 1))
+        else:
+            print(rep.verdict())
+            if not rep.exact:
+                status = 1
+        doc.update({"sysid": sysid, "states_fed": rep.states_fed, "exact": rep.exact,
+                    "first_diff": rep.first_diff, "logged": len(rep.logged),
+                    "replayed": len(rep.replayed), "verdict": rep.verdict(),
+                    "overrides": overrides})
+    if args.json:
+        import json
+        from pathlib import Path
+
+        Path(args.json).write_text(json.dumps(doc, indent=1, default=str) + "\n")
+    if log.error_line():
+        print(f"formation replay: {log.error_line()}", file=sys.stderr)
+        return 1
+    return status

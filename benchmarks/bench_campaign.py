@@ -37,18 +37,26 @@ seed = {{start = 1, stop = {seeds}, step = 1}}
 """
 
 
-def measure(spec: Path, workdir: Path, label: str, **kw) -> tuple[float, float]:
+CPU_PER_RUN: list[float] = []
+
+
+def measure(spec: Path, workdir: Path, label: str, workers: int = 2, **kw) -> tuple[float, float]:
     plan = campaign.load_plan(spec)
     t0 = time.perf_counter()
-    res = campaign.run_campaign(plan, workdir / label, progress=False, **kw)
+    res = campaign.run_campaign(plan, workdir / label, progress=False, workers=workers, **kw)
     wall = time.perf_counter() - t0
     rows = campaign.read_rows(workdir / label / campaign.RESULTS_NAME)
     per_run = sum(r["wall_s"] or 0.0 for r in rows) / max(1, len(rows))
+    cpu = sum(r["cpu_s"] or 0.0 for r in rows)
+    CPU_PER_RUN.append(cpu / max(1, len(rows)))
     n = len(res.executed)
     rate = n / wall * 60.0
     bad = res.n_failed + res.n_diverged
+    # The share of `workers` cores the runs got: < 100 % when other jobs share the machine.
+    share = cpu / (wall * workers) * 100.0
     print(f"{label:>12}: {n} runs in {wall:6.1f} s = {rate:6.1f} runs/min; per-run "
-          f"{per_run:5.2f} s in a worker" + (f"; {bad} failed or diverged" if bad else ""))
+          f"{per_run:5.2f} s wall, {cpu / max(1, n):5.2f} s CPU in a worker; the runs got "
+          f"{share:3.0f} % of {workers} core(s)" + (f"; {bad} failed or diverged" if bad else ""))
     return rate, per_run
 
 
@@ -92,10 +100,14 @@ def main() -> int:
                                                processes=True, host="127.0.0.1",
                                                dashboard_address=None)
             try:
-                rd, _ = measure(spec, tmp, "dask 2", scheduler=cluster.scheduler_address)
+                rd, _ = measure(spec, tmp, "dask 2", workers=2,
+                                scheduler=cluster.scheduler_address)
             finally:
                 cluster.close()
             print(f"dask LocalCluster(2) / local pool(2): × {rd / r2:.2f}")
+    cpu = sorted(CPU_PER_RUN)[len(CPU_PER_RUN) // 2]
+    print(f"CPU per run (median over the rounds): {cpu:.2f} s → ceiling on idle cores: "
+          f"{60.0 / cpu:.0f} runs/min per core, {2 * 60.0 / cpu:.0f} with 2")
     return 0
 
 

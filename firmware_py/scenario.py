@@ -176,9 +176,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "inner_loop": {
         # Defaults: tuned on JSBSim's J3Cub at 30 m/s, 500 m, with the (64) gusts (docs/firmware.md).
-        "roll_kp": _nonneg(12.0),
-        "roll_ki": _nonneg(0.2),
-        "roll_kd": _nonneg(0.2),
+        "roll_kp": _nonneg(30.0),
+        "roll_ki": _nonneg(0.5),
+        "roll_kd": _nonneg(0.5),
         "pitch_kp": _nonneg(8.0),
         "pitch_ki": _nonneg(1.0),
         "pitch_kd": _nonneg(0.1),

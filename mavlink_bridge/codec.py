@@ -233,11 +233,9 @@ def encode_telemetry(t: FormationTelemetry):
 # ---------------------------------------------------------------------------------------------
 
 def _all_finite(values) -> bool:
-    isf = math.isfinite
-    for v in values:
-        if not isf(v):
-            return False
-    return True
+    # One C-level pass: NaN and ±Inf propagate through a sum; wire values are float32 (≤ 3.4e38),
+    # so a sum of ≤ 58 of them cannot overflow a float64.
+    return math.isfinite(sum(values))
 
 
 def decode_local_position_into(msg, s: VehicleState):

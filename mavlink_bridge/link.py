@@ -1,7 +1,8 @@
 """A MAVLink 2 link opened from a URL: transport, framing, checks, counters, .tlog, signing.
 
-The receive path is this module's own frame scanner (struct + fastcrc) in front of pymavlink's
-`MAVLink.decode`, because pymavlink's `parse_buffer` raises on some bad input, keeps partial
+The receive path is this module's own frame scanner (struct + fastcrc) in front of a message
+builder equivalent to pymavlink's `MAVLink.decode` (`frames.decode_frame`, 2× cheaper), because
+pymavlink's `parse_buffer` raises on some bad input, keeps partial
 frames across UDP datagrams (so one truncated datagram corrupts the next good one), and cannot say
 *why* a frame was refused. Each UDP datagram is parsed on its own: MAVLink over UDP never splits a
 frame across datagrams, so leftover bytes are a truncated frame, counted and discarded.
@@ -12,10 +13,9 @@ The send path packs the project's typed messages straight from `codec`'s wire-or
 """
 from __future__ import annotations
 
-import errno
 import hashlib
 import os
-import selectors
+import select
 import socket
 import struct
 import time
@@ -26,8 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from tools.errors import UserError
 
 from . import codec
-from .frames import (CLASSES, CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2,
-                     NAMES, SIG_LEN, crc_with_extra)
+from .frames import (CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2,
+                     NAMES, SIG_LEN, crc_with_extra, decode_frame)
 from .signing import load_key, signing_timestamp_now
 from .structs import ActuatorCommand, FormationTelemetry, NeighbourState, VehicleState
 from .tlog import TlogWriter
@@ -36,6 +36,7 @@ RX_BUF_BYTES = 65536
 SOCK_BUF_BYTES = 4 * 1024 * 1024  # asks for 4 MiB; Linux caps it at net.core.rmem_max
 MAX_DATAGRAM_BYTES = 1400  # flush a held batch before it would exceed a typical MTU
 MAX_BACKLOG_BYTES = 1 << 20  # stream links: unsent bytes kept while the peer is slow
+MAX_READS_PER_POLL = 4096  # datagrams / stream reads drained by one poll at most
 _SIG_WINDOW = 6000 * 1000  # a new signing stream may be ≤ 1 min (10 µs units) behind us
 
 DROP_REASONS = ("bad_signature", "unknown_sender", codec.DROP_OUT_OF_RANGE,
@@ -134,7 +135,7 @@ class _Udp:
         """Drain every waiting datagram into the parser; returns the number read."""
         sock, rbuf, n_dgrams = self.sock, self.rbuf, 0
         recvfrom_into = sock.recvfrom_into
-        while True:
+        while n_dgrams < MAX_READS_PER_POLL:  # a flooding peer cannot keep poll from returning
             try:
                 n, addr = recvfrom_into(rbuf)
             except (BlockingIOError, InterruptedError):
@@ -147,6 +148,7 @@ class _Udp:
             if self.kind == "udpin":
                 self.peer = addr
             link._ingest_datagram(rbuf, n)
+        return n_dgrams
 
     def write(self, data, counters) -> bool:
         try:
@@ -263,7 +265,7 @@ class _Stream:
                 continue
             if c.backlog:
                 self._flush_backlog(c, link.counters)
-            while True:
+            for _ in range(MAX_READS_PER_POLL):
                 try:
                     data = c.recv(RX_BUF_BYTES)
                 except (BlockingIOError, InterruptedError):
@@ -370,7 +372,6 @@ class Link:
             self.mav.signing.timestamp = signing_timestamp_now()
             self.mav.signing.sign_outgoing = True
         self._stream_ts: dict = {}  # (link_id, sysid, compid) → last accepted signing timestamp
-        self._rx = mavlink.MAVLink(None)  # decode only: no signing state, CRC checked before
         self._last_seq: dict = {}  # (sysid << 8 | compid) → last sequence number
         self._out = bytearray()
         self._hold = 0
@@ -546,13 +547,14 @@ class Link:
 
     def wait(self, timeout_s: float) -> bool:
         """Block until something is readable or `timeout_s` passes; True when readable."""
-        sel = selectors.DefaultSelector()
+        fds = self.fds()
+        if not fds:
+            time.sleep(max(0.0, timeout_s))
+            return False
         try:
-            for fd in self.fds():
-                sel.register(fd, selectors.EVENT_READ)
-            return bool(sel.select(timeout_s))
-        finally:
-            sel.close()
+            return bool(select.select(fds, (), (), max(0.0, timeout_s))[0])
+        except (OSError, ValueError):  # closed meanwhile
+            return False
 
     def feed(self, data: bytes, handler=None) -> int:
         """Parse `data` as one received datagram (tests, fuzzing, replay); same checks as poll."""
@@ -629,7 +631,7 @@ class Link:
                 return n
             _, plen, seq, sysid, compid, msgid = _unpack_hdr_v1(buf, i)
             hdr = HDR_V1
-            signed = 0
+            signed = incompat = 0
             flen = HDR_V1 + plen + 2
         if flen > avail:
             if stream:
@@ -659,7 +661,8 @@ class Link:
             c.seq_gaps += (seq - last - 1) & 0xFF
         self._last_seq[key] = seq
         try:
-            msg = self._rx.decode(frame)
+            msg = decode_frame(frame, hdr, plen, msgid, seq, sysid, compid,
+                               incompat if hdr == HDR_V2 else 0, 0)
         except Exception:  # pymavlink refusing a frame we passed (e.g. a bad string field)
             c.parse_errors += 1
             return nxt

@@ -32,7 +32,7 @@ class Router:
         self.forwarded = 0
         self.no_route = 0
         self._sel = selectors.DefaultSelector()
-        self._dirty: dict = {}
+        self._bcast: dict = {}  # msgid → links whose filter admits it
         self._always_poll: list = []
 
     def add_link(self, link, *, name=None, broadcast_msgids=None) -> None:
@@ -40,6 +40,7 @@ class Router:
         self.links.append(link)
         self._filters[id(link)] = None if broadcast_msgids is None else frozenset(broadcast_msgids)
         self._names[id(link)] = name or link.url
+        self._bcast.clear()
         if link.kind == "tcpin":  # its fds change as clients come and go
             self._always_poll.append(link)
         else:
@@ -49,18 +50,28 @@ class Router:
     def close(self) -> None:
         self._sel.close()
 
+    def _outputs_for(self, mid):
+        """The links a broadcast of `mid` goes to (before removing the source), cached per id."""
+        outs = tuple(ln for ln in self.links
+                     if self._filters[id(ln)] is None or mid in self._filters[id(ln)])
+        self._bcast[mid] = outs
+        return outs
+
     def route(self, src, msg) -> int:
-        """Forward `msg`, received on link `src`; returns how many links it was queued to."""
-        mid = msg.get_msgId()
-        sysid = msg.get_srcSystem()
-        compid = msg.get_srcComponent()
+        """Forward `msg`, received on link `src`; returns how many links it was queued to.
+
+        The frames are queued on the output links (`flush()` or the output's own next send
+        sends them)."""
+        hdr = msg._header
+        mid = hdr.msgId
+        sysid = hdr.srcSystem
         links = self.seen_sys.get(sysid)
         if links is None:
             links = self.seen_sys[sysid] = set()
         if src not in links:
             links.add(src)
-        self.seen_comp[(sysid, compid)] = src
-        frame = msg.get_msgbuf()
+        self.seen_comp[(sysid, hdr.srcComponent)] = src
+        frame = msg._msgbuf
         n = 0
         tsys = msg.target_system if _TARGETED.get(mid) else 0
         if tsys:
@@ -69,28 +80,25 @@ class Router:
             outs = (dst,) if dst is not None else self.seen_sys.get(tsys, ())
             for out in outs:
                 if out is not src:
-                    out.send_raw(frame, mid, flush=False)
-                    self._dirty[id(out)] = out
+                    out._queue(frame, mid, False)
                     n += 1
             if n == 0:
                 self.no_route += 1
         else:
-            filters = self._filters
-            for out in self.links:
-                if out is src:
-                    continue
-                f = filters[id(out)]
-                if f is None or mid in f:
-                    out.send_raw(frame, mid, flush=False)
-                    self._dirty[id(out)] = out
+            outs = self._bcast.get(mid)
+            if outs is None:
+                outs = self._outputs_for(mid)
+            for out in outs:
+                if out is not src:
+                    out._queue(frame, mid, False)
                     n += 1
         self.forwarded += n
         return n
 
     def flush(self) -> None:
-        for out in self._dirty.values():
-            out.flush()
-        self._dirty.clear()
+        for out in self.links:
+            if out._out:
+                out.flush()
 
     def poll(self, handler=None, timeout_s: float = 0.0) -> int:
         """Wait up to `timeout_s` for input, drain every readable link, route each message, then

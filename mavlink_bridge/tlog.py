@@ -10,11 +10,10 @@ import os
 import struct
 import time
 
-from pymavlink.dialects.v20 import common as mavlink
-
 from tools.errors import UserError
 
-from .frames import CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN, crc_with_extra
+from .frames import (CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN,
+                     crc_with_extra, decode_frame)
 
 _TS = struct.Struct(">Q")
 _MAX_ERRORS_KEPT = 100
@@ -100,6 +99,9 @@ class TlogReader:
         self.end_offset = 0
         self.stop_reason = None
         self.size = len(self._data)
+        # Called as on_undecoded(t_us, frame, msgid), in file order, for each CRC-valid frame of a
+        # dialect other than common (which the iteration does not yield).
+        self.on_undecoded = None
 
     def _error(self, offset: int, reason: str) -> None:
         self.n_errors += 1
@@ -161,7 +163,6 @@ class TlogReader:
     def __iter__(self):
         data = self._data
         n = len(data)
-        mav = mavlink.MAVLink(None)
         o = 0
         last_ts = None
         while o < n:
@@ -206,10 +207,17 @@ class TlogReader:
             if msgid not in CRC_EXTRA:
                 name = _foreign_dialect()[1].get(msgid, msgid)
                 self.undecoded[name] = self.undecoded.get(name, 0) + 1
+                if self.on_undecoded is not None:  # e.g. playback, which forwards every frame
+                    self.on_undecoded(ts, bytes(data[p:p + flen]), msgid)
                 o += 8 + flen
                 continue
             try:
-                msg = mav.decode(bytearray(data[p:p + flen]))
+                frame = bytearray(data[p:p + flen])
+                msg = decode_frame(frame, hdr, plen, msgid, frame[4] if hdr == HDR_V2 else frame[2],
+                                   frame[5] if hdr == HDR_V2 else frame[3],
+                                   frame[6] if hdr == HDR_V2 else frame[4],
+                                   frame[2] if hdr == HDR_V2 else 0,
+                                   frame[3] if hdr == HDR_V2 else 0)
             except Exception as e:  # a frame pymavlink refuses although its CRC is right
                 self._error(o, f"undecodable message id {msgid}: {e}")
                 o += 8 + flen

@@ -28,10 +28,13 @@ log = logging.getLogger("sitl")
 
 # Ground-truth columns, paper frame (x north, y east, z up), SI units. The first six are the
 # state of model (1) (the layout of `KinematicFleet.state`), so both backends' truth compare.
+# ψ and γ are model (1)'s: the azimuth and climb angle of the AIR-relative velocity (for JSBSim
+# they differ from the nose's Euler yaw and pitch by the sideslip and the angle of attack);
+# `heading_rad` is the nose's Euler yaw (what a compass shows).
 TRUTH_FIELDS = (
     "x_m", "y_m", "z_m", "psi_rad", "gamma_rad", "airspeed_m_s",
     "vx_m_s", "vy_m_s", "vz_m_s", "roll_rad", "pitch_rad",
-    "wind_x_m_s", "wind_y_m_s", "wind_z_m_s",
+    "wind_x_m_s", "wind_y_m_s", "wind_z_m_s", "heading_rad",
 )
 N_TRUTH = len(TRUTH_FIELDS)
 

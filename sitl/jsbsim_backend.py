@@ -24,6 +24,12 @@ nose up, rudder +1 yaws the nose right, throttle 0..1. JSBSim's own signs differ
 rudder (measured: +`fcs/elevator-cmd-norm` pitches down, +`fcs/rudder-cmd-norm` yaws left), so
 those two are negated here, in one place.
 
+State: the paper-frame position, ground velocity, roll and pitch (Euler), body rates, true
+airspeed, lat/lon/alt, and model (1)'s ψ and γ: the azimuth and the climb angle of the
+air-relative velocity (not the nose's yaw and pitch, which differ by the sideslip and the angle
+of attack; the nose's yaw is the truth column `heading_rad`). `yaw_rad` of the state carries
+that ψ, unwrapped.
+
 Wind: the paper's disturbance (64) from `sitl.disturbance.Disturbance`, paper frame (z up), set
 every tick as `atmosphere/wind-north-fps`, `-east-fps`, `-down-fps` (down = −z).
 """
@@ -142,6 +148,7 @@ class JSBSimBackend(Backend):
         self.trim_cmd = np.zeros((self.n, len(CHANNELS)))  # the trim, ActuatorCommand signs
         self._raw = [[0.0] * len(_STATE_PROPS) for _ in range(self.n)]  # last JSBSim read-out
         self._truth_list = self.truth.tolist()  # the same rows as plain floats
+        self._psi = [0.0] * self.n  # unwrapped ψ of the air-relative velocity, per vehicle
 
         jsbsim.FGJSBBase().debug_lvl = 0  # no banner per FGFDMExec
         root = jsbsim_root()
@@ -202,6 +209,7 @@ class JSBSimBackend(Backend):
             for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
                 self.trim_cmd[i, k] = sign * node.get_double_value()
         self.cmd[:] = self.trim_cmd
+        self._psi = [float(v.psi_rad) for v in self.scenario.vehicles]  # unwrap from the scenario's ψ0
         # The aircraft is trimmed in still air; the wind of (64) is applied from the first step
         # on (JSBSim integrates the ground velocity, so the wind arrives as a gust on the airspeed).
         self.wind[:] = 0.0
@@ -249,10 +257,21 @@ class JSBSimBackend(Backend):
         x, y, z = self.frame.paper_from_geodetic(s[0], s[1], s[2] * FT)
         vn, ve, vd = s[3] * FT, s[4] * FT, s[5] * FT
         v_air = s[12] * FT
-        # Air-relative flight-path angle (model (1)'s γ: the wind adds to the ground velocity).
+        # Model (1)'s γ and ψ are those of the air-relative velocity (the wind adds to it):
+        # γ its climb angle, ψ its azimuth. ψ is not the nose's Euler yaw: the J3Cub skids by up
+        # to 16° (rms 7°) in 35° turns, and a controller fed the nose heading limit-cycles at full
+        # bank (measured on jsbsim-b); ψ is kept unwrapped (it counts turns, as model (1) does).
         climb_air = -vd - w[2]
-        gamma = math.asin(max(-1.0, min(1.0, climb_air / v_air))) if v_air > 1e-6 else 0.0
-        row = (x, y, z, s[8], gamma, v_air, vn, ve, -vd, s[6], s[7], w[0], w[1], w[2])
+        an, ae = vn - w[0], ve - w[1]
+        if v_air > 1.0:
+            gamma = math.asin(max(-1.0, min(1.0, climb_air / v_air)))
+            course = math.atan2(ae, an) if an * an + ae * ae > 1e-6 else s[8]
+        else:  # (not flying) keep the nose's angles
+            gamma, course = 0.0, s[8]
+        prev = self._psi[i]
+        psi = prev + (course - prev + math.pi) % (2.0 * math.pi) - math.pi
+        self._psi[i] = psi
+        row = (x, y, z, psi, gamma, v_air, vn, ve, -vd, s[6], s[7], w[0], w[1], w[2], s[8])
         self.truth[i] = row
         self._truth_list[i] = row
         if self.fault is None:

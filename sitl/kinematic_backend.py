@@ -92,6 +92,7 @@ class KinematicBackend(Backend):
         t[:, 9] = self.cmd[:, 0]
         t[:, 10] = st[:, 4]
         t[:, 11:14] = self.wind
+        t[:, 14] = st[:, 3]  # no sideslip: the nose points along the air velocity
         self._truth_list = t.tolist()  # plain floats for write_state
 
     def write_state(self, i: int, s: VehicleState) -> None:

@@ -461,7 +461,9 @@ def kinematic_runner() -> Callable:
 
 def sitl_runner() -> Callable:
     """The full SITL stack in lockstep, one run folder per run, through `formation fly`'s
-    `fly_scenario(scenario, controller, run_dir, lockstep=True)`."""
+    `tools.fly.fly_scenario(scenario, controller, run_dir, lockstep=True)`: simulator and one
+    firmware process per vehicle over real loopback sockets, stopped when the flight ends."""
+    fly = None
     for mod_name in ("tools.fly", "tools.cmd_fly"):
         try:
             mod = importlib.import_module(mod_name)
@@ -469,11 +471,22 @@ def sitl_runner() -> Callable:
             continue
         fly = getattr(mod, "fly_scenario", None)
         if fly is not None:
-            def run(scenario, controller, run_dir, _fly=fly):
-                return _fly(scenario, controller, run_dir, lockstep=True)
-            return run
-    raise UserError("stack=sitl needs formation fly (tools.fly.fly_scenario), which is not there "
-                    "yet; use stack = \"kinematic\"")
+            break
+    if fly is None:
+        raise UserError("stack=sitl needs formation fly (tools.fly.fly_scenario), which is not "
+                        "there yet; use stack = \"kinematic\"")
+
+    def run(scenario, controller, run_dir, _fly=fly):
+        res = _fly(scenario, controller, run_dir, lockstep=True, progress=False)
+        if getattr(res, "interrupted", False):
+            # Stopped from outside: not a result. No row, so --resume flies it again.
+            raise KeyboardInterrupt(f"SITL flight in {run_dir} interrupted")
+        if getattr(res, "status", "complete") != "complete":
+            raise RuntimeError(f"SITL flight {getattr(res, 'status', '?')} ({run_dir}): "
+                               f"{getattr(res, 'reason', None)}")
+        return res
+
+    return run
 
 
 def _get(result: Any, name: str, default: Any = None) -> Any:
@@ -497,6 +510,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         "diverged_at_s": None, "first_nonfinite": None, "metrics": None,
     }
     t0 = time.perf_counter()
+    c0 = time.process_time()
     try:
         scenario = build_scenario(task.scenario_doc, task.scenario_where, run.overrides,
                                   run.vehicle_overrides)
@@ -522,6 +536,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         row["status"] = "failed"
         row["reason"] = _one_line(exc)
     row["wall_s"] = round(time.perf_counter() - t0, 4)
+    row["cpu_s"] = round(time.process_time() - c0, 4)  # this process only (not SITL children)
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
 
@@ -531,7 +546,7 @@ def failed_row(task: RunTask, reason: str) -> dict[str, Any]:
     return {"run_id": run.run_id, "index": run.index, "controller": run.controller,
             "point": _jsonable(run.point), "status": "failed", "reason": reason,
             "diverged_at_s": None, "first_nonfinite": None, "metrics": None,
-            "wall_s": None, "worker": None}
+            "wall_s": None, "cpu_s": None, "worker": None}
 
 
 # --------------------------------------------------------------------------------------------

@@ -60,17 +60,14 @@ def run(args) -> int:
         print(f"formation replay: sent {res.sent} messages spanning {res.log_span_s:.3f} s of the "
               f"log in {res.wall_s:.3f} s ({args.speed:g}x); worst lateness "
               f"{res.worst_late_s * 1e3:.1f} ms"
-              + (f"; {sum(log.undecoded.values())} frames of other dialects not sent"
+              + (f" ({sum(log.undecoded.values())} of them of other dialects, sent as they are)"
                  if log.undecoded else ""))
         doc["playback"] = res.__dict__
     else:
-        sysid = None
-        try:
-            sysid = pick_vehicle(log, args.sysid)
-        except UserError:
-            if log.error_line():  # nothing replayable, and the log is damaged: say both
-                print(f"formation replay: {log.error_line()}", file=sys.stderr)
-            raise
+        if not log.vehicles and log.error_line():
+            # Nothing replayable, and the log is damaged: the damage is the one-line reason.
+            raise UserError(f"{log.error_line()}; nothing to re-execute")
+        sysid = pick_vehicle(log, args.sysid)
         sc = find_scenario(log.path, args.scenario)
         overrides = param_overrides(args.param)
         rep = reexecute(log, sysid, sc, overrides=overrides)

@@ -91,16 +91,24 @@ def tracking_errors(res, folder: Path) -> Path:
 
 
 def control_signals(res, folder: Path, vehicle: int = 0) -> Path:
-    fig, axs = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    """u1, u2, µ (total and learned part, before saturation) and the applied φ_c, γ_c."""
+    fig, axs = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
     u = res.series["u"]
     uff = res.series["u_ff"]
     labels = ("u1 = g tanφ_c/V (rad/s)", "u2 = κ(γ_c − γ) (rad/s)", "u3 = µ (rad/s²)")
-    for k, ax in enumerate(axs):
-        ax.plot(res.t_s, u[:, vehicle, k], lw=1, label="u (total)")
+    for k in range(3):
+        ax = axs[k]
+        ax.plot(res.t_s, u[:, vehicle, k], lw=1, label="u (total, before limits)")
         ax.plot(res.t_s, uff[:, vehicle, k], lw=1, label="u* (learned feedforward)")
         ax.set_ylabel(labels[k], fontsize=8)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    ax = axs[3]
+    ax.plot(res.t_s, res.series["phi_c_rad"][:, vehicle], lw=0.8, label="φ_c applied (rad)")
+    ax.plot(res.t_s, res.series["gamma_c_rad"][:, vehicle], lw=0.8, label="γ_c applied (rad)")
+    ax.set_ylabel("commands (rad)", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     axs[-1].set_xlabel("t (s)")
     fig.suptitle(_title(res, f"control signals, UAV{res.sysids[vehicle]}"), fontsize=10)
     return _save(fig, folder / f"fig10_controls_{res.kind}.png")

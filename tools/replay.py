@@ -70,6 +70,19 @@ class LogContents:
     stop_reason: str | None
     vehicles: dict[int, int]  # sysid → number of this project's states for it in the log
     outputs: dict[int, int]  # sysid → number of HIL_ACTUATOR_CONTROLS its firmware sent
+    foreign: list = field(default_factory=list)  # [(t_us, index into entries, frame, msgid)]
+
+    def all_frames(self):
+        """(t_us, frame bytes, msgid) of every CRC-valid record, decoded or not, in file order."""
+        k = 0
+        foreign = self.foreign
+        for i, (ts, msg) in enumerate(self.entries):
+            while k < len(foreign) and foreign[k][1] <= i:
+                yield foreign[k][0], foreign[k][2], foreign[k][3]
+                k += 1
+            yield ts, bytes(msg.get_msgbuf()), msg.get_msgId()
+        for ts, _, frame, msgid in foreign[k:]:
+            yield ts, frame, msgid
 
     def error_line(self) -> str | None:
         """One line naming where and why the log is damaged (None for a clean log)."""
@@ -97,6 +110,10 @@ def read_log(path: Path | str) -> LogContents:
         raise UserError(f"{path}: is a folder, expected a .tlog file")
     reader = read_tlog(path)  # UserError (one line) when it cannot be opened
     entries = []
+    # Frames of other dialects (ArduPilot's AHRS2, …): kept raw, in order, for playback only.
+    raw_frames: list = []
+    reader.on_undecoded = lambda ts, frame, msgid: raw_frames.append((ts, len(entries), frame,
+                                                                      msgid))
     vehicles: dict[int, int] = {}
     outputs: dict[int, int] = {}
     for ts, msg in reader:
@@ -111,7 +128,7 @@ def read_log(path: Path | str) -> LogContents:
     return LogContents(path, reader.size, entries, reader.records, reader.decoded,
                        dict(reader.undecoded), reader.n_errors,
                        reader.errors[0] if reader.errors else None, reader.stop_reason,
-                       vehicles, outputs)
+                       vehicles, outputs, raw_frames)
 
 
 def state_sysid(msg, codec) -> int | None:
@@ -288,6 +305,7 @@ class ReplayReport:
     loop_errors: int = 0
     tick_us: int = 2000
     transient_s: float = 0.0
+    realtime: bool = False  # the logged firmware ran in real time (no lockstep flag)
 
     @property
     def compared(self) -> int:
@@ -306,6 +324,11 @@ class ReplayReport:
         if not self.logged:
             return (f"vehicle {self.sysid}: the log holds no actuator message of its firmware to "
                     f"compare with ({self.states_fed} states fed)")
+        if self.realtime and self.first_diff is not None:
+            return (f"vehicle {self.sysid}: the log was flown in real time (no lockstep flag in "
+                    f"its actuator messages): its ticks ran on the firmware's clock, not on the "
+                    f"states, so a re-execution cannot reproduce them (first difference at "
+                    f"message {self.first_diff + 1}); fly in lockstep to replay exactly")
         if self.first_diff is not None:
             k = self.first_diff
             lg, nw = self.logged[k], self.replayed[k]
@@ -404,6 +427,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     finally:
         link.close()
     rep.wall_s = time.perf_counter() - wall0
+    rep.realtime = bool(rep.logged) and not any(k[1] & 1 for k in rep.logged)
     rep.replayed = link.actuators
     rep.replayed_nbr = link.neighbours
     rep.loop_errors = loop.errors
@@ -491,12 +515,13 @@ def playback(log: LogContents, url: str, speed: float, *, sysid: int = 255,
     if not (speed > 0 and math.isfinite(speed)):
         raise UserError(f"--speed {speed}: expected a positive number")
     res = PlaybackResult()
-    if not log.entries:
+    frames = list(log.all_frames())
+    if not frames:
         return res
-    t0_log = log.entries[0][0]
+    t0_log = frames[0][0]
     with open_link(url, sysid=sysid, compid=190) as link:
         t0 = clock()
-        for ts, msg in log.entries:
+        for ts, frame, msgid in frames:
             rel = (ts - t0_log) * 1e-6
             if rel < 0:
                 rel = 0.0  # a clock step backwards in the log: send at once, keep the order
@@ -508,7 +533,7 @@ def playback(log: LogContents, url: str, speed: float, *, sysid: int = 255,
                 sleep(wait)
             else:
                 res.worst_late_s = max(res.worst_late_s, -wait)
-            link.send_raw(bytes(msg.get_msgbuf()), msg.get_msgId())
+            link.send_raw(frame, msgid)
             res.sent += 1
             res.log_span_s = rel
         res.wall_s = clock() - t0

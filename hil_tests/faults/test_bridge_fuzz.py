@@ -10,7 +10,6 @@ import random
 import socket
 import time
 
-import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge import FormationTelemetry, NeighbourState, open_link

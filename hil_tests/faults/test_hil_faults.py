@@ -76,30 +76,47 @@ def _wait_flying(flight, timeout_s=60.0, min_ticks=50):
 # Packet loss and latency
 # ------------------------------------------------------------------------------------------
 
-def _fly_through_proxy(procs, folder, loss, seed=5):
-    sc = _scenario({"sitl.vehicle_timeout_ms": 50})
-    with LossyProxy(loss=loss, delay_min_ms=0.0, delay_max_ms=20.0, seed=seed) as proxy:
-        flight = ManualFlight(procs, folder, sc, lockstep=False, proxy=proxy)
+# Lockstep through the proxy. The loss and delay start once every vehicle flies. A lost state or
+# answer costs the simulator LOSS_TIMEOUT_MS (it then holds that vehicle's last command and stops
+# waiting for it until it answers a current tick again). 300 ms: the largest round trip is 40 ms,
+# but a firmware's first ticks take over 80 ms (measured: an 80 ms timeout loses every vehicle
+# at t = 0.02 s, and the simulator then runs free for the whole flight).
+LOSS_TIMEOUT_MS = 300
+LOSS_FLIGHT = {"scenario.duration_s": 1.0, "scenario.transient_s": 0.5,
+               "sitl.vehicle_timeout_ms": LOSS_TIMEOUT_MS}
+DELAY_MS = (0.0, 20.0)
+
+
+def _fly_through_proxy(procs, folder, loss, seed=5, delay_ms=DELAY_MS):
+    sc = _scenario(LOSS_FLIGHT)
+    with LossyProxy(loss=0.0, seed=seed) as proxy:
+        flight = ManualFlight(procs, folder, sc, lockstep=True, proxy=proxy)
         try:
             flight.start()
-            rc = flight.wait_sim(120)
+            _wait_flying(flight, min_ticks=25)
+            proxy.loss = loss
+            proxy.delay_min_s, proxy.delay_max_s = delay_ms[0] / 1e3, delay_ms[1] / 1e3
+            rc = flight.wait_sim(300)
             alive = {s: p.alive() for s, p in flight.fw.items()}
-            nbr = flight.nbr()
             counters = proxy.counters()["total"]
         finally:
             stopped = flight.stop_firmwares()
             flight.close()
-    return sc, flight, rc, alive, nbr, counters, stopped
+        metrics = flight.metrics()
+        timeouts = {s: v["timeouts"] for s, v in flight.summary()["counters"]["vehicles"].items()}
+    return sc, flight, rc, alive, metrics, counters, stopped, timeouts
 
 
 _LOSS_CLEAN: dict = {}
 
 
 def _clean_metrics(procs, tmp_path):
+    """The same flight through the proxy with no loss and no delay (flown once per session)."""
     if "m" not in _LOSS_CLEAN:
-        sc, flight, rc, alive, nbr, _, _ = _fly_through_proxy(procs, tmp_path / "clean", 0.0)
+        sc, flight, rc, alive, metrics, *_ = _fly_through_proxy(procs, tmp_path / "clean", 0.0,
+                                                                 delay_ms=(0.0, 0.0))
         assert rc == 0, flight.describe()
-        _LOSS_CLEAN["m"] = worst(nbr.metrics(sc.scenario.tick_us, sc.scenario.transient_s))
+        _LOSS_CLEAN["m"] = worst(metrics)
     return _LOSS_CLEAN["m"]
 
 
@@ -117,16 +134,17 @@ LOSS_GROWTH_LIMIT = 3.0
 def test_flight_completes_under_packet_loss_and_latency(loss, procs, tmp_path):
     _need_stack()
     clean = _clean_metrics(procs, tmp_path)
-    sc, flight, rc, alive, nbr, counters, stopped = _fly_through_proxy(procs, tmp_path / "lossy",
-                                                                      loss)
+    sc, flight, rc, alive, metrics, counters, stopped, timeouts = _fly_through_proxy(
+        procs, tmp_path / "lossy", loss)
     assert rc == 0, f"the flight did not complete under {loss:.0%} loss:\n{flight.describe()}"
     assert all(alive.values()), f"a firmware died under loss: {alive}\n{flight.describe()}"
     assert counters["up"]["dropped"] > 0 and counters["down"]["dropped"] > 0
     share = (counters["up"]["dropped"] + counters["down"]["dropped"]) / max(
         1, counters["up"]["received"] + counters["down"]["received"])
-    m = worst(nbr.metrics(sc.scenario.tick_us, sc.scenario.transient_s))
+    m = worst(metrics)
     growth = {k: m[k] / clean[k] if clean[k] else math.inf for k in m}
-    print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms): worst "
+    print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms, simulator timeouts "
+          f"{timeouts}): worst "
           + ", ".join(f"{k}={m[k]:.4g} (clean {clean[k]:.4g}, x{growth[k]:.2f})" for k in m))
     assert all(math.isfinite(v) for v in m.values()), m
     for k in ("max_fluctuation", "offset"):

@@ -122,3 +122,15 @@ def test_reproduce_writes_the_run_folder_and_reports_a_divergence(tmp_path):
     pngs = sorted(p.name for p in run.glob("*.png"))
     assert "fig12_comparison.png" in pngs and "fig07_trajectories_backstepping.png" in pngs
     assert (run / "table.txt").read_text().startswith("Table III")
+
+
+def test_learned_virtual_control_feedforward_vanishes_when_r_tau_e_block_equals_r_d():
+    # docs/reproduction.md, "Why …", point 1: every term of (42) is a multiple of P̄ = P_τ − P_d
+    # (or of M), whose e-block is R_τ,e⁻¹ − R_d⁻¹. With the paper's R_τ = I6, R_d = I3 it is 0,
+    # so the first rows of Ŵ3 never move and f_id* ≡ 0; with R_τ ≠ R_d they do.
+    for r_tau, r_d, zero in ((1.0, 1.0, True), (2.0, 1.0, False)):
+        sc = _short(**{"scenario.duration_s": 1.0, "esn.r_tau": r_tau, "esn.r_d": r_d})
+        res = run_closed_loop(sc, "proposed")
+        assert not res.diverged
+        peak = np.abs(res.series["fid_ff"]).max()
+        assert (peak == 0.0) == zero, (r_tau, r_d, peak)

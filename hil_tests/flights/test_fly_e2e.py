@@ -185,3 +185,37 @@ def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path)
     assert (run / "flight.acmi").exists() and (run / "metrics.json").exists()
     assert "incomplete" in fly.stdout()
     assert os.path.exists(run / "logs" / "sim.log")
+
+
+def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) -> None:
+    run = tmp_path / "crashed"
+    fly = procs.start(formation_cmd("fly", "--duration", "120", "--run-dir", str(run),
+                                    "--no-progress"), name="fly")
+    wait_for(lambda: (run / "sim-vehicle2.tlog").exists()
+             and (run / "sim-vehicle2.tlog").stat().st_size > 50_000, 120,
+             what="the flight to start")
+
+    def firmware2() -> list[int]:
+        out = []
+        for pid in _pids_mentioning(str(run)):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"firmware" in cmd and b"--sysid" in cmd and cmd[cmd.index(b"--sysid") + 1] == b"2":
+                out.append(pid)
+        return out
+
+    victim = wait_for(firmware2, 10, what="firmware 2's process")[0]
+    os.kill(victim, signal.SIGKILL)
+    rc = fly.wait(90)
+    assert rc == 1, fly.stderr()
+    assert "Traceback" not in fly.stderr()
+    deadline = time.monotonic() + 10
+    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _pids_mentioning(str(run)) == []
+    status = json.loads((run / "status.json").read_text())
+    assert status["status"] == "incomplete"
+    assert "firmware-2" in status["reason"] and "signal 9" in status["reason"]
+    assert (run / "truth.npz").exists()  # the simulator was stopped cleanly and kept its record

@@ -233,3 +233,40 @@ def test_decode_into_refuses_bad_values():
         codec.encode_state(s)
     with pytest.raises(TypeError):
         codec.decode_into(hs, NeighbourState())
+
+
+def test_decode_frame_equals_pymavlink_decode_for_every_common_message():
+    """The link's message builder gives what pymavlink's own decoder gives, type by type."""
+    import struct as st
+
+    from mavlink_bridge.frames import PLANS, decode_frame
+    rng = random.Random(5)
+    ranges = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
+              "int16_t": (-32768, 32767), "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1),
+              "uint64_t": (0, 2**64 - 1), "int64_t": (-2**63, 2**63 - 1)}
+
+    def one(ft):
+        if ft == "float":
+            return st.unpack("<f", st.pack("<f", rng.uniform(-1e3, 1e3)))[0]
+        if ft == "double":
+            return rng.uniform(-1e3, 1e3)
+        return rng.randint(*ranges[ft])
+
+    mav, ref = mavlink.MAVLink(None, 1, 1), mavlink.MAVLink(None)
+    for mid, (cls, *_rest) in PLANS.items():
+        for trial in range(3):
+            args = []
+            for name, ft in zip(cls.fieldnames, cls.fieldtypes):
+                n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
+                if ft == "char":
+                    args.append(b"abc"[:max(1, min(n, 3))])
+                elif n:
+                    args.append([one(ft) if trial else 0 for _ in range(n)])
+                else:
+                    args.append(one(ft) if trial else 0)
+            f = bytearray(cls(*args).pack(mav))
+            a = ref.decode(bytearray(f))
+            b = decode_frame(f, 10, f[1], mid, f[4], f[5], f[6], f[2], f[3])
+            assert a.to_dict() == b.to_dict(), cls.msgname
+            assert vars(a.get_header()) == vars(b.get_header())
+            assert bytes(a.get_msgbuf()) == bytes(b.get_msgbuf())

@@ -1,7 +1,6 @@
 """Links over real loopback sockets (port 0, deadlines): delivery, addressing, bad input, counters."""
 import os
 import socket
-import struct
 import time
 
 import pytest
@@ -267,3 +266,35 @@ def test_hold_coalesces_into_one_datagram(pair):
     assert b.counters.datagrams_out == 1 and b.counters.msgs_out == 5
     got = _drain_until(a, lambda o: len(o) >= 5)
     assert len(got) == 5 and a.counters.datagrams_in == 1
+
+
+def test_state_without_its_float_channel_is_dropped_as_incomplete():
+    with open_link("udpin:127.0.0.1:0", sysid=1, compid=1) as rx, \
+            open_link("udpin:127.0.0.1:0", sysid=250, compid=1) as tx:
+        out = []
+        tx._transport.write = lambda data, c: out.append(bytes(data)) or True
+        s = VehicleState(1)
+        s.time_usec = 4000
+        tx.send_state(s)
+        d = out[0]
+        lpnc_len = 10 + d[1] + 2
+        got = []
+        rx.feed(d[lpnc_len:], lambda m, st: got.append(st))  # HIL_STATE_QUATERNION alone
+        assert got == [] and rx.counters.dropped["incomplete"] == 1
+        rx.feed(d, lambda m, st: got.append(st))
+        assert got[-1] is not None and got[-1].time_usec == 4000
+
+
+def test_poll_returns_under_a_flood():
+    from mavlink_bridge.link import MAX_READS_PER_POLL
+    with open_link("udpin:127.0.0.1:0", sysid=250, compid=1) as rx:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        mav = mavlink.MAVLink(None, 1, 1)
+        hb = mavlink.MAVLink_heartbeat_message(1, 1, 0, 0, 4, 3).pack(mav)
+        for _ in range(MAX_READS_PER_POLL + 500):
+            tx.sendto(hb, ("127.0.0.1", rx.local_port))
+        n1 = rx.poll(lambda m, s: None)
+        assert n1 <= MAX_READS_PER_POLL
+        n2 = rx.poll(lambda m, s: None)
+        assert n1 + n2 == rx.counters.msgs_in and rx.counters.rejected() == 0
+        tx.close()

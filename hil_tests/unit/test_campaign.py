@@ -192,21 +192,15 @@ def test_malformed_spec_fails_before_any_run_with_one_line(tmp_path, capsys, bod
     assert not out.exists()  # nothing was started
 
 
-def test_sitl_stack_without_fly_is_one_line(tmp_path, capsys):
-    if campaign_has_fly():
-        pytest.skip("formation fly exists: the sitl stack is tested with it")
+def test_sitl_stack_without_fly_is_one_line(tmp_path, capsys, monkeypatch):
+    # As before `formation fly` existed: importing its modules fails.
+    monkeypatch.setitem(sys.modules, "tools.fly", None)
+    monkeypatch.setitem(sys.modules, "tools.cmd_fly", None)
     spec = write_spec(tmp_path, BASE.replace('name = "t"', 'name = "t"\nstack = "sitl"'))
     status = cli_main(["campaign", str(spec), "--out", str(tmp_path / "o"), "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert status == 2 and len(err.splitlines()) == 1 and "stack=sitl needs formation fly" in err
-
-
-def campaign_has_fly() -> bool:
-    try:
-        campaign.sitl_runner()
-        return True
-    except UserError:
-        return False
+    assert not (tmp_path / "o").exists()
 
 
 def test_bad_cli_arguments_are_one_line(tmp_path, capsys):

@@ -1,9 +1,10 @@
 """Campaigns on the real kinematic closed loop (campaigns/tiny.toml: 2 controllers × 10 seeds,
-Scenario B shortened to 1.5 s with a 20-unit reservoir).
+Scenario B shortened to 1.0 s with a 20-unit reservoir).
 
 - the local process pool and a Dask LocalCluster (2 worker processes) give identical rows;
 - a `formation campaign` killed with SIGKILL half-way and resumed with `--resume` runs only the
-  missing runs and ends with the same table as the uninterrupted campaign.
+  missing runs and ends with the same table as the uninterrupted campaign;
+- `stack = "sitl"` flies each run on the full SITL stack (`formation fly`) in its own folder.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def rows_by_id(out_dir: Path) -> dict[str, dict]:
     """The deterministic part of every row (not the wall time or the worker's name)."""
     rows = campaign.read_rows(out_dir / campaign.RESULTS_NAME)
     assert len(rows) == len({r["run_id"] for r in rows}), "a run recorded twice"
-    return {r["run_id"]: {k: v for k, v in r.items() if k not in ("wall_s", "worker")}
+    return {r["run_id"]: {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s", "worker")}
             for r in rows}
 
 
@@ -109,3 +110,37 @@ def test_killed_campaign_resumes_only_the_missing_runs(local_run, tmp_path):
     assert set(after) == set(rows_by_id(local_run))
     assert after == rows_by_id(local_run)
     assert tables(out) == tables(local_run)
+
+
+SITL_SPEC = """
+[campaign]
+name = "sitl-one"
+scenario = "paper-b"
+controllers = ["backstepping"]
+stack = "sitl"
+[overrides]
+"scenario.duration_s" = 0.4
+"scenario.transient_s" = 0.2
+"esn.reservoir" = 20
+"""
+
+
+def test_sitl_stack_flies_each_run_in_its_own_folder(tmp_path):
+    pytest.importorskip("tools.fly")
+    import json
+
+    spec = tmp_path / "sitl.toml"
+    spec.write_text(SITL_SPEC)
+    out = tmp_path / "c"
+    res = campaign.run_campaign(campaign.load_plan(spec), out, workers=1, progress=False)
+    rows = campaign.read_rows(out / campaign.RESULTS_NAME)
+    assert len(res.executed) == 1 and len(rows) == 1
+    row = rows[0]
+    assert row["status"] == "ok", row["reason"]
+    folders = list((out / "runs").iterdir())
+    assert [f.name for f in folders] == [f"00000-backstepping-{row['run_id']}"]
+    status = json.loads((folders[0] / "status.json").read_text())
+    assert status["status"] == "complete" and status["pacing"] == "lockstep"
+    assert set(row["metrics"]) == {"1", "2", "3"}
+    iae = row["metrics"]["1"]["x"]["iae"]
+    assert isinstance(iae, float) and 0.0 < iae < 1e4

@@ -48,32 +48,32 @@ def _numpy_blocks(snapshot):
     return [t for t in snapshot.traces if t.domain == DOMAIN]
 
 
-def _from_update(trace):
-    """Allocated inside the controller's tick (not in __init__/reset)."""
-    frames = [(f.filename, f.lineno) for f in trace.traceback]
-    in_core = any(CORE in fn for fn, _ in frames)
-    return in_core
+def _traced_file(filename):
+    # the core, and this module (its rig and the allocating subclasses below)
+    return CORE in filename or filename == __file__
 
 
 def live_and_growth(rig, n_ticks):
+    """Numpy blocks still alive that were allocated during the ticks, and the numpy growth.
+
+    tracemalloc starts after a warm-up, so every traced block was allocated by a tick.
+    """
     for _ in range(20):
         rig.tick()  # warm-up: lazily created objects (none expected) settle
-    tracemalloc.start(25)
+    tracemalloc.start(1)
     try:
-        base = sum(t.size for t in _numpy_blocks(tracemalloc.take_snapshot()))
         for _ in range(n_ticks):
             rig.tick()
         snap = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    blocks = _numpy_blocks(snap)
-    live = [b for b in blocks if _from_update(b)]
-    growth = sum(b.size for b in blocks) - base
-    return live, growth
+    live = _numpy_blocks(snap)
+    return live, sum(b.size for b in live)
 
 
 def transient_sites(rig, n_ticks=3):
-    """(file, line) of every bytecode in firmware_py/core at which a new numpy block was alive."""
+    """(file, line) of every bytecode executed in the traced files at which a numpy block
+    allocated during the tick was alive."""
     for _ in range(20):
         rig.tick()
     sites = set()
@@ -87,7 +87,7 @@ def transient_sites(rig, n_ticks=3):
             return local
 
         def glob(frame, event, arg):
-            if CORE in frame.f_code.co_filename:
+            if _traced_file(frame.f_code.co_filename):
                 frame.f_trace_opcodes = True
                 return local
             return None
@@ -145,21 +145,9 @@ def test_no_transient_numpy_blocks(kind):
 
 
 def test_detectors_catch_allocating_variants():
-    live, _ = live_and_growth(_Rig(_ReplacesBuffer), 200)
-    assert live, "a buffer replaced every tick must be seen as a live block from update()"
+    live, growth = live_and_growth(_Rig(_ReplacesBuffer), 200)
+    assert live and growth == 3 * 8, "a buffer replaced every tick is a live block from a tick"
     live, growth = live_and_growth(_Rig(_Grows), 200)
-    assert live and growth >= 200 * 48
-    sites = transient_sites(_Rig(_Temporary))
-    assert any(f == "test_core_alloc.py" for f, _ in sites) is False  # only core frames traced
-    # the temporary is created in a test-module subclass: trace it as core by naming
-    assert transient_sites_in(_Rig(_Temporary), __file__)
-
-
-def transient_sites_in(rig, filename):
-    global CORE
-    old = CORE
-    CORE = filename.split("/")[-1]
-    try:
-        return transient_sites(rig)
-    finally:
-        CORE = old
+    assert len(live) == 200 and growth == 200 * 6 * 8
+    sites = transient_sites(_Rig(_Temporary), n_ticks=1)
+    assert ("test_core_alloc.py", _Temporary.update.__code__.co_firstlineno + 2) in sites

@@ -17,6 +17,8 @@ def _make(n, psi, gamma, v, kappa=1.0, pos=(0.0, 0.0, 100.0)):
     sc = load_scenario("paper-b", {"controller.kappa_1_s": kappa})
     vehicles = tuple(replace(sc.vehicles[0], sysid=i + 1, position_m=pos, psi_rad=psi,
                              gamma_rad=gamma, airspeed_m_s=v) for i in range(n))
+    # The fleet reads only `vehicles` and `controller.kappa_1_s`: swapping the (frozen) vehicle
+    # tuple gives N identical vehicles without writing an N×N graph into a scenario document.
     object.__setattr__(sc, "vehicles", vehicles)
     return KinematicFleet(sc)
 

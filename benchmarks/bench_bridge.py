@@ -119,14 +119,16 @@ def bench_round_trip(seconds):
             "  round trip latency µs": 1e6 * dt / n}
 
 
-def bench_router(n_vehicles, seconds):
-    """One tick: every firmware sends NBR + actuator pair; the router forwards NBR to N−1."""
+def bench_router(n_vehicles, seconds, ring=False):
+    """One tick: every firmware sends NBR + actuator pair; the router forwards NBR to N−1
+    (or, with `ring`, only to each vehicle's two ring neighbours via `broadcast_from`)."""
     sims = [open_link("udpin:127.0.0.1:0", sysid=250, compid=1) for _ in range(n_vehicles)]
     fws = [open_link(f"udpout:127.0.0.1:{s.local_port}", sysid=i + 1, compid=1)
            for i, s in enumerate(sims)]
     router = Router()
-    for s in sims:
-        router.add_link(s, broadcast_msgids=VEHICLE_BROADCAST_MSGIDS)
+    for i, s in enumerate(sims):
+        nbrs = {(i - 1) % n_vehicles + 1, (i + 1) % n_vehicles + 1} if ring else None
+        router.add_link(s, broadcast_msgids=VEHICLE_BROADCAST_MSGIDS, broadcast_from=nbrs)
     for fw in fws:
         fw.send_heartbeat()
     time.sleep(0.05)
@@ -150,7 +152,7 @@ def bench_router(n_vehicles, seconds):
         while got < need:  # simulator side: wait on a selector, drain, route, flush
             got += router.poll(timeout_s=0.1)
         tc = cpu()
-        want = n_vehicles - 1
+        want = 2 if ring else n_vehicles - 1
         for fw in fws:  # firmware side: drain the N−1 forwarded neighbour states
             k = 0
             while k < want:
@@ -165,11 +167,13 @@ def bench_router(n_vehicles, seconds):
     sim_s.sort()
     fw_s.sort()
     # medians: the machine is shared, and a tick that lost the CPU says nothing about the code
-    return {f"router N={n_vehicles}: simulator CPU µs per vehicle per tick (median; recv 3, fwd N-1)":
+    tag = f"router N={n_vehicles}{' ring' if ring else ''}"
+    fwd = "2" if ring else "N-1"
+    return {f"{tag}: simulator CPU µs per vehicle per tick (median; recv 3, fwd to {fwd})":
             1e6 * sim_s[len(sim_s) // 2] / n_vehicles,
-            f"router N={n_vehicles}: firmware CPU µs per tick (median; send 3, recv N-1 NBR)":
+            f"{tag}: firmware CPU µs per tick (median; send 3, recv {fwd} NBR)":
             1e6 * fw_s[len(fw_s) // 2] / n_vehicles,
-            f"router N={n_vehicles}: ticks measured": ticks}
+            f"{tag}: ticks measured": ticks}
 
 
 def main():
@@ -182,9 +186,9 @@ def main():
         print(f"{name:55s} {v:12,.0f} msg/s")
     for name, v in bench_round_trip(args.seconds).items():
         print(f"{name:55s} {v:12,.0f}")
-    for n in (3, 30):
-        for name, v in bench_router(n, args.seconds).items():
-            print(f"{name:55s} {v:12,.1f}")
+    for n, ring in ((3, False), (30, False), (30, True)):
+        for name, v in bench_router(n, args.seconds, ring).items():
+            print(f"{name:72s} {v:10,.1f}")
 
 
 if __name__ == "__main__":

@@ -41,6 +41,8 @@ def bench(reservoir: int, kind: str, ticks: int, **esn) -> tuple[float, float, i
 
 
 def main() -> None:
+    import gc
+    gc.disable()  # the firmware loop would not collect garbage mid-tick either
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=5000)
     args = ap.parse_args()

@@ -35,6 +35,7 @@ from .tlog import TlogWriter
 RX_BUF_BYTES = 65536
 SOCK_BUF_BYTES = 4 * 1024 * 1024  # asks for 4 MiB; Linux caps it at net.core.rmem_max
 MAX_DATAGRAM_BYTES = 1400  # flush a held batch before it would exceed a typical MTU
+MAX_LOOPBACK_DATAGRAM_BYTES = 8192  # loopback's MTU is 64 KiB: fewer system calls per tick
 MAX_BACKLOG_BYTES = 1 << 20  # stream links: unsent bytes kept while the peer is slow
 MAX_READS_PER_POLL = 4096  # datagrams / stream reads drained by one poll at most
 _SIG_WINDOW = 6000 * 1000  # a new signing stream may be ≤ 1 min (10 µs units) behind us
@@ -391,6 +392,8 @@ class Link:
                 self._transport.close()
                 raise
         self.local_port = self._transport.local_port
+        self._max_dgram = (MAX_LOOPBACK_DATAGRAM_BYTES if kind in ("udpin", "udpout")
+                           and host.startswith("127.") else MAX_DATAGRAM_BYTES)
         self.closed = False
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -449,7 +452,7 @@ class Link:
     def _queue(self, frame, msgid, flush) -> None:
         """Append one packed frame to the outgoing batch; record it in the tlog."""
         c = self.counters
-        if len(self._out) + len(frame) > MAX_DATAGRAM_BYTES and self._out:
+        if len(self._out) + len(frame) > self._max_dgram and self._out:
             self.flush()
         self._out += frame
         c.msgs_out += 1

@@ -2,7 +2,8 @@
 
 Rules (MAVLink's routing spec): a message with a non-zero `target_system` goes only to the links
 where that system (and component, when given and known) has been heard; a broadcast (no target,
-or target 0) goes to every other link whose `broadcast_msgids` filter admits it (None = all).
+or target 0) goes to every other link whose `broadcast_msgids` (and `broadcast_from`) filters
+admit it (None = all).
 Nothing is sent back where it came from. Frames are forwarded as received (sender, sequence and
 signature unchanged), batched per output link and flushed once per `poll`, so a tick's forwarded
 messages to one vehicle leave as one datagram, in arrival order, before that link's next send.
@@ -32,13 +33,17 @@ class Router:
         self.forwarded = 0
         self.no_route = 0
         self._sel = selectors.DefaultSelector()
-        self._bcast: dict = {}  # msgid → links whose filter admits it
+        self._bcast: dict = {}  # (msgid, sysid) → links whose filters admit it
+        self._from: dict = {}  # id(link) → frozenset of source sysids or None
         self._always_poll: list = []
 
-    def add_link(self, link, *, name=None, broadcast_msgids=None) -> None:
-        """Route through `link`; `broadcast_msgids`: which untargeted message ids it is sent."""
+    def add_link(self, link, *, name=None, broadcast_msgids=None, broadcast_from=None) -> None:
+        """Route through `link`. `broadcast_msgids`: which untargeted message ids it is sent
+        (None = all); `broadcast_from`: from which system ids (None = all), e.g. only a vehicle's
+        neighbours in the scenario's graphs, so that it does not decode N−1 states per tick."""
         self.links.append(link)
         self._filters[id(link)] = None if broadcast_msgids is None else frozenset(broadcast_msgids)
+        self._from[id(link)] = None if broadcast_from is None else frozenset(broadcast_from)
         self._names[id(link)] = name or link.url
         self._bcast.clear()
         if link.kind == "tcpin":  # its fds change as clients come and go
@@ -50,11 +55,13 @@ class Router:
     def close(self) -> None:
         self._sel.close()
 
-    def _outputs_for(self, mid):
-        """The links a broadcast of `mid` goes to (before removing the source), cached per id."""
+    def _outputs_for(self, mid, sysid):
+        """The links a broadcast of `mid` from `sysid` goes to (source not yet removed), cached."""
+        f, fr = self._filters, self._from
         outs = tuple(ln for ln in self.links
-                     if self._filters[id(ln)] is None or mid in self._filters[id(ln)])
-        self._bcast[mid] = outs
+                     if (f[id(ln)] is None or mid in f[id(ln)])
+                     and (fr[id(ln)] is None or sysid in fr[id(ln)]))
+        self._bcast[(mid, sysid)] = outs
         return outs
 
     def route(self, src, msg) -> int:
@@ -85,9 +92,9 @@ class Router:
             if n == 0:
                 self.no_route += 1
         else:
-            outs = self._bcast.get(mid)
+            outs = self._bcast.get((mid, sysid))
             if outs is None:
-                outs = self._outputs_for(mid)
+                outs = self._outputs_for(mid, sysid)
             for out in outs:
                 if out is not src:
                     out._queue(frame, mid, False)

@@ -139,8 +139,10 @@ class LockstepGate:
     `lost` (timed out, commands held) is not waited for until it answers a current tick again.
     """
 
-    def __init__(self, n: int, timeout_ms: int, clock_ns: Callable[[], int] = time.monotonic_ns):
+    def __init__(self, n: int, timeout_ms: int, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 sysids: Sequence[int] | None = None):
         self.n = n
+        self.sysids = tuple(sysids) if sysids is not None else tuple(range(n))
         self.timeout_ns = int(timeout_ms) * 1_000_000
         self.clock_ns = clock_ns
         self.answered = [False] * n
@@ -162,7 +164,7 @@ class LockstepGate:
             return False
         if self.lost[i]:
             self.lost[i] = False
-            log.warning("vehicle %d answers again at t = %.3f s", i, time_usec / 1e6)
+            log.warning("vehicle %d answers again at t = %.3f s", self.sysids[i], time_usec / 1e6)
         if not self.answered[i]:
             self.answered[i] = True
             self.waiting -= 1
@@ -284,7 +286,7 @@ class Simulator:
         self.commands = [ActuatorCommand(s) for s in self.sysids]
         self._init_commands()
         self.heard = [False] * self.n
-        self.gate = LockstepGate(self.n, self.timeout_ms, clock_ns)
+        self.gate = LockstepGate(self.n, self.timeout_ms, clock_ns, self.sysids)
         self.pacer = RealtimePacer(self.tick_us, clock_ns=clock_ns,
                                    late_threshold_us=late_threshold_us)
         # counters, per vehicle

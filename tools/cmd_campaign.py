@@ -36,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers: expected 1 or more, got {args.workers}")
+    if args.scheduler is not None and args.workers is not None:
+        raise UserError("--workers sizes the local pool; with --scheduler the cluster's own "
+                        "workers run the campaign: give one of them")
     if args.scheduler is not None and "://" not in args.scheduler:
         raise UserError(f"--scheduler: expected an address like tcp://HOST:PORT, got "
                         f"{args.scheduler!r}")

@@ -392,11 +392,13 @@ def _process_summary(folder: Path, rec: FlightRecord) -> dict:
         if fw is not None:
             misses = fw.get("deadline_misses", fw.get("misses"))
             v["deadline_misses"] = misses
+            # Lockstep has no deadline: a tick whose compute took longer than tick_us is counted.
+            v["compute_misses"] = fw.get("compute_misses")
             v["firmware"] = fw
             if isinstance(misses, int):
                 total_misses += misses
         else:
-            v["deadline_misses"] = None
+            v["deadline_misses"] = v["compute_misses"] = None
             v["firmware"] = None
         out["vehicles"][str(sysid)] = v
     out["deadline_misses_total"] = total_misses
@@ -521,12 +523,14 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
              f"{flown_s:g} of {sc.scenario.duration_s:g} s, transient {sc.scenario.transient_s:g} s"
              f"{'' if status == 'complete' else ', ' + status})")
     table = format_table({kind: doc[kind]}, title=title)
+    tick_us = sc.scenario.tick_us
     lines = [table, "", f"deadline misses (all firmwares): {procs['deadline_misses_total']}"]
     for sysid, v in procs["vehicles"].items():
         link = v.get("simulator_link") or {}
         lines.append(f"UAV{sysid}: answers {link.get('answers')}, rejected "
                      f"{link.get('rejected_messages')}, timeouts {link.get('timeouts')}, "
-                     f"deadline misses {v.get('deadline_misses')}")
+                     f"deadline misses {v.get('deadline_misses')}, ticks over {tick_us} µs "
+                     f"{v.get('compute_misses')}")
     out.write_text("table.txt", "\n".join(lines) + "\n")
     if plots:
         write_plots(rec, e, kind, folder)

@@ -81,7 +81,7 @@ def _wait_flying(flight, timeout_s=60.0, min_ticks=50):
 # waiting for it until it answers a current tick again). 300 ms: the largest round trip is 40 ms,
 # but a firmware's first ticks take over 80 ms (measured: an 80 ms timeout loses every vehicle
 # at t = 0.02 s, and the simulator then runs free for the whole flight).
-LOSS_TIMEOUT_MS = 300
+LOSS_TIMEOUT_MS = 150
 LOSS_FLIGHT = {"scenario.duration_s": 1.0, "scenario.transient_s": 0.5,
                "sitl.vehicle_timeout_ms": LOSS_TIMEOUT_MS}
 DELAY_MS = (0.0, 20.0)
@@ -103,7 +103,11 @@ def _fly_through_proxy(procs, folder, loss, seed=5, delay_ms=DELAY_MS):
             stopped = flight.stop_firmwares()
             flight.close()
         metrics = flight.metrics()
-        timeouts = {s: v["timeouts"] for s, v in flight.summary()["counters"]["vehicles"].items()}
+        timeouts = {s: (v["timeouts"], v["answers"], v["stale_answers"])
+                    for s, v in flight.summary()["counters"]["vehicles"].items()}
+        for s in flight.sysids:
+            r = flight.report(s)
+            timeouts[str(s)] += (r["failsafe_entries"], r["neighbour_dropouts"])
     return sc, flight, rc, alive, metrics, counters, stopped, timeouts
 
 
@@ -143,8 +147,8 @@ def test_flight_completes_under_packet_loss_and_latency(loss, procs, tmp_path):
         1, counters["up"]["received"] + counters["down"]["received"])
     m = worst(metrics)
     growth = {k: m[k] / clean[k] if clean[k] else math.inf for k in m}
-    print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms, simulator timeouts "
-          f"{timeouts}): worst "
+    print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms, (simulator timeouts, answers, stale; "
+          f"firmware failsafes, neighbour drop-outs) {timeouts}): worst "
           + ", ".join(f"{k}={m[k]:.4g} (clean {clean[k]:.4g}, x{growth[k]:.2f})" for k in m))
     assert all(math.isfinite(v) for v in m.values()), m
     for k in ("max_fluctuation", "offset"):

@@ -9,7 +9,6 @@ written next to each bound (BOUNDS below); re-measure with
 of the controller and update them in the same commit, with the reason.
 """
 import json
-import math
 import subprocess
 import sys
 
@@ -35,12 +34,21 @@ def _short(**extra):
     return load_scenario("paper-b", {**SHORT, **extra})
 
 
+_FLOWN: dict = {}
+
+
+def _flown(kind):
+    """The SHORT flight of `kind`, flown once per test session (CI time)."""
+    if kind not in _FLOWN:
+        _FLOWN[kind] = run_closed_loop(_short(), kind)
+    return _FLOWN[kind]
+
+
 @pytest.mark.parametrize("kind", ["backstepping", "dob", "proposed"])
 def test_closed_loop_tracks_within_measured_bounds(kind):
-    sc = _short()
-    res = run_closed_loop(sc, kind)
+    res = _flown(kind)
     assert not res.diverged, res.summary()
-    assert res.n_ticks_run == sc.n_ticks == 2000
+    assert res.n_ticks_run == res.n_ticks_planned == 2000
     assert res.rejected_inputs == [0, 0, 0]
     # Metrics on every tick, series decimated by 10 (plus tick 0).
     assert len(res.t_s) == 200 and res.series["e_m"].shape == (200, 3, 3)
@@ -58,7 +66,7 @@ def test_closed_loop_tracks_within_measured_bounds(kind):
 
 
 def test_the_learned_feedforward_is_active_in_the_proposed_controller():
-    res = run_closed_loop(_short(), "proposed")
+    res = _flown("proposed")
     assert not res.diverged
     assert np.nanmax(res.series["w3_norm"]) > 0.0          # Ŵ3 learns from 0
     assert np.nanmax(np.abs(res.series["u_ff"])) > 0.0      # and reaches the control signal
@@ -67,7 +75,7 @@ def test_the_learned_feedforward_is_active_in_the_proposed_controller():
 
 def test_baselines_carry_no_learned_feedforward():
     for kind in ("backstepping", "dob"):
-        res = run_closed_loop(_short(**{"scenario.duration_s": 1.0}), kind)
+        res = _flown(kind)
         assert not np.abs(res.series["u_ff"]).any()
 
 

@@ -91,3 +91,23 @@ def test_route_does_not_send_back_to_the_source(fleet):
     _pump(router, 0.3)
     assert fws[0].recv_all() == []
     assert sim_links[0].counters.msgs_out == 0
+
+
+def test_broadcast_from_limits_a_link_to_its_neighbours():
+    sims = [open_link("udpin:127.0.0.1:0", sysid=250, compid=1) for _ in range(3)]
+    fws = [open_link(f"udpout:127.0.0.1:{s.local_port}", sysid=i + 1, compid=1)
+           for i, s in enumerate(sims)]
+    router = Router()
+    try:
+        # a chain 1 – 2 – 3: vehicle 1 hears only 2, vehicle 3 only 2, vehicle 2 both
+        for s, nbrs in zip(sims, ({2}, {1, 3}, {2})):
+            router.add_link(s, broadcast_msgids=VEHICLE_BROADCAST_MSGIDS, broadcast_from=nbrs)
+        for i, fw in enumerate(fws):
+            fw.send_neighbour(NeighbourState(i + 1))
+        _pump(router, 0.3)
+        heard = [sorted(m.get_srcSystem() for m in _drain(fw, lambda o: False, 0.2)) for fw in fws]
+        assert heard == [[2], [1, 3], [2]]
+    finally:
+        router.close()
+        for ln in sims + fws:
+            ln.close()

@@ -7,7 +7,6 @@ processes: a spawned local pool, a Dask LocalCluster, a campaign killed with SIG
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -208,6 +207,10 @@ def test_bad_cli_arguments_are_one_line(tmp_path, capsys):
     for argv, needle in [
         (["campaign", str(spec), "--workers", "0"], "--workers"),
         (["campaign", str(spec), "--scheduler", "localhost:8786"], "--scheduler"),
+        (["campaign", str(spec), "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"],
+         "give one of them"),
+        (["campaign", str(spec), "--resume", str(tmp_path), "--out", str(tmp_path / "x")],
+         "--out and --resume"),
         (["campaign"], "SPEC"),
         (["campaign", "--resume", str(tmp_path / "nothing")], "not a campaign folder"),
         (["campaign-report", str(tmp_path / "nothing")], "no such campaign folder"),

@@ -168,3 +168,38 @@ def test_a_state_the_aircraft_cannot_fly_fails_the_trim_with_one_line(capfd):
     assert "vehicle 2" in msg and "trim failed" in msg and "\n" not in msg
     out = capfd.readouterr()
     assert "Trim" not in out.out and "trimmable" not in out.out  # JSBSim's chatter is silenced
+
+
+def test_psi_is_the_air_relative_course_not_the_nose_heading(calm_b):
+    """A rudder kick skids the J3Cub: its nose swings right before its velocity does. The state's
+    ψ (model (1)'s) follows the air-relative velocity; `heading_rad` keeps the nose."""
+    b = calm_b
+    b.reset()
+    cmds = _trim_commands(b)
+    cmds[0].rudder += 0.5
+    for _ in range(250):  # 0.5 s
+        b.step(2000, cmds)
+    t = b.truth[0]
+    names = list(__import__("sitl.backend", fromlist=["x"]).TRUTH_FIELDS)
+    heading = t[names.index("heading_rad")]
+    course = math.atan2(t[7] - t[12], t[6] - t[11])
+    assert t[3] == pytest.approx(course, abs=1e-9)
+    assert heading - t[3] > math.radians(2.0), (math.degrees(heading), math.degrees(t[3]))
+    st = VehicleState()
+    b.write_state(0, st)
+    assert st.yaw_rad == t[3]
+
+
+def test_psi_is_unwrapped_through_south():
+    doc = _doc()
+    for v in doc["vehicle"]:
+        v["psi_rad"] = math.pi - 0.02  # flying (almost) south
+    doc["disturbance"]["model"] = "none"
+    b = JSBSimBackend(scenario_from_dict(doc, "south.toml"))
+    b.reset()
+    cmds = _trim_commands(b)
+    for c in cmds:
+        c.aileron += 0.3  # bank right: ψ grows through π
+    for _ in range(1500):
+        b.step(2000, cmds)
+    assert np.all(b.truth[:, 3] > math.pi + 0.05), b.truth[:, 3]  # not wrapped to −π

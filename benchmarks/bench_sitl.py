@@ -96,20 +96,24 @@ def bench_raw(seconds: float) -> dict:
     b = JSBSimBackend(sc)
     b.reset()
     ticks = int(seconds * 1e6) // b.tick_us
-    t0 = time.perf_counter()
+    # Wall and CPU time: on a loaded shared machine the CPU figure is the one that repeats.
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(ticks):
         for f in b.fdms:
             f.run()
     bare = seconds / (time.perf_counter() - t0)
+    bare_cpu = seconds / (time.process_time() - c0)
     b.reset()
     cmds = [ActuatorCommand(s) for s in b.sysids]
     for i, c in enumerate(cmds):
         c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in b.trim_cmd[i])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(ticks):
         b.step(b.tick_us, cmds)
     full = seconds / (time.perf_counter() - t0)
-    return {"n": 3, "sim_s": seconds, "bare_run_rtf": bare, "backend_step_rtf": full}
+    full_cpu = seconds / (time.process_time() - c0)
+    return {"n": 3, "sim_s": seconds, "bare_run_rtf": bare, "backend_step_rtf": full,
+            "bare_run_cpu_rtf": bare_cpu, "backend_step_cpu_rtf": full_cpu}
 
 
 def run_flight(scenario_path: Path, n: int, seconds: float, pacing: str, backend: str,
@@ -173,8 +177,10 @@ def main() -> int:
     raw = None
     if not args.skip_raw:
         raw = bench_raw(args.raw_s)
-        print(f"raw JSBSim, N = 3: bare FGFDMExec.run {raw['bare_run_rtf']:.1f} sim-s/wall-s; "
-              f"JSBSimBackend.step {raw['backend_step_rtf']:.1f} sim-s/wall-s")
+        print(f"raw JSBSim, N = 3: bare FGFDMExec.run {raw['bare_run_rtf']:.1f} sim-s/wall-s "
+              f"({raw['bare_run_cpu_rtf']:.1f} per CPU-s); JSBSimBackend.step "
+              f"{raw['backend_step_rtf']:.1f} sim-s/wall-s ({raw['backend_step_cpu_rtf']:.1f} per "
+              f"CPU-s); load {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as td:
         work = Path(td)
         if not args.skip_lockstep:
@@ -188,6 +194,13 @@ def main() -> int:
                 us_tick = s["wall_s"] / s["ticks"] * 1e6
                 per_vehicle.append(us_tick / n)
                 ratio = f", {rtf / raw['backend_step_rtf'] * 100:.0f} % of raw" if raw else ""
+                # With a core each and perfect overlap the flight could go at tick/max(cpu);
+                # strictly serial (lockstep ping-pong) at tick/(sum of cpu).
+                cpu_sim_t = s["cpu_s"] / s["ticks"]
+                cpu_resp_t = s["responder_cpu_s"] / s["ticks"]
+                tick_s = s["time_usec"] / 1e6 / s["ticks"]
+                ratio += (f"; CPU-bound {tick_s / (cpu_sim_t + cpu_resp_t):.1f}x serial, "
+                          f"{tick_s / max(cpu_sim_t, cpu_resp_t):.1f}x overlapped")
                 cpu_tick = s["cpu_s"] / s["ticks"] * 1e6
                 resp_tick = s["responder_cpu_s"] / s["ticks"] * 1e6
                 print(f"lockstep N = {n:2d}: {rtf:6.2f}x real time ({s['ticks']} ticks in "

@@ -176,10 +176,15 @@ def family(name: str, rng: random.Random, n: int, *, sysid: int, target_sysid: i
 class FuzzSender:
     """Sends fuzz datagrams to one UDP address and counts them per family."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1"):
+    def __init__(self, port: int, host: str = "127.0.0.1", sock: socket.socket | None = None):
+        """`sock`: send from this socket (e.g. a GCS listener's, so that a target's connected
+        udpout socket, which the kernel filters to its one peer, accepts the datagrams)."""
         self.addr = (host, port)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self._own = sock is None
+        if sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", 0))
+        self.sock = sock
         self.sent: Counter = Counter()
         self.send_errors = 0
 
@@ -206,13 +211,27 @@ class FuzzSender:
         return k
 
     def close(self) -> None:
-        self.sock.close()
+        if self._own:
+            self.sock.close()
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def must_be_rejected(datagram: bytes) -> bool:
+    """True when pymavlink's own parser finds anything wrong in the datagram (a bad or cut frame,
+    junk, or no frame at all): a receiver must then count at least one rejection for it."""
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    try:
+        msgs = mav.parse_buffer(datagram) or []
+    except Exception:  # pymavlink raising on a field it cannot decode: bad input too
+        return True
+    good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+    return len(good) < len(msgs) or not good or mav.buf_len() > 0
 
 
 def udp_ports_of(pid: int) -> list[int]:

@@ -79,9 +79,11 @@ def _wait_flying(flight, timeout_s=60.0, min_ticks=50):
 # Lockstep through the proxy. The loss and delay start once every vehicle flies. A lost state or
 # answer costs the simulator LOSS_TIMEOUT_MS (it then holds that vehicle's last command and stops
 # waiting for it until it answers a current tick again). 300 ms: the largest round trip is 40 ms,
-# but a firmware's first ticks take over 80 ms (measured: an 80 ms timeout loses every vehicle
-# at t = 0.02 s, and the simulator then runs free for the whole flight).
-LOSS_TIMEOUT_MS = 150
+# but a firmware's first ticks take over 150 ms (measured: an 80 or 150 ms timeout loses every
+# vehicle at t = 0.02 s, and the simulator then runs free for the whole flight). Note that this
+# is longer than the firmwares' 200 ms failsafe timeout: every lost datagram stalls the whole
+# lockstep fleet for 300 ms, and the firmwares enter failsafe (counted in the figures printed).
+LOSS_TIMEOUT_MS = 300
 LOSS_FLIGHT = {"scenario.duration_s": 1.0, "scenario.transient_s": 0.5,
                "sitl.vehicle_timeout_ms": LOSS_TIMEOUT_MS}
 DELAY_MS = (0.0, 20.0)

@@ -48,7 +48,7 @@ def test_mavutil_gcs_lists_sets_and_reads_back_parameters(procs, tmp_path):
                 seen[m.param_index] = (m.param_id, m.param_value, m.param_type)
         assert sorted(seen) == list(range(len(PARAMS)))
         assert [seen[i][0] for i in range(len(PARAMS))] == [p.name for p in PARAMS]
-        k1 = dict(seen.values().__iter__() and ((v[0], v[1]) for v in seen.values()))["FORM_K1"]
+        k1 = {name: value for name, value, _ in seen.values()}["FORM_K1"]
 
         # set one, read it back
         new = round(k1 * 1.5 + 0.05, 3)
@@ -61,10 +61,17 @@ def test_mavutil_gcs_lists_sets_and_reads_back_parameters(procs, tmp_path):
 
         # out of range: refused, the old value comes back, and a STATUSTEXT says why
         gcs.mav.param_set_send(2, 1, b"IL_INT_LIM", 5.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-        ref = _recv(gcs, "PARAM_VALUE", cond=lambda m: m.param_id == "IL_INT_LIM")
-        assert ref.param_value == pytest.approx(seen[[p.name for p in PARAMS].index("IL_INT_LIM")][1])
-        txt = _recv(gcs, "STATUSTEXT", cond=lambda m: "IL_INT_LIM" in m.text)
-        assert "outside" in txt.text
+        got = {}
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            m = gcs.recv_match(type=["PARAM_VALUE", "STATUSTEXT"], blocking=True, timeout=0.2)
+            if m is not None and "IL_INT_LIM" in (m.param_id if m.get_type() == "PARAM_VALUE"
+                                                  else m.text):
+                got[m.get_type()] = m
+        assert set(got) == {"PARAM_VALUE", "STATUSTEXT"}, got
+        old = seen[[p.name for p in PARAMS].index("IL_INT_LIM")][1]
+        assert got["PARAM_VALUE"].param_value == pytest.approx(old)
+        assert "outside" in got["STATUSTEXT"].text
 
         # switch the controller with COMMAND_LONG, get the ACK and the new mode in the heartbeat
         gcs.mav.command_long_send(2, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
@@ -85,4 +92,4 @@ def test_mavutil_gcs_lists_sets_and_reads_back_parameters(procs, tmp_path):
         gcs.close()
     code, _ = fw.stop(5.0)
     assert code in (0, 130), fw.describe()
-    assert "pixhawk n=100" in fw.stderr
+    assert "pixhawk n=100" in fw.stderr()  # the perf report is printed on exit

@@ -147,8 +147,15 @@ class _Udp:
                 return n_dgrams
             n_dgrams += 1
             if self.kind == "udpin":
-                self.peer = addr
-            link._ingest_datagram(rbuf, n)
+                # Only a sender of a valid frame becomes the peer: a datagram of noise (or a bad
+                # CRC) must not redirect this link's replies away from its firmware (found by
+                # hil_tests' fuzz test: one junk datagram hijacked a simulator link).
+                before = link.counters.msgs_in
+                link._ingest_datagram(rbuf, n)
+                if link.counters.msgs_in != before:
+                    self.peer = addr
+            else:
+                link._ingest_datagram(rbuf, n)
         return n_dgrams
 
     def write(self, data, counters) -> bool:

@@ -135,6 +135,8 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     gamma_c = np.zeros(n)
     wind = np.zeros((n, 3))
     e_now = np.zeros((n, 3))
+    e_abs = np.zeros((n, 3))
+    cmd_abs = np.zeros(n)
     n_rec = n_ticks // record_every + 1
     rec = {name: np.full((n_rec, n, *shape), np.nan) for name, shape in SERIES.items()}
     t_rec = np.full(n_rec, np.nan)
@@ -156,8 +158,9 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
             status = ctrls[i].update(t_us, state[i], nbr_prev, nbr_valid, adj_row, outs[i])
             o = outs[i]
             if o.diverged:
+                at = o.diverged_at_usec
                 bad = (i, o.first_nonfinite or "controller", "controller reported divergence",
-                       o.diverged_at_usec if (o.diverged_at_usec or -1) >= 0 else t_us)
+                       at if at is not None and at >= 0 else t_us)
                 break
             if status != 0:
                 rejected[i] += 1
@@ -166,17 +169,24 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
             gamma_c[i] = o.gamma_c_rad
             e_now[i] = o.e_m
         if bad is None:
-            for i in range(n):
-                if not (math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i])):
-                    bad = (i, "phi_c_rad" if not math.isfinite(phi_c[i]) else "gamma_c_rad",
-                           "non-finite command", t_us)
-                    break
-                if not np.isfinite(e_now[i]).all():
-                    bad = (i, "e_m", "non-finite tracking error", t_us)
-                    break
-                if np.abs(e_now[i]).max() > blowup_m:
-                    bad = (i, "e_m", f"tracking error beyond {blowup_m:g} m", t_us)
-                    break
+            # One reduction per tick; NaN fails `<=`, so this also catches non-finite values.
+            np.abs(e_now, out=e_abs)
+            np.abs(phi_c, out=cmd_abs)
+            ok = e_abs.max() <= blowup_m and math.isfinite(cmd_abs.max())
+            np.abs(gamma_c, out=cmd_abs)
+            ok = ok and math.isfinite(cmd_abs.max())
+            if not ok:  # rare path: name the vehicle and the quantity
+                for i in range(n):
+                    if not (math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i])):
+                        bad = (i, "phi_c_rad" if not math.isfinite(phi_c[i]) else "gamma_c_rad",
+                               "non-finite command", t_us)
+                        break
+                    if not np.isfinite(e_now[i]).all():
+                        bad = (i, "e_m", "non-finite tracking error", t_us)
+                        break
+                    if np.abs(e_now[i]).max() > blowup_m:
+                        bad = (i, "e_m", f"tracking error beyond {blowup_m:g} m", t_us)
+                        break
         if bad is not None:
             i, qty, reason, at_us = bad
             res.diverged = True
@@ -204,14 +214,11 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
         nbr_prev, nbr_next = nbr_next, nbr_prev
         nbr_valid[...] = True
         fleet.step(tick_us, phi_c, gamma_c, wind)
-        bad_state = None
-        for i in range(n):
-            q = _first_nonfinite_state(fleet.state[i])
-            if q is not None:
-                bad_state = (i, q)
-                break
-        if bad_state is not None:
-            i, q = bad_state
+        if not math.isfinite(fleet.state.sum()):  # rare path: name the vehicle and quantity
+            for i in range(n):
+                q = _first_nonfinite_state(fleet.state[i])
+                if q is not None:
+                    break
             res.diverged = True
             res.diverged_at_s = (t_us + tick_us) * 1e-6
             res.diverged_vehicle = sysids[i]

@@ -18,6 +18,7 @@ import os
 import random
 import struct
 import sys
+import time
 import tomllib
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
@@ -267,3 +268,145 @@ def test_every_subcommand_as_a_process_fails_cleanly_on_a_bad_file(command, tmp_
     for label, argv in _bad_argvs(command, tmp_path)[:2]:
         proc = run_formation(argv, timeout_s=120, cwd=tmp_path)
         _check_one_line(command, label, proc.returncode, proc.stdout, proc.stderr)
+
+
+# ------------------------------------------------------------------------------------------
+# Fuzzed MAVLink at every listening port of a running flight
+# ------------------------------------------------------------------------------------------
+FUZZ_PER_FAMILY = 200  # datagrams of each family at each port
+FLOOD_RATE_HZ = 5000.0  # 10 × the 500 Hz state rate
+FLOOD_S = 1.0
+
+
+def _link_rejected(c: dict) -> int:
+    """Every frame a link refused, whatever the reason (mavlink_bridge Counters.rejected())."""
+    return (c.get("crc_errors", 0) + c.get("parse_errors", 0) + c.get("truncated", 0)
+            + c.get("unknown_msgid", 0) + sum(c.get("dropped", {}).values()))
+
+
+@pytest.mark.timeout(600)
+def test_fuzzed_mavlink_at_every_port_of_a_running_flight(procs, tmp_path):
+    from hil_tests.conftest import need, wait_for
+
+    need("tools.cmd_sim", "tools.cmd_firmware", "tools.fly")
+    import threading
+
+    from firmware_py.scenario import load_scenario
+    from hil_tests import mavfuzz
+    from hil_tests.flights.test_hil_flights import FLIGHT, bound
+    from hil_tests.stack import ManualFlight, worst
+
+    # The clean flight's scenario and bounds (flights/test_hil_flights.py, paper-b/proposed).
+    sc = load_scenario("paper-b", dict(FLIGHT["paper-b"], **{"controller.kind": "proposed"}))
+    flight = ManualFlight(procs, tmp_path / "f", sc).start()
+    rng = random.Random(2026)
+    sent_to: dict[str, list[bytes]] = {}
+    try:
+        wait_for(lambda: all(len(flight.nbr().t_us[s]) >= 25 for s in flight.sysids), 60,
+                 what="every vehicle flying")
+        flight.gcs.parse()
+        for s in flight.sysids:
+            flight.fw_gcs[s].parse()
+        # Every UDP port of every process of the flight, and the socket each is reached from:
+        # the simulator's udpin vehicle ports from anywhere; a connected udpout socket (the
+        # simulator's GCS output, each firmware's GCS and simulator links) only from its peer,
+        # so those get the datagrams from that peer's socket (what reaches the parser).
+        targets = []  # (label, port, sock or None, sysid of the expected sender)
+        for s in flight.sysids:
+            targets.append((f"sim:vehicle{s}", flight.sim_ports[s], None, s))
+        sim_other = [p for p in mavfuzz.udp_ports_of(flight.sim.pid)
+                     if p not in flight.sim_ports.values()]
+        for p in sim_other:
+            targets.append((f"sim:gcs:{p}", p, flight.gcs.sock, 255))
+        for s in flight.sysids:
+            gcs_addr = flight.fw_gcs[s].peers.get(s)
+            for p in mavfuzz.udp_ports_of(flight.fw[s].pid):
+                if gcs_addr is not None and p == gcs_addr[1]:
+                    targets.append((f"fw{s}:gcs", p, flight.fw_gcs[s].sock, 255))
+                else:  # its simulator link: the kernel lets only the simulator's port in
+                    targets.append((f"fw{s}:sim:{p}", p, None, s))
+        plan = []
+        for label, port, sock, sender in targets:
+            data = []
+            for fam in mavfuzz.FAMILIES:
+                data += [(fam, d) for d in mavfuzz.family(fam, rng, FUZZ_PER_FAMILY,
+                                                          sysid=sender, target_sysid=0)]
+            rng.shuffle(data)
+            plan.append((label, port, sock, data))
+        flood_label, flood_port = f"sim:vehicle{flight.sysids[0]}", flight.sim_ports[flight.sysids[0]]
+        flood = list(mavfuzz.family("mutated", rng, int(FLOOD_RATE_HZ * FLOOD_S),
+                                    sysid=flight.sysids[0]))
+        errors = []
+
+        def fire(label, port, sock, data):
+            try:
+                with mavfuzz.FuzzSender(port, sock=sock) as tx:
+                    for fam, d in data:
+                        tx.send(iter([d]), fam)
+                        time.sleep(0.0002)
+                sent_to.setdefault(label, []).extend(d for _, d in data)
+            except Exception as exc:  # a sender failing must fail the test, not vanish
+                errors.append(f"{label}: {exc!r}")
+
+        threads = [threading.Thread(target=fire, args=p) for p in plan]
+
+        def fire_flood():
+            with mavfuzz.FuzzSender(flood_port) as tx:
+                tx.send(iter(flood), "flood", rate_hz=FLOOD_RATE_HZ)
+            sent_to.setdefault(flood_label, []).extend(flood)
+
+        threads.append(threading.Thread(target=fire_flood))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert not errors, errors
+        rc = flight.wait_sim(300)
+        alive = {s: p.alive() for s, p in flight.fw.items()}
+    finally:
+        stopped = flight.stop_firmwares()
+        flight.close()
+    n_inputs = sum(len(v) for v in sent_to.values())
+    print(f"\nFUZZ: {n_inputs} datagrams at {len(sent_to)} ports "
+          f"({', '.join(f'{k}: {len(v)}' for k, v in sent_to.items())})")
+    assert rc == 0, "the simulator did not finish the fuzzed flight:\n" + flight.describe()
+    assert all(alive.values()), f"a firmware died under fuzz: {alive}\n{flight.describe()}"
+    for s, (rc_fw, how) in stopped.items():
+        assert how == "sigint" and rc_fw == 130, f"firmware {s}: {how}, status {rc_fw}"
+    for proc in [flight.sim, *flight.fw.values()]:
+        assert "Traceback" not in proc.stderr(), proc.describe()
+
+    # Every rejection counted: each datagram pymavlink finds bad must show up in the counters of
+    # the link it reached (a lower bound: one datagram may hold several bad runs).
+    summary = flight.summary()["counters"]
+    counted = {}
+    for s in flight.sysids:
+        counted[f"sim:vehicle{s}"] = _link_rejected(summary["vehicles"][str(s)]["link"])
+        rep = flight.report(s)
+        for name, c in rep["links"].items():
+            if name.startswith("gcs"):
+                counted[f"fw{s}:gcs"] = _link_rejected(c)
+    for k, c in enumerate(summary.get("gcs_links", [])):
+        for p in sim_other:
+            counted.setdefault(f"sim:gcs:{p}", 0)
+        if sim_other:
+            counted[f"sim:gcs:{sim_other[min(k, len(sim_other) - 1)]}"] = _link_rejected(c)
+    for label, data in sent_to.items():
+        if label not in counted:
+            continue  # a firmware's simulator link: the kernel drops foreign datagrams
+        need_n = sum(mavfuzz.must_be_rejected(d) for d in data)
+        print(f"  {label}: {len(data)} sent, {need_n} bad, {counted[label]} rejections counted")
+        assert counted[label] >= need_n, (
+            f"{label}: {need_n} bad datagrams but only {counted[label]} rejections counted")
+
+    # The flight stays within the clean flight's bounds.
+    for s in flight.sysids:
+        r, v = flight.report(s), summary["vehicles"][str(s)]
+        print(f"  UAV {s}: simulator timeouts {v['timeouts']}, answers {v['answers']}; firmware "
+              f"states {r['states']}, failsafe entries {r['failsafe_entries']}, rejected states "
+              f"{r['rejected_states']}, params refused {r.get('params_refused')}")
+    w = worst(flight.metrics())
+    b = bound("paper-b", "proposed")
+    print(f"  fuzzed flight worst: {w}; clean bounds {b}")
+    for k, v in w.items():
+        assert v <= b[k], f"fuzzed flight: worst {k} {v:.4g} > the clean flight's bound {b[k]:.4g}"

@@ -111,3 +111,13 @@ def test_an_exception_in_the_law_never_escapes_the_loop():
     assert "FloatingPointError" in loop.last_error
     assert sim.of("actuator")[-1][5] == 0.0  # fell back to wings level
     assert any("law error" in t for _, t in sim.of("statustext"))
+
+
+def test_a_state_arriving_during_a_timer_tick_is_answered():
+    loop, clock, sim, law, _ = make_loop()
+    feed_tick(loop, sim, clock, 0)
+    calls = law.calls
+    sim.push_state(state(1, 2000))  # lands in the drain of a timer tick (slow simulator step)
+    loop.tick(0, timer=True)
+    assert law.calls == calls + 1
+    assert sim.of("actuator")[-1][0] == 2000

@@ -293,3 +293,22 @@ def test_cli_reproduce_missing_file_and_bad_controller(tmp_path):
                            "pid"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode != 0 and len(proc.stderr.strip().splitlines()) == 1
     assert "--controllers" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--duration", "0.001"], "field 'scenario.duration_s': expected at least one tick"),
+    (["--duration", "-1"], "field 'scenario.duration_s': expected a value > 0"),
+    (["--set", "esn.sigma"], "expected NAME=VALUE"),
+    (["--set", "esn.bogus=1"], "field 'esn.bogus'"),
+    (["--set", "scenario.backend=jsbsim"], "expected kinematic"),
+], ids=["shorter than a tick", "negative duration", "override without value", "unknown override",
+        "jsbsim backend"])
+def test_cli_reproduce_bad_arguments_exit_nonzero_with_one_line(tmp_path, args, fragment):
+    proc = subprocess.run([sys.executable, "-m", "tools", "reproduce", "paper-b", "--out",
+                           str(tmp_path / "runs"), *args], capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert fragment in lines[0]
+    assert not (tmp_path / "runs").exists()

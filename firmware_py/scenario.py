@@ -195,6 +195,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "yaw_washout_s": _nonneg(1.0, doc="yaw-damper washout time constant"),
         "aileron_rudder": _nonneg(0.0, hi=2.0, doc="rudder per unit aileron (adverse yaw)"),
         "altitude_hold_1_s": _pos(0.2, doc="failsafe altitude hold: γ_c = k Δz / V"),
+        "command_filter_s": _nonneg(0.1, hi=10.0, doc="low-pass of φ_c, γ_c before the loops"),
     },
     "sitl": {
         "base_port": Field("int", 4560, lo=0, hi=65535),

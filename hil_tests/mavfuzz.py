@@ -73,8 +73,12 @@ def sample_messages(rng: random.Random, target_sysid: int = 1, time_usec: int = 
     ]
 
 
-def bad_value_messages(rng: random.Random, target_sysid: int = 1) -> list:
-    """Well-formed messages carrying NaN, ±inf or out-of-range values in the fields that matter."""
+def bad_value_messages(rng: random.Random, target_sysid: int = 1, typed_only: bool = False) -> list:
+    """Well-formed messages carrying NaN, ±inf or out-of-range values in the fields that matter.
+
+    `typed_only`: only the messages the project decodes into its structs (state, actuator,
+    neighbour), whose receive checks must drop them; not PARAM_SET / COMMAND_LONG, which a GCS
+    link answers."""
     bad = rng.choice(BAD_FLOATS)
     t = rng.choice((0, 2**63, 2**64 - 1, rng.randrange(2**40)))
     q = _quat(rng)
@@ -86,7 +90,7 @@ def bad_value_messages(rng: random.Random, target_sysid: int = 1) -> list:
     nbr[rng.randrange(16)] = bad
     lp = [10.0, 20.0, -500.0, 30.0, 1.0, 0.0]
     lp[rng.randrange(6)] = bad
-    return [
+    typed = [
         mavlink2.MAVLink_hil_state_quaternion_message(
             t, q, bad, 0.0, 0.0, rng.choice((2**31 - 1, -(2**31))), 85455940, 500000,
             32767, -32768, 32767, 65535, 65535, 0, 0, -1000),
@@ -94,6 +98,10 @@ def bad_value_messages(rng: random.Random, target_sysid: int = 1) -> list:
         mavlink2.MAVLink_hil_actuator_controls_message(t, controls, 255, 2**64 - 1),
         mavlink2.MAVLink_servo_output_raw_message(t & 0xFFFFFFFF, 255, *[65535] * 8),
         mavlink2.MAVLink_debug_float_array_message(t, b"NBR", 65535, nbr),
+    ]
+    if typed_only:
+        return typed
+    return typed + [
         mavlink2.MAVLink_param_set_message(target_sysid, 1, b"FORM_K1", bad, 9),
         mavlink2.MAVLink_command_long_message(target_sysid, 1, 400, 0, bad, bad, bad, bad, bad,
                                               bad, bad),
@@ -146,10 +154,11 @@ def mutated_frames(rng: random.Random, n: int, sysid: int, target_sysid: int = 1
         yield mutate(rng, rng.choice(frames))
 
 
-def nonfinite_frames(rng: random.Random, n: int, sysid: int, target_sysid: int = 1) -> Iterator[bytes]:
+def nonfinite_frames(rng: random.Random, n: int, sysid: int, target_sysid: int = 1,
+                     typed_only: bool = False) -> Iterator[bytes]:
     mav = encoder(sysid)
     for _ in range(n):
-        yield bytes(rng.choice(bad_value_messages(rng, target_sysid)).pack(mav))
+        yield bytes(rng.choice(bad_value_messages(rng, target_sysid, typed_only)).pack(mav))
 
 
 def wrong_sysid_frames(rng: random.Random, n: int, sysids: tuple[int, ...],
@@ -161,13 +170,14 @@ def wrong_sysid_frames(rng: random.Random, n: int, sysids: tuple[int, ...],
 
 
 def family(name: str, rng: random.Random, n: int, *, sysid: int, target_sysid: int = 1,
-           wrong_sysids: tuple[int, ...] = (201, 222, 250)) -> Iterator[bytes]:
+           wrong_sysids: tuple[int, ...] = (201, 222, 250),
+           typed_only: bool = False) -> Iterator[bytes]:
     if name == "random_bytes":
         return random_bytes(rng, n)
     if name == "mutated":
         return mutated_frames(rng, n, sysid, target_sysid)
     if name == "nonfinite":
-        return nonfinite_frames(rng, n, sysid, target_sysid)
+        return nonfinite_frames(rng, n, sysid, target_sysid, typed_only)
     if name == "wrong_sysid":
         return wrong_sysid_frames(rng, n, wrong_sysids, target_sysid)
     raise ValueError(f"unknown fuzz family {name!r}; one of {', '.join(FAMILIES)}")

@@ -89,6 +89,18 @@ class MavListener:
                  what=f"a message from system {sysid}")
         self.sock.sendto(bytes(msg.pack(self._enc)), self.peers[sysid])
 
+    def send_signed(self, msg, sysid: int, key: bytes, timeout_s: float = 10.0) -> None:
+        """Send `msg` MAVLink 2-signed with `key` (32 bytes), as a signing GCS would."""
+        wait_for(lambda: (self.parse() is not None and sysid in self.peers), timeout_s,
+                 what=f"a message from system {sysid}")
+        enc = mavlink2.MAVLink(None, srcSystem=self._enc.srcSystem,
+                               srcComponent=self._enc.srcComponent)
+        enc.signing.secret_key = key
+        enc.signing.sign_outgoing = True
+        enc.signing.link_id = 1
+        enc.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+        self.sock.sendto(bytes(msg.pack(enc)), self.peers[sysid])
+
     def close(self):
         self._stop.set()
         self._t.join(2.0)

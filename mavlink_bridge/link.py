@@ -106,6 +106,13 @@ def parse_url(url: str):
 # transports: each gives readable fds, reads into the link's parser, writes bytes
 # ---------------------------------------------------------------------------------------------
 
+def _accepted(c) -> int:
+    """Messages decoded and delivered: msgs_in counts a frame once its CRC, sender and signature
+    passed; the value checks that come after it drop some (non_finite, out_of_range, …)."""
+    d = c.dropped
+    return c.msgs_in - (sum(d.values()) - d["bad_signature"] - d["unknown_sender"])
+
+
 class _Udp:
     datagram = True
 
@@ -147,12 +154,13 @@ class _Udp:
                 return n_dgrams
             n_dgrams += 1
             if self.kind == "udpin":
-                # Only a sender of a valid frame becomes the peer: a datagram of noise (or a bad
-                # CRC) must not redirect this link's replies away from its firmware (found by
-                # hil_tests' fuzz test: one junk datagram hijacked a simulator link).
-                before = link.counters.msgs_in
+                # Only a sender of an accepted message becomes the peer: noise, a bad CRC, an
+                # unknown sender or a dropped value must not redirect this link's replies away
+                # from its firmware (hil_tests' fuzz test: one junk datagram hijacked a
+                # simulator link and stalled the lockstep flight).
+                before = _accepted(link.counters)
                 link._ingest_datagram(rbuf, n)
-                if link.counters.msgs_in != before:
+                if _accepted(link.counters) != before:
                     self.peer = addr
             else:
                 link._ingest_datagram(rbuf, n)

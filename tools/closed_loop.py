@@ -101,10 +101,12 @@ def _first_nonfinite_state(row: np.ndarray) -> str | None:
 
 def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | None = None,
                     record_every: int = 10, blowup_m: float = BLOWUP_M,
-                    progress_every: int = 500) -> ClosedLoopResult:
+                    progress_every: int = 500, controller_factory=None) -> ClosedLoopResult:
     """Fly `scenario` with every vehicle under controller `kind`; see the module docstring.
 
     `progress(n)` is called with the number of ticks done since its last call (tqdm's `update`).
+    `controller_factory(scenario, index, kind)` builds each vehicle's controller (default:
+    `FormationController`); tests pass a subclass that records what it was given.
     """
     from firmware_py.core.formation import ControlOutput, FormationController
     from firmware_py.core.graph import SwitchingGraph
@@ -119,7 +121,8 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     res = ClosedLoopResult(kind=kind, scenario_name=scenario.scenario.name, sysids=sysids,
                            tick_us=tick_us, n_ticks_planned=n_ticks, record_every=record_every)
 
-    ctrls = [FormationController(scenario, i, kind) for i in range(n)]
+    factory = controller_factory or FormationController
+    ctrls = [factory(scenario, i, kind) for i in range(n)]
     outs = [ControlOutput() for _ in range(n)]
     graph = SwitchingGraph(scenario.graph, n)
     fleet = KinematicFleet(scenario)

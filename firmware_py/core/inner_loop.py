@@ -17,6 +17,13 @@ Sign conventions (normalised outputs, what `ActuatorCommand` carries): aileron +
 elevator +1 pitches the nose up, rudder +1 yaws the nose right, throttle in [0, 1]. The simulator
 maps these to its aircraft (JSBSim's `fcs/elevator-cmd-norm` is + nose down, so it negates).
 
+Command prefilter: φ_c and γ_c first pass a first-order low-pass of time constant
+`command_filter_s` (0.1 s: 10 rad/s, far above the formation law's 0.2–0.6 rad/s loops). On the
+JSBSim flights the law's commands carry tick-to-tick noise (the white-noise part of the (64)
+gust moves V and γ every 2 ms); a high-gain roll loop would turn it into bang-bang aileron. The
+tracking errors e_phi, e_gamma are taken against the filtered commands, which are what the
+loop is asked to follow.
+
 Anti-windup: each integrator's contribution is clamped to ±`integrator_limit`, and an integrator
 does not integrate while its output is saturated in the direction the error would push it
 (conditional integration); a non-finite integrator keeps its last value.
@@ -85,7 +92,7 @@ class InnerLoop:
     GAIN_FIELDS = ("roll_kp", "roll_ki", "roll_kd", "pitch_kp", "pitch_ki", "pitch_kd",
                    "turn_pitch_ff", "throttle_gamma_ff", "speed_kp", "speed_ki", "yaw_damper_k", "yaw_washout_s",
                    "aileron_rudder", "integrator_limit", "throttle_trim", "elevator_trim",
-                   "altitude_hold_1_s")
+                   "altitude_hold_1_s", "command_filter_s")
 
     def __init__(self, inner_loop_section: Any, airspeed_ref_m_s: float,
                  passthrough: bool = False, gamma_max_rad: float = 0.5236,
@@ -93,7 +100,7 @@ class InnerLoop:
         get = (inner_loop_section.get if isinstance(inner_loop_section, dict)
                else lambda k, d=None: getattr(inner_loop_section, k, d))
         defaults = {"turn_pitch_ff": 0.0, "throttle_gamma_ff": 0.0, "yaw_washout_s": 1.0, "aileron_rudder": 0.0,
-                    "altitude_hold_1_s": 0.2}
+                    "altitude_hold_1_s": 0.2, "command_filter_s": 0.0}
         for name in self.GAIN_FIELDS:
             value = get(name, defaults.get(name))
             if value is None:
@@ -111,6 +118,8 @@ class InnerLoop:
         self.pitch_int = 0.0
         self.speed_int = 0.0
         self.yaw_lp_rad_s = 0.0  # low-passed yaw rate (the washout's memory)
+        self.phi_f_rad = None  # prefiltered commands (None: start at the first command)
+        self.gamma_f_rad = 0.0
 
     def set_gain(self, name: str, value: float) -> None:
         """Change one gain (the firmware's parameter store calls this between ticks)."""
@@ -148,6 +157,21 @@ class InnerLoop:
             return 1
         dt_s = dt_us * 1e-6
         lim = self.integrator_limit
+
+        # Command prefilter.
+        if self.phi_f_rad is None:
+            self.phi_f_rad = phi_c_rad
+            self.gamma_f_rad = gamma_c_rad
+        tau = self.command_filter_s
+        if tau > 0.0:
+            k = dt_s / (tau + dt_s)
+            self.phi_f_rad += (phi_c_rad - self.phi_f_rad) * k
+            self.gamma_f_rad += (gamma_c_rad - self.gamma_f_rad) * k
+        else:
+            self.phi_f_rad = phi_c_rad
+            self.gamma_f_rad = gamma_c_rad
+        phi_c_rad = self.phi_f_rad
+        gamma_c_rad = self.gamma_f_rad
 
         # Roll-angle hold.
         e_phi = phi_c_rad - phi

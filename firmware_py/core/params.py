@@ -87,6 +87,8 @@ PARAMS: tuple[ParamSpec, ...] = (
        "inner_loop.aileron_rudder"),
     _r("IL_ALT_K", "1/s", 1e-3, 10.0, 0.2, "failsafe altitude hold gain: γ_c = k Δz / V",
        "inner_loop.altitude_hold_1_s"),
+    _r("IL_CMD_TAU", "s", 0.0, 10.0, 0.1, "low-pass time constant of the roll and flight-path "
+       "commands", "inner_loop.command_filter_s"),
     _r("IL_THR_GFF", "1/rad", 0.0, 100.0, 5.8, "throttle per rad of flight-path command",
        "inner_loop.throttle_gamma_ff"),
     _r("IL_SPD_KP", "s/m", 0.0, 5.0, 0.3, "airspeed hold: throttle per m/s of error",

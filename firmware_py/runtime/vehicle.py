@@ -51,7 +51,7 @@ _INNER_PARAMS = {
     "IL_PITCH_FF": "turn_pitch_ff", "IL_THR_GFF": "throttle_gamma_ff", "IL_SPD_KP": "speed_kp", "IL_SPD_KI": "speed_ki",
     "IL_YAW_K": "yaw_damper_k", "IL_YAW_WO": "yaw_washout_s", "IL_AIL_RUD": "aileron_rudder",
     "IL_INT_LIM": "integrator_limit", "IL_THR_TRIM": "throttle_trim",
-    "IL_ELEV_TRIM": "elevator_trim", "IL_ALT_K": "altitude_hold_1_s",
+    "IL_ELEV_TRIM": "elevator_trim", "IL_ALT_K": "altitude_hold_1_s", "IL_CMD_TAU": "command_filter_s",
 }
 # Parameters whose change goes to the formation law: param id → (scenario field name, the
 # attribute path inside `FormationController` that holds it, read by its next update).

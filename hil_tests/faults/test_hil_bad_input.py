@@ -329,8 +329,12 @@ def test_fuzzed_mavlink_at_every_port_of_a_running_flight(procs, tmp_path):
         for label, port, sock, sender in targets:
             data = []
             for fam in mavfuzz.FAMILIES:
-                data += [(fam, d) for d in mavfuzz.family(fam, rng, FUZZ_PER_FAMILY,
-                                                          sysid=sender, target_sysid=0)]
+                # At a simulator vehicle port, a valid PARAM_SET or COMMAND_LONG with the
+                # vehicle's own system id from another address is spoofing, which only signing
+                # can refuse; the bad values sent there are the ones its decoder must drop.
+                data += [(fam, d) for d in mavfuzz.family(
+                    fam, rng, FUZZ_PER_FAMILY, sysid=sender, target_sysid=0,
+                    typed_only=label.startswith("sim:vehicle"))]
             rng.shuffle(data)
             plan.append((label, port, sock, data))
         flood_label, flood_port = f"sim:vehicle{flight.sysids[0]}", flight.sim_ports[flight.sysids[0]]
@@ -410,3 +414,142 @@ def test_fuzzed_mavlink_at_every_port_of_a_running_flight(procs, tmp_path):
     print(f"  fuzzed flight worst: {w}; clean bounds {b}")
     for k, v in w.items():
         assert v <= b[k], f"fuzzed flight: worst {k} {v:.4g} > the clean flight's bound {b[k]:.4g}"
+
+
+# ------------------------------------------------------------------------------------------
+# A ground station's bad requests: the answer it expects, and a count
+# ------------------------------------------------------------------------------------------
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_CMD_DO_SET_MODE = 176
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_PARAM_TYPE_REAL32 = 9
+MAV_PARAM_TYPE_INT32 = 6
+
+
+def _firmware_with_gcs(procs, tmp_path, extra=()):
+    """One firmware with only a GCS link (no simulator: it ticks on its own clock, waiting)."""
+    from hil_tests.conftest import formation_cmd
+    from hil_tests.stack import MavListener
+
+    gcs = MavListener()
+    report = tmp_path / "firmware-1.json"
+    proc = procs.start(formation_cmd("firmware", "--sysid", "1", "--scenario", "paper-b",
+                                     "--gcs", f"udpout:127.0.0.1:{gcs.port}",
+                                     "--report", str(report), *extra), name="fw1")
+    return gcs, proc, report
+
+
+def _param_values(gcs, name, after):
+    out = []
+    for t, m in gcs.of("PARAM_VALUE", src=1):
+        pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+        if t >= after and pid.rstrip("\x00") == name:
+            out.append(m)
+    return out
+
+
+def _answer(gcs, send, pick, what, timeout_s=10.0):
+    from hil_tests.conftest import wait_for
+
+    t0 = time.monotonic()
+    send()
+    return wait_for(lambda: pick(t0), timeout_s, what=what)
+
+
+@pytest.mark.timeout(120)
+def test_gcs_bad_parameter_sets_and_commands_get_the_expected_answers(procs, tmp_path):
+    from hil_tests.conftest import need, wait_for
+
+    need("tools.cmd_firmware")
+    from pymavlink.dialects.v20 import common as mav
+
+    gcs, proc, report = _firmware_with_gcs(procs, tmp_path)
+    try:
+        wait_for(lambda: gcs.of("HEARTBEAT", src=1), 60, what="the firmware's heartbeat")
+
+        def read(name):
+            return _answer(gcs, lambda: gcs.send(mav.MAVLink_param_request_read_message(
+                1, 1, name.encode(), -1), 1),
+                lambda t0: _param_values(gcs, name, t0), f"PARAM_VALUE {name}")[-1].param_value
+
+        k1 = read("FORM_K1")
+        kind = read("FORM_KIND")
+        refusals = 0
+        for name, value, ptype in (("FORM_K1", -5.0, MAV_PARAM_TYPE_REAL32),  # below its range
+                                   ("FORM_K1", 1e12, MAV_PARAM_TYPE_REAL32),  # above its range
+                                   ("FORM_K1", float("nan"), MAV_PARAM_TYPE_REAL32),
+                                   ("FORM_KIND", 1.5, MAV_PARAM_TYPE_INT32),  # not an integer
+                                   ("FORM_KIND", 7.0, MAV_PARAM_TYPE_INT32)):  # no such kind
+            old = k1 if name == "FORM_K1" else kind
+            pv = _answer(gcs, lambda: gcs.send(mav.MAVLink_param_set_message(
+                1, 1, name.encode(), value, ptype), 1),
+                lambda t0: _param_values(gcs, name, t0),
+                f"PARAM_VALUE answering PARAM_SET {name}={value}")[-1]
+            assert pv.param_value == old, (
+                f"PARAM_SET {name}={value}: answered {pv.param_value}, expected the old {old}")
+            refusals += 1
+        # A good set is taken (so the refusals above are refusals, not a deaf firmware).
+        pv = _answer(gcs, lambda: gcs.send(mav.MAVLink_param_set_message(
+            1, 1, b"FORM_K1", k1 * 1.25, MAV_PARAM_TYPE_REAL32), 1),
+            lambda t0: _param_values(gcs, "FORM_K1", t0), "PARAM_VALUE of a good set")[-1]
+        assert abs(pv.param_value - k1 * 1.25) < 1e-6 * abs(k1)
+
+        def ack(command):
+            return lambda t0: [m for t, m in gcs.of("COMMAND_ACK", src=1)
+                               if t >= t0 and m.command == command]
+
+        unknown = 31999  # not a MAV_CMD the firmware knows
+        a = _answer(gcs, lambda: gcs.send(mav.MAVLink_command_long_message(
+            1, 1, unknown, 0, 0, 0, 0, 0, 0, 0, 0), 1), ack(unknown), "COMMAND_ACK unknown")[-1]
+        assert a.result == MAV_RESULT_UNSUPPORTED, a
+        a = _answer(gcs, lambda: gcs.send(mav.MAVLink_command_long_message(
+            1, 1, MAV_CMD_DO_SET_MODE, 0, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9, 0, 0, 0, 0, 0), 1),
+            ack(MAV_CMD_DO_SET_MODE), "COMMAND_ACK of a bad mode")[-1]
+        assert a.result == MAV_RESULT_DENIED, a
+        texts = [m.text for _, m in gcs.of("STATUSTEXT", src=1)]
+        assert sum("refused" in t for t in texts) >= refusals, texts
+    finally:
+        rc, how = proc.stop()
+        gcs.close()
+    assert how == "sigint", how
+    rep = json.loads(report.read_text())["1"]
+    print(f"\nGCS: {refusals} refused sets answered with the old value; report {rep.get('params_refused')}"
+          f" refused, {rep.get('params_accepted')} accepted")
+    assert rep["params_refused"] >= refusals and rep["params_accepted"] >= 1
+
+
+@pytest.mark.timeout(120)
+def test_unsigned_and_wrongly_signed_messages_on_a_signed_link_are_refused_and_counted(
+        procs, tmp_path):
+    from hil_tests.conftest import need, wait_for
+
+    need("tools.cmd_firmware", "mavlink_bridge.signing")
+    from pymavlink.dialects.v20 import common as mav
+
+    key = bytes(range(32))
+    key_file = tmp_path / "fleet.key"
+    key_file.write_text(key.hex() + "\n")
+    gcs, proc, report = _firmware_with_gcs(procs, tmp_path, ("--signing-key", str(key_file)))
+    read = mav.MAVLink_param_request_read_message(1, 1, b"FORM_K1", -1)
+    try:
+        wait_for(lambda: gcs.of("HEARTBEAT", src=1), 60, what="the firmware's heartbeat")
+        t0 = time.monotonic()
+        for _ in range(5):
+            gcs.send(read, 1)  # unsigned
+        for _ in range(5):
+            gcs.send_signed(read, 1, bytes(32))  # signed with the wrong key
+        time.sleep(1.5)
+        assert not _param_values(gcs, "FORM_K1", t0), "an unsigned or wrongly signed request was answered"
+        t1 = time.monotonic()
+        gcs.send_signed(read, 1, key)
+        wait_for(lambda: _param_values(gcs, "FORM_K1", t1), 10,
+                 what="the answer to a correctly signed request")
+    finally:
+        rc, how = proc.stop()
+        gcs.close()
+    assert how == "sigint", how
+    links = json.loads(report.read_text())["1"]["links"]
+    dropped = links["gcs0"]["dropped"]["bad_signature"]
+    print(f"\nSIGNING: 10 bad requests, {dropped} dropped for their signature; the signed one answered")
+    assert dropped >= 10, links["gcs0"]["dropped"]

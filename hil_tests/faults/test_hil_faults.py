@@ -244,13 +244,19 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
                  60, what="the others flying 1 s on without it")
         mid = flight.nbr()
         flight.start_firmware(victim)
-        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + 500, 60,
-                 what="the restarted firmware answering again")
+        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + 1500, 90,
+                 what="the restarted firmware flying 3 s again")
         end = flight.nbr()
     finally:
         stopped = flight.stop_firmwares()
         flight.sim.stop()
         flight.close()
+    # The others dropped it from their graph and took it back (their neighbour tables count it).
+    for s in others:
+        r = flight.report(s)
+        print(f"UAV {s}: neighbour drop-outs {r['neighbour_dropouts']}")
+        assert r["neighbour_dropouts"] >= 1, f"UAV {s} never dropped UAV {victim} from its graph"
+    assert "answers again" in flight.sim.stderr(), "the simulator did not take the vehicle back"
     # The others kept formation while it was gone: their error after the kill stays within the
     # growth limit of their error before it.
     for s in others:
@@ -263,7 +269,11 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     v = end.valid[victim][len(mid.t_us[victim]):]
     assert v[-100:].all(), "the restarted firmware does not publish valid neighbour states"
     assert np.isfinite(end.e_m[victim]).all()
-    print(f"UAV {victim} after restart: last |e| {np.abs(end.e_m[victim][-1]).max():.3g} m")
+    e_new = np.abs(end.e_m[victim][len(mid.t_us[victim]):]).max(axis=1)
+    first, last = e_new[:250].max(), e_new[-250:].max()
+    print(f"UAV {victim} after restart: max |e| {first:.3g} m in its first 0.5 s, "
+          f"{last:.3g} m in its last 0.5 s")
+    assert last < first, "the restarted vehicle is not converging back into the formation"
     for s, (rc, how) in stopped.items():
         assert how in ("exited", "sigint"), f"firmware {s} needed {how}"
 

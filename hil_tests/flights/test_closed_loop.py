@@ -142,3 +142,66 @@ def test_learned_virtual_control_feedforward_vanishes_when_r_tau_e_block_equals_
         assert not res.diverged
         peak = np.abs(res.series["fid_ff"]).max()
         assert (peak == 0.0) == zero, (r_tau, r_d, peak)
+
+
+class _Recording:
+    """A real FormationController that also records what the loop hands it (no behaviour change
+    unless `nan_from_tick` is set, which then corrupts its roll command from that tick on)."""
+
+    def __init__(self, log, nan_from_tick=None):
+        self.log = log
+        self.nan_from_tick = nan_from_tick
+
+    def __call__(self, scenario, index, kind):
+        from firmware_py.core.formation import FormationController
+
+        log, nan_from = self.log, self.nan_from_tick
+
+        class Rec(FormationController):
+            def update(self, time_usec, own, nbr, nbr_valid, adjacency_row, out):
+                rc = super().update(time_usec, own, nbr, nbr_valid, adjacency_row, out)
+                pub = np.zeros((4, 3))
+                self.publish_into(pub)
+                log.append((self.index, time_usec, nbr.copy(), nbr_valid.copy(),
+                            adjacency_row.copy(), pub, own.copy()))
+                if nan_from is not None and time_usec >= nan_from * 2000 and self.index == 1:
+                    out.phi_c_rad = float("nan")
+                return rc
+
+        return Rec(scenario, index, kind)
+
+
+def test_neighbours_see_each_others_rows_one_tick_old_and_nobody_at_tick_zero():
+    log = []
+    sc = _short(**{"scenario.duration_s": 0.05})
+    res = run_closed_loop(sc, "backstepping", controller_factory=_Recording(log))
+    assert not res.diverged
+    by = {(i, t): (nbr, valid, adj, pub, own) for i, t, nbr, valid, adj, pub, own in log}
+    n_ticks = sc.n_ticks
+    for k in range(n_ticks):
+        t = k * 2000
+        for i in range(3):
+            nbr, valid, adj, _, own = by[(i, t)]
+            assert adj[i] == 0.0
+            if k == 0:
+                assert not valid.any() and not adj.any()  # nobody has published yet
+                continue
+            assert valid.all()
+            assert (adj[[j for j in range(3) if j != i]] == 1.0).all()  # complete graph
+            for j in range(3):
+                if j != i:  # row j = what j published at tick k−1, not at tick k
+                    np.testing.assert_array_equal(nbr[j], by[(j, t - 2000)][3])
+    # The state a controller gets at tick k is the fleet's after k steps (not a later one).
+    np.testing.assert_array_equal(by[(0, 0)][4][:3], sc.vehicles[0].position_m)
+
+
+def test_a_non_finite_command_is_caught_by_the_loop_with_vehicle_time_and_quantity():
+    res = run_closed_loop(_short(**{"scenario.duration_s": 0.5}), "backstepping",
+                          controller_factory=_Recording([], nan_from_tick=100))
+    assert res.diverged
+    assert res.diverged_at_s == pytest.approx(0.2)
+    assert res.diverged_vehicle == 2
+    assert res.first_nonfinite == "phi_c_rad"
+    assert res.divergence_reason == "non-finite command"
+    assert res.n_ticks_run == 100
+    assert res.metrics["1"]["x"]["iae"] > 0.0  # the ticks flown are kept, and marked diverged

@@ -43,19 +43,30 @@ def test_signs_follow_the_actuator_convention():
 
 
 def test_integrator_limit_and_conditional_anti_windup():
-    il, out = _loop(roll_kp=0.0, roll_kd=0.0, roll_ki=10.0, integrator_limit=0.25), InnerLoopOutput()
+    il, out = (_loop(roll_kp=0.0, roll_kd=0.0, roll_ki=10.0, integrator_limit=0.25,
+                     command_filter_s=0.0), InnerLoopOutput())
     for _ in range(5000):
         il.update(2000, 0.5, 0.0, _st(), out)
     assert il.roll_int == pytest.approx(0.25)  # clamped at the limit
     assert out.aileron == pytest.approx(0.25)
     # a saturated output does not integrate further in the saturating direction
-    il2, out2 = _loop(roll_kp=5.0, roll_ki=1.0, roll_kd=0.0), InnerLoopOutput()
+    il2, out2 = _loop(roll_kp=5.0, roll_ki=1.0, roll_kd=0.0, command_filter_s=0.0), InnerLoopOutput()
     for _ in range(500):
         il2.update(2000, 1.0, 0.0, _st(), out2)
     assert out2.aileron == 1.0 and il2.roll_int == 0.0
     # ... but it unwinds when the error changes sign
     il2.update(2000, -0.1, 0.0, _st(), out2)
     assert il2.roll_int < 0.0
+
+
+def test_command_prefilter_is_a_first_order_lag():
+    il, out = _loop(command_filter_s=0.1), InnerLoopOutput()
+    il.update(2000, 0.0, 0.0, _st(), out)
+    for _ in range(50):  # 0.1 s = one time constant
+        il.update(2000, 0.3, 0.0, _st(), out)
+    # after one time constant a first-order lag has covered 1 − 1/e of the step
+    assert il.phi_f_rad == pytest.approx(0.3 * (1 - math.exp(-1)), rel=0.02)
+    assert out.e_phi_rad == pytest.approx(il.phi_f_rad)
 
 
 def test_frozen_integrators_when_told():

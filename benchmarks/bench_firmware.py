@@ -7,6 +7,8 @@
    reservoir size. Per firmware, from its --report: p50, p99, p99.9 and max tick compute time (µs,
    the loop's own integer-ns perf counter: receive → law → inner loop → send → GCS) and deadline
    misses per 10,000 ticks (a tick whose work ends after the next absolute 2 ms deadline).
+   Both as three processes and as one process hosting the three (`--sysid 1,2,3`, one shared
+   2 ms schedule: its tick time is the three vehicles' ticks together).
 2. Lockstep: the same flight as fast as it goes, the three firmwares as three processes versus
    hosted in one process (`--sysid 1,2,3`); wall time and real-time factor.
 
@@ -59,6 +61,9 @@ def _wait_file(path: Path, timeout_s: float, proc):
     raise SystemExit(f"no {path} after {timeout_s} s")
 
 
+RT_ARGS: list[str] = []
+
+
 def flight(folder: Path, pacing: str, seconds: float, reservoir: int, hosted: bool) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     ports = folder / "ports.json"
@@ -73,13 +78,13 @@ def flight(folder: Path, pacing: str, seconds: float, reservoir: int, hosted: bo
         if hosted:
             fws.append(_start(["firmware", "--sysid", ",".join(map(str, sysids)), "--scenario",
                                "jsbsim-a", "--sim-ports-file", str(ports), f"--{pacing}", "-q",
-                               "--report", str(folder / "fw.json"), *common], folder / "fw.log"))
+                               "--report", str(folder / "fw.json"), *RT_ARGS, *common], folder / "fw.log"))
         else:
             for s in sysids:
                 fws.append(_start(["firmware", "--sysid", str(s), "--scenario", "jsbsim-a",
                                    "--sim", f"udpout:127.0.0.1:{doc['vehicles'][str(s)]}",
                                    f"--{pacing}", "-q", "--report", str(folder / f"fw{s}.json"),
-                                   *common], folder / f"fw{s}.log"))
+                                   *RT_ARGS, *common], folder / f"fw{s}.log"))
         rc = sim.wait(seconds * 20 + 120)
         wall = time.monotonic() - t0
     finally:
@@ -98,25 +103,34 @@ def main() -> int:
     ap.add_argument("--reservoirs", default="100,1000")
     ap.add_argument("--skip-lockstep", action="store_true")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="pass --rt-priority P to the firmwares (SCHED_FIFO)")
     args = ap.parse_args()
     sizes = [int(x) for x in args.reservoirs.split(",")]
+    if args.rt_priority:
+        RT_ARGS[:] = ["--rt-priority", str(args.rt_priority)]
+        print(f"firmwares under SCHED_FIFO priority {args.rt_priority}")
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_fw_") as tmp:
         tmp = Path(tmp)
         if not args.skip_realtime:
-            print(f"real time, N = 3 firmware processes, {args.seconds:g} s "
-                  f"({int(args.seconds * 500)} ticks) each")
-            print(f"{'reservoir':>9} {'uav':>3} {'p50 us':>8} {'p99 us':>8} {'p99.9 us':>9} "
-                  f"{'max us':>8} {'miss/10k':>9} {'law avg':>8} {'law max':>8}")
+            print(f"real time, N = 3 firmwares, {args.seconds:g} s ({int(args.seconds * 500)} "
+                  f"ticks) each; load average before: {os.getloadavg()[0]:.1f} on "
+                  f"{os.cpu_count()} cores")
+            print(f"{'reservoir':>9} {'layout':>10} {'uav':>3} {'p50 us':>8} {'p99 us':>8} "
+                  f"{'p99.9 us':>9} {'max us':>8} {'miss/10k':>9} {'law avg':>8} {'law max':>8}")
             for n in sizes:
-                r = flight(tmp / f"rt{n}", "realtime", args.seconds, n, hosted=False)
-                out[f"realtime_{n}"] = r
-                for s, rep in sorted(r["reports"].items()):
-                    miss = rep["deadline_misses"] / max(1, rep["ticks"]) * 1e4
-                    law = rep["stages"]["law"]
-                    print(f"{n:>9} {s:>3} {rep['tick_p50_us']:8.1f} {rep['tick_p99_us']:8.1f} "
-                          f"{rep['tick_p999_us']:9.1f} {rep['tick_max_us']:8.1f} {miss:9.1f} "
-                          f"{law['avg_us']:8.1f} {law['max_us']:8.1f}")
+                for hosted in (False, True):
+                    r = flight(tmp / f"rt{n}{int(hosted)}", "realtime", args.seconds, n, hosted)
+                    out[f"realtime_{n}_hosted_{hosted}"] = r
+                    layout = "1 process" if hosted else "3 procs"
+                    for s, rep in sorted(r["reports"].items()):
+                        miss = rep["deadline_misses"] / max(1, rep["ticks"]) * 1e4
+                        law = rep["stages"]["law"]
+                        print(f"{n:>9} {layout:>10} {s:>3} {rep['tick_p50_us']:8.1f} "
+                              f"{rep['tick_p99_us']:8.1f} {rep['tick_p999_us']:9.1f} "
+                              f"{rep['tick_max_us']:8.1f} {miss:9.1f} {law['avg_us']:8.1f} "
+                              f"{law['max_us']:8.1f}")
         if not args.skip_lockstep:
             print(f"\nlockstep, jsbsim-a, {args.seconds:g} simulated s, reservoir {sizes[0]}")
             for hosted in (False, True):

@@ -4,7 +4,7 @@
                        [--gcs URL ...] [--reservoir R] [--lockstep|--realtime]
                        [--gc slack|never|default] [--param SECTION.FIELD=VALUE ...]
                        [--duration-s S] [--idle-exit-s S] [--connect-timeout-s S]
-                       [--tlog-dir DIR] [--report PATH.json] [-q]
+                       [--tlog-dir DIR] [--report PATH.json] [--rt-priority P] [-q]
 
 `--sysid 1,2,3` hosts several vehicles in one process (each its own system id, links and loop;
 their simulator ports come from the simulator's `--ports-file`). Exit status: 0 done (duration
@@ -58,6 +58,9 @@ def add_parser(subparsers) -> None:
                    help="give up when no simulator state came in this long (0 = wait for ever)")
     p.add_argument("--tlog-dir", type=Path, default=None, help="one .tlog per link in this folder")
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                   help="run the loop under SCHED_FIFO priority P (1..99; needs the privilege; "
+                        "default 0 = the normal scheduler)")
     p.add_argument("--report", type=Path, default=None, help="write the perf report as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no STATUSTEXT echo on stderr")
     p.set_defaults(func=run)
@@ -76,6 +79,8 @@ def run(args) -> int:
             raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
     if args.connect_timeout_s < 0:
         raise UserError(f"--connect-timeout-s {args.connect_timeout_s}: expected >= 0")
+    if not 0 <= args.rt_priority <= 99:
+        raise UserError(f"--rt-priority {args.rt_priority}: expected 0..99")
     overrides = dict(parse_override(t) for t in args.param)
     if args.reservoir is not None:
         overrides["esn.reservoir"] = args.reservoir
@@ -88,4 +93,4 @@ def run(args) -> int:
                         duration_s=args.duration_s, idle_exit_s=args.idle_exit_s,
                         connect_timeout_s=args.connect_timeout_s or None,
                         report_path=args.report, quiet=args.quiet,
-                        signing_key=args.signing_key)
+                        signing_key=args.signing_key, rt_priority=args.rt_priority)

@@ -23,11 +23,12 @@ Policies (32)(33): τ̂* = −½ R_τ⁻¹ Cᵀ M = [f_id*; u_s*], d̂ = ½ R_d�
 Modes (esn.mode):
 * ``literal``: (42) exactly as printed, T2 with its printed plus sign, explicit Euler at the tick:
   Ŵ3 ← Ŵ3 + dt·c(M) zᵀ, b ← b + dt·ḃ.
-* ``stable``: the changes measured in docs/controller.md (each one switchable via `StableOptions`):
-  T2 with the damping sign, integrated exactly; gradient and T3 normalised by (1 + ‖H‖²‖z‖²)
-  and T1 by (1 + ‖P̄∇L3‖‖z‖²/‖∇L3‖)… see `_rate`; `substeps` explicit sub-steps of the M-ODE;
-  projection of Ŵ3 onto ‖Ŵ3‖_F ≤ w3_max; the path-parameter rescaling is applied by the caller,
-  which hands in G_s (third column of G divided by esn.theta_scale).
+* ``stable``: the changes measured in docs/controller.md, each switchable (esn.stable_*):
+  T2 with the damping sign, integrated exactly (rate λσ‖z‖²/(1+‖z‖²)); the gradient and T3
+  normalised by (1 + ‖H‖²‖z‖²) (normalised LMS), T1 by (1 + ‖z‖² tr P̄); `substeps` explicit
+  sub-steps of the 6-dimensional M-ODE per tick; projection of Ŵ3 onto ‖Ŵ3‖_F ≤ w3_max. The
+  path-parameter rescaling is applied by the caller, which hands in G_s (third column of G divided
+  by esn.theta_scale).
 """
 from __future__ import annotations
 

@@ -124,6 +124,7 @@ class FormationController:
         self.esn.reset(); self.dob.reset(); self.bs.reset(); self.cmd.reset(); self.theta.reset()
         self.pub.fill(0.0); self.fid_star.fill(0.0); self.ff_filt.fill(0.0)
         self._ff_started = False
+        self._ff_prev = (0.0, 0.0, 0.0)
         self.last_time_usec: int | None = None
         self.rejected_inputs = 0
         self.rejected_neighbours = 0

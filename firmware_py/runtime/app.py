@@ -127,6 +127,22 @@ class Host:
                 break
 
 
+def set_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO at `priority` and 50 µs timer slack, so that the sleep to the next deadline
+    wakes on time on a busy machine; a refusal is a one-line UserError."""
+    import ctypes
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as exc:
+        raise UserError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc})") from None
+    try:  # PR_SET_TIMERSLACK = 29: the kernel may otherwise delay a wake-up by 50 µs or more
+        ctypes.CDLL(None, use_errno=True).prctl(29, 50_000, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _sim_urls(sysids, sim_url: str | None, sim_ports_file: Path | None) -> dict[int, str]:
     if sim_ports_file is not None:
         try:
@@ -150,8 +166,11 @@ def _sim_urls(sysids, sim_url: str | None, sim_ports_file: Path | None) -> dict[
 def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_urls=(),
                  pacing="lockstep", gc_mode="slack", tlog_dir=None, duration_s=None,
                  idle_exit_s=5.0, connect_timeout_s=None, report_path=None, quiet=False,
-                 signing_key=None) -> int:
+                 signing_key=None, rt_priority=0) -> int:
     from mavlink_bridge import open_link
+
+    if rt_priority:
+        set_realtime_priority(rt_priority)
 
     known = [v.sysid for v in scenario.vehicles]
     for s in sysids:

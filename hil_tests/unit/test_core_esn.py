@@ -94,7 +94,6 @@ def test_t2_printed_sign_grows_and_damped_sign_decays():
     np.testing.assert_allclose(c_with - c_without, lit.lam * lit.sigma * M0)  # +λσ M: growth
     # stable mode, only T2 (damping, exact): M decays by exp(−λσ ‖z‖²/(1+‖z‖²) dt)
     st = _esn(mode="stable", t1=False, t3=False)
-    st.lam_backup = st.lam
     st.W3[...] = lit.W3; st.b[...] = lit.b
     st.evaluate(I, tuple(G.ravel()))
     st._rate_stable = lambda M, I, g, z2: [0.0] * 6      # isolate T2

@@ -86,6 +86,17 @@ def need(*modules: str, files: tuple[str, ...] = ()) -> None:
         pytest.xfail("dependency not there yet: " + ", ".join(missing))
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it when the test process dies (Linux), so not even a
+    killed pytest leaves a simulator or firmware running."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 class Proc:
     """One child process started by `ProcessGroup.start`, with its output in files."""
 
@@ -165,7 +176,7 @@ class ProcessGroup:
         with open(out_path, "wb") as out, open(err_path, "wb") as err:
             popen = subprocess.Popen(args, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
                                      cwd=str(cwd or REPO_ROOT), env=full_env,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=_die_with_parent)
         proc = Proc(name, popen, out_path, err_path)
         self.procs.append(proc)
         return proc

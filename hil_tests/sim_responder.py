@@ -31,6 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ports-file", type=Path, required=True)
     ap.add_argument("--wait-s", type=float, default=30.0, help="wait for the ports file")
     ap.add_argument("--throttle", type=float, default=0.57)
+    ap.add_argument("--elevator", type=float, default=0.0)
     ap.add_argument("--bad-sysid", type=int, default=0)
     ap.add_argument("--bad-kind", choices=("nan", "range", "clamp"), default="nan")
     ap.add_argument("--bad-from-s", type=float, default=0.0)
@@ -61,6 +62,7 @@ def main(argv=None) -> int:
         links.append(ln)
         c = ActuatorCommand(sysid)
         c.throttle = args.throttle
+        c.elevator = args.elevator
         cmds.append(c)
         nbrs.append(NeighbourState(sysid))
         sel.register(ln.fileno(), selectors.EVENT_READ, k)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 from abc import ABC, abstractmethod
 from typing import Sequence
 
@@ -43,8 +44,8 @@ class CommandGuard:
     """Checks the firmware's commands at the boundary: rejects non-finite values, clamps ranges.
 
     `channels` is a tuple of (attribute name, lo, hi). `apply(i, cmd, out)` writes the checked
-    values of vehicle i into the float64 row `out` (one column per channel); a rejected value keeps
-    what `out` held (the last good value). Counters: `rejected[i]`, `clamped[i]` (per vehicle).
+    values of vehicle i into the list `out` (one entry per channel); a rejected value keeps what
+    `out` held (the last good value). Counters: `rejected[i]`, `clamped[i]` (per vehicle).
     """
 
     def __init__(self, channels: Sequence[tuple[str, float, float]], sysids: Sequence[int]) -> None:
@@ -53,10 +54,24 @@ class CommandGuard:
         n = len(self.sysids)
         self.rejected = np.zeros(n, dtype=np.int64)
         self.clamped = np.zeros(n, dtype=np.int64)
+        names = [c[0] for c in self.channels]
+        get = operator.attrgetter(*names)
+        self._get = get if len(names) > 1 else (lambda c: (get(c),))
+        self._bounds = tuple((lo, hi) for _, lo, hi in self.channels)
 
-    def apply(self, i: int, cmd: ActuatorCommand, out: np.ndarray) -> None:
+    def apply(self, i: int, cmd: ActuatorCommand, out: list) -> None:
+        vals = self._get(cmd)
+        try:  # fast path: every value a number within its range (NaN fails every comparison)
+            for v, (lo, hi) in zip(vals, self._bounds):
+                if not lo <= v <= hi:
+                    break
+            else:
+                out[:] = vals
+                return
+        except TypeError:
+            pass
         for k, (name, lo, hi) in enumerate(self.channels):
-            v = getattr(cmd, name)
+            v = vals[k]
             try:
                 v = float(v)
             except (TypeError, ValueError):

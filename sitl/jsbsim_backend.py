@@ -63,7 +63,7 @@ _STATE_PROPS = (
     "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
     "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
     "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
-    "velocities/vt-fps", "position/h-agl-ft",
+    "velocities/vt-fps", "position/h-agl-ft", "gear/wow",
 )
 _WIND_PROPS = ("atmosphere/wind-north-fps", "atmosphere/wind-east-fps", "atmosphere/wind-down-fps")
 
@@ -144,7 +144,7 @@ class JSBSimBackend(Backend):
         self.disturbance = disturbance
         self.wind = np.zeros((self.n, 3))  # paper frame, m/s, at the current step
         self.guard = CommandGuard(CHANNELS, self.sysids)
-        self.cmd = np.zeros((self.n, len(CHANNELS)))  # last good command per vehicle
+        self._cmd_rows = [[0.0] * len(CHANNELS) for _ in range(self.n)]  # last good command
         self.trim_cmd = np.zeros((self.n, len(CHANNELS)))  # the trim, ActuatorCommand signs
         self._raw = [[0.0] * len(_STATE_PROPS) for _ in range(self.n)]  # last JSBSim read-out
         self._truth_list = self.truth.tolist()  # the same rows as plain floats
@@ -208,7 +208,7 @@ class JSBSimBackend(Backend):
                     f"deg, z = {v.position_m[2]:g} m): JSBSim trim failed")
             for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
                 self.trim_cmd[i, k] = sign * node.get_double_value()
-        self.cmd[:] = self.trim_cmd
+        self._cmd_rows = self.trim_cmd.tolist()
         self._psi = [float(v.psi_rad) for v in self.scenario.vehicles]  # unwrap from the scenario's ψ0
         # The aircraft is trimmed in still air; the wind of (64) is applied from the first step
         # on (JSBSim integrates the ground velocity, so the wind arrives as a gust on the airspeed).
@@ -231,30 +231,45 @@ class JSBSimBackend(Backend):
         self._apply_wind()
         self.time_usec += dt_us
         wind = self.wind.tolist()
+        guard, rows, nodes, fdms = self.guard, self._cmd_rows, self._cmd_nodes, self.fdms
         for i in range(self.n):
-            self.guard.apply(i, commands[i], self.cmd[i])
-            row = self.cmd[i].tolist()
-            for k, (node, sign) in enumerate(zip(self._cmd_nodes[i], self._cmd_sign)):
-                node.set_double_value(sign * row[k])
-            fdm = self.fdms[i]
+            row = rows[i]
+            guard.apply(i, commands[i], row)
+            ail, elev, thr, rud = row
+            n_ail, n_elev, n_thr, n_rud = nodes[i]
+            n_ail.set_double_value(ail)  # the signs of _CMD_PROPS: JSBSim's elevator and rudder
+            n_elev.set_double_value(-elev)  # are the opposite of PX4's
+            n_thr.set_double_value(thr)
+            n_rud.set_double_value(-rud)
+            fdm = fdms[i]
             for _ in range(frames):
                 fdm.run()
             self._read_vehicle(i, wind[i])
             if each is not None:
                 each(i)
+        self.truth[:] = self._truth_list
+
+    @property
+    def cmd(self) -> np.ndarray:
+        """The last good command per vehicle (aileron, elevator, throttle, rudder), a copy."""
+        return np.array(self._cmd_rows)
 
     # ------------------------------------------------------------------------------------------
     def _read_truth(self) -> None:
         wind = self.wind.tolist()
         for i in range(self.n):
             self._read_vehicle(i, wind[i])
+        self.truth[:] = self._truth_list
 
     def _read_vehicle(self, i: int, w) -> None:
         # Plain floats here (numpy scalar arithmetic costs ~10x more per operation); the numpy
         # `truth` row is written once.
         s = [node.get_double_value() for node in self._state_nodes[i]]
         self._raw[i] = s
-        x, y, z = self.frame.paper_from_geodetic(s[0], s[1], s[2] * FT)
+        f = self.frame  # sitl.geo's flat-earth mapping, inlined (this runs per vehicle per tick)
+        x = math.radians(s[0] - f.lat0_deg) * f._m_per_rad_lat
+        y = math.radians(s[1] - f.lon0_deg) * f._m_per_rad_lon
+        z = s[2] * FT - f.alt0_m
         vn, ve, vd = s[3] * FT, s[4] * FT, s[5] * FT
         v_air = s[12] * FT
         # Model (1)'s γ and ψ are those of the air-relative velocity (the wind adds to it):
@@ -271,14 +286,13 @@ class JSBSimBackend(Backend):
         prev = self._psi[i]
         psi = prev + (course - prev + math.pi) % (2.0 * math.pi) - math.pi
         self._psi[i] = psi
-        row = (x, y, z, psi, gamma, v_air, vn, ve, -vd, s[6], s[7], w[0], w[1], w[2], s[8])
-        self.truth[i] = row
-        self._truth_list[i] = row
+        self._truth_list[i] = (x, y, z, psi, gamma, v_air, vn, ve, -vd, s[6], s[7],
+                               w[0], w[1], w[2], s[8])
         if self.fault is None:
-            if not all(map(math.isfinite, s)):
+            if not math.isfinite(sum(s)):  # a NaN or an infinity anywhere propagates
                 self.fault = (f"vehicle {self.sysids[i]}: non-finite JSBSim state at "
                               f"t = {self.time_usec / 1e6:.3f} s")
-            elif s[13] * FT <= 0.0:
+            elif s[13] <= 0.0 or s[14] > 0.0:  # below the terrain, or a wheel on it
                 self.fault = (f"vehicle {self.sysids[i]}: hit the ground at "
                               f"t = {self.time_usec / 1e6:.3f} s")
 

@@ -39,7 +39,7 @@ class KinematicBackend(Backend):
         self.guard = CommandGuard(
             (("phi_c_rad", -lim.phi_max_rad, lim.phi_max_rad),
              ("gamma_c_rad", -lim.gamma_max_rad, lim.gamma_max_rad)), self.sysids)
-        self.cmd = np.zeros((self.n, 2))  # last good [phi_c, gamma_c] per vehicle
+        self._cmd_rows = [[0.0, 0.0] for _ in range(self.n)]  # last good [phi_c, gamma_c]
         self.wind = np.zeros((self.n, 3))
         self._phi = np.zeros(self.n)
         self._gam = np.zeros(self.n)
@@ -54,8 +54,8 @@ class KinematicBackend(Backend):
         self.fault = None
         self.guard.rejected[:] = 0
         self.guard.clamped[:] = 0
-        self.cmd[:, 0] = 0.0
-        self.cmd[:, 1] = self.fleet.state[:, 4]  # hold the initial γ until the first command
+        for i in range(self.n):  # level flight at the initial γ until the first command
+            self._cmd_rows[i] = [0.0, float(self.fleet.state[i, 4])]
         self._gamma_rate[:] = 0.0
         self.disturbance.reset()
         self.disturbance.eval_into(0, self.wind)
@@ -63,10 +63,11 @@ class KinematicBackend(Backend):
 
     def step(self, dt_us: int, commands: Sequence[ActuatorCommand], each=None) -> None:
         self.disturbance.eval_into(self.time_usec, self.wind)
+        rows = self._cmd_rows
         for i in range(self.n):
-            self.guard.apply(i, commands[i], self.cmd[i])
-        self._phi[:] = self.cmd[:, 0]
-        self._gam[:] = self.cmd[:, 1]
+            self.guard.apply(i, commands[i], rows[i])
+        self._phi[:] = [r[0] for r in rows]
+        self._gam[:] = [r[1] for r in rows]
         self.fleet.step(dt_us, self._phi, self._gam, self.wind)
         self.time_usec = self.fleet.time_usec
         st = self.fleet.state
@@ -89,7 +90,7 @@ class KinematicBackend(Backend):
         t[:, 6] = st[:, 5] * np.cos(st[:, 3]) * cg + self.wind[:, 0]
         t[:, 7] = st[:, 5] * np.sin(st[:, 3]) * cg + self.wind[:, 1]
         t[:, 8] = st[:, 5] * np.sin(st[:, 4]) + self.wind[:, 2]
-        t[:, 9] = self.cmd[:, 0]
+        t[:, 9] = [r[0] for r in self._cmd_rows]
         t[:, 10] = st[:, 4]
         t[:, 11:14] = self.wind
         t[:, 14] = st[:, 3]  # no sideslip: the nose points along the air velocity
@@ -121,6 +122,11 @@ class KinematicBackend(Backend):
         s.pitchspeed_rad_s = gdot * cp + psi_dot * sp * ct
         s.yawspeed_rad_s = -gdot * sp + psi_dot * cp * ct
         s.lat_deg, s.lon_deg, s.alt_m = self.frame.geodetic_from_paper(row[0], row[1], row[2])
+
+    @property
+    def cmd(self) -> np.ndarray:
+        """The last good [phi_c_rad, gamma_c_rad] per vehicle, a copy."""
+        return np.array(self._cmd_rows)
 
     def counters(self) -> dict:
         out = super().counters()

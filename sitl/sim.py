@@ -15,12 +15,12 @@
                system id; `sitl.on_timeout = "hold"` keeps its last command and flies on (lockstep
                no longer waits for it until it answers a current tick again), `"stop"` ends the
                flight with status 1.
-    router     every message a firmware sends, other than its actuator answer, is forwarded
-               unchanged to every other vehicle's link and to every `--gcs` output (neighbour
-               states, telemetry, heartbeats); a GCS's messages go to the vehicle they target
-               (`target_system`), or to all of them. Forwarded frames are queued and go out ahead
-               of the next state in the same datagram, so in lockstep every firmware has its
-               neighbours' tick-k states before the state of tick k + 1.
+    router     `mavlink_bridge.Router`: the other vehicles' DEBUG_FLOAT_ARRAY (neighbour states
+               "NBR", telemetry "FORM") go to every vehicle link; everything a firmware sends but
+               its per-tick actuator answer goes to every `--gcs` output; a GCS's messages go to
+               the vehicle they target (`target_system`), or to all. Forwarded frames are queued
+               and leave ahead of the next state in the same datagram, so in lockstep every
+               firmware has its neighbours' tick-k states before the state of tick k + 1.
     truth      ground truth (backend.truth, paper frame) every `truth_every` ticks, saved as npz.
     ends       at the scenario's end time (status 0), on SIGINT (130) or SIGTERM (143) (a clean
                exit: truth and tlogs written), or on a fatal fault (status 1: a backend fault such

@@ -42,10 +42,31 @@ def run_kind(folder: Path) -> str:
 
 
 def read_metrics(folder: Path) -> dict:
+    path = folder / "metrics.json"
     try:
-        return json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise UserError(f"{folder / 'metrics.json'}: cannot read: {exc}") from None
+        raise UserError(f"{path}: cannot read: {exc}") from None
+    _check_metrics_shape(path, doc)
+    return doc
+
+
+def _check_metrics_shape(path: Path, doc) -> None:
+    """metrics.json is {controller: null | {uav: {axis: {metric: number | null}}}, "_…": …}."""
+    if not isinstance(doc, dict):
+        raise UserError(f"{path}: expected a JSON object keyed by controller, "
+                        f"got {type(doc).__name__}")
+    for ctrl, per_uav in doc.items():
+        if ctrl.startswith("_") or per_uav is None:
+            continue
+        if not isinstance(per_uav, dict):
+            raise UserError(f"{path}: '{ctrl}': expected an object keyed by UAV")
+        for uav, per_axis in per_uav.items():
+            if not isinstance(per_axis, dict) or not all(
+                    isinstance(m, dict) and all(v is None or isinstance(v, (int, float))
+                                                for v in m.values())
+                    for m in per_axis.values()):
+                raise UserError(f"{path}: '{ctrl}.{uav}': expected {{axis: {{metric: number}}}}")
 
 
 def controllers_of(doc: dict) -> dict:

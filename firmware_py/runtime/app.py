@@ -128,8 +128,8 @@ class Host:
 
 
 def set_realtime_priority(priority: int) -> None:
-    """SCHED_FIFO at `priority` and 50 µs timer slack, so that the sleep to the next deadline
-    wakes on time on a busy machine; a refusal is a one-line UserError."""
+    """SCHED_FIFO at `priority`, 50 µs timer slack and locked memory, so that the sleep to the
+    next deadline wakes on time on a busy machine; a refusal is a one-line UserError."""
     import ctypes
     import os
 
@@ -137,8 +137,12 @@ def set_realtime_priority(priority: int) -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
     except (OSError, AttributeError, ValueError) as exc:
         raise UserError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc})") from None
-    try:  # PR_SET_TIMERSLACK = 29: the kernel may otherwise delay a wake-up by 50 µs or more
-        ctypes.CDLL(None, use_errno=True).prctl(29, 50_000, 0, 0, 0)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        # PR_SET_TIMERSLACK = 29: the kernel may otherwise delay a wake-up by 50 µs or more
+        libc.prctl(29, 50_000, 0, 0, 0)
+        # mlockall(MCL_CURRENT | MCL_FUTURE): no page fault inside a tick (best effort)
+        libc.mlockall(3)
     except (OSError, AttributeError):
         pass
 

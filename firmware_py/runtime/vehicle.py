@@ -403,7 +403,9 @@ class VehicleLoop:
                 ns.valid = not fs
                 ns.topology = self.graph.index
                 sp.send_neighbour(ns)
-            if new_state or time_usec is None or fs:
+            # nothing to answer before the first good state (an inner loop on a zero state
+            # would ask for full throttle)
+            if self.failsafe.have_state and (new_state or time_usec is None or fs):
                 if not new_state:
                     cmd.time_usec = sim_time
                 sp.send_actuator(cmd)

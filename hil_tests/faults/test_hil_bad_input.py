@@ -17,7 +17,6 @@ import json
 import os
 import random
 import struct
-import sys
 import time
 import tomllib
 from contextlib import redirect_stderr, redirect_stdout

@@ -1,17 +1,18 @@
 """Faults injected into a running flight of real processes, each with its stated expectation.
 
-- Packet loss of 1, 5 and 20 % with 0–20 ms latency on every firmware's simulator link, which also
-  carries its neighbour traffic (the simulator's router forwards it): the flight completes, every
-  process is alive to the end, and the formation holds; the growth of the error metrics over the
-  clean flight is printed (and recorded in hil_tests/README.md).
+- Packet loss of 1, 5 and 20 % with 0–20 ms latency (lossy_proxy) on every firmware's simulator
+  link, which also carries its neighbour traffic (the simulator's router forwards it), in
+  lockstep: the flight completes, every process is alive to the end, the metrics are finite and
+  the worst steady error stays within LOSS_GROWTH_LIMIT × the clean flight's (plus 1 m); the
+  growth is printed (and recorded in hil_tests/README.md).
 - The simulator's state stops for 0.5 s (the simulator process is stopped with SIGSTOP and
-  resumed with SIGCONT): every firmware enters its failsafe within its 200 ms timeout (plus the
-  slack below) and leaves it when state returns.
+  resumed with SIGCONT): every firmware enters its failsafe at its 200 ms timeout (not before,
+  and within FAILSAFE_SLACK_MS after) and leaves it within EXIT_AFTER_STATE_MS of the first state.
 - One firmware is killed mid-flight: the simulator reports it (by system id) and flies on, the
-  others drop it from the graph and keep formation; restarted, it rejoins (its neighbour states
-  come back, valid, and its error converges again).
+  others drop it from the graph (counted) and keep formation; restarted, it answers again
+  ("answers again"), publishes valid neighbour states and converges back.
 - The simulator is killed: every firmware enters failsafe and exits cleanly when told to (SIGINT,
-  within a deadline); nothing hangs.
+  within a deadline, status 130, no traceback); nothing hangs.
 """
 from __future__ import annotations
 

@@ -23,10 +23,12 @@ MARGIN = 1.5
 
 # kind -> axis -> (measured worst-UAV max_fluctuation after 2 s (m), measured worst-UAV IAE (m·s)),
 # measured on 2026-12-13 with the code of that day; `pytest … -s -k measure` prints them.
+# proposed re-measured on 2026-12-13 after scenarios/paper-b.toml got esn.substeps = 10 (was 1:
+# x (10.0915, 25.1608), y (1.5662, 1.2464), z (2.4133, 14.8709)); the baselines do not use it.
 MEASURED = {
     "backstepping": {"x": (10.1098, 25.1624), "y": (2.9085, 7.0977), "z": (2.4133, 14.8745)},
     "dob": {"x": (10.0407, 25.0533), "y": (2.8321, 7.0357), "z": (2.4645, 14.9209)},
-    "proposed": {"x": (10.0915, 25.1608), "y": (1.5662, 1.2464), "z": (2.4133, 14.8709)},
+    "proposed": {"x": (10.0991, 25.1628), "y": (0.6922, 1.0478), "z": (2.4133, 14.8751)},
 }
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from hil_tests.conftest import need
-from hil_tests.stack import ManualFlight, NbrSeries, read_tlog_messages, worst
+from hil_tests.stack import ManualFlight, read_tlog_messages, worst
 
 CONTROLLERS = ("proposed", "backstepping", "dob")
 

@@ -243,3 +243,17 @@ def test_bad_physics_rate_is_refused_by_the_scenario_check(tmp_path):
                        "--base-port", "0", "--connect-timeout-s", "1", "-q"], timeout_s=60)
     assert r.returncode == 2
     assert "whole multiple" in _one_line_error(r.stderr)
+
+
+def test_a_crash_ends_the_flight_with_status_1(procs, tmp_path):
+    text = (SCENARIO_DIR / "jsbsim-b.toml").read_text()
+    for k in (1, 2, 3):  # 30 m above the terrain, 40 m apart
+        text = text.replace(f"sysid = {k}\n", f"sysid = {k}\nposition_m = [{40.0 * k}, 0.0, 30.0]\n")
+    low = tmp_path / "low.toml"
+    low.write_text(text)
+    sim, ports, summary = _sim(procs, tmp_path, "--duration-s", "60", scenario=str(low))
+    _responder(procs, ports, "--throttle", "0", "--elevator", "-0.5")
+    assert _finish(sim) == 1, sim.describe()
+    s = json.loads(summary.read_text())
+    assert "hit the ground at t = " in s["reason"] and s["ticks"] < 5000
+    assert "Traceback" not in sim.stderr()

@@ -25,6 +25,8 @@ from hil_tests.conftest import run_formation
     (["--sysid", "1", "--scenario", "jsbsim-a", "--gcs", "bogus:1:2"], "bogus"),
     (["--sysid", "1", "--scenario", "jsbsim-a", "--duration-s", "-1", "--gcs",
       "udpout:127.0.0.1:9"], "--duration-s"),
+    (["--sysid", "1", "--scenario", "jsbsim-a", "--rt-priority", "200", "--gcs",
+      "udpout:127.0.0.1:9"], "--rt-priority 200: expected 0..99"),
 ])
 def test_bad_input_is_one_line_and_status_2(args, needle):
     r = run_formation(["firmware", *args], timeout_s=60)

@@ -102,3 +102,10 @@ def test_realtime_loop_ticks_on_the_grid_and_answers_the_newest_state():
     acts = sim.of("actuator")
     assert len(acts) == 100  # real time: one actuator per tick
     assert all(a[0] == 4000 for a in acts)  # each names the state it was computed from
+
+
+def test_realtime_loop_sends_no_actuator_before_the_first_state():
+    loop, clock, sim, law, _ = make_loop(pacing="realtime")
+    loop.run_realtime(max_ticks=20)
+    assert not sim.of("actuator") and law.calls == 0
+    assert sim.of("heartbeat")  # but it is heard

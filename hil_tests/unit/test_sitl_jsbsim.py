@@ -203,3 +203,25 @@ def test_psi_is_unwrapped_through_south():
     for _ in range(1500):
         b.step(2000, cmds)
     assert np.all(b.truth[:, 3] > math.pi + 0.05), b.truth[:, 3]  # not wrapped to −π
+
+
+def test_touching_the_ground_is_a_fault_not_a_flight():
+    doc = _doc()
+    for v in doc["vehicle"]:
+        v["position_m"] = [0.0, 0.0, 30.0]  # 30 m above the origin's terrain
+    doc["vehicle"] = doc["vehicle"][:1]
+    doc["formation"]["offsets_m"] = [[0.0, 0.0, 0.0]]
+    doc["graph"]["topologies"] = [[[0]]]
+    doc["disturbance"]["model"] = "none"
+    b = JSBSimBackend(scenario_from_dict(doc, "low.toml"))
+    b.reset()
+    assert b.fault is None
+    cmds = _trim_commands(b)
+    cmds[0].elevator = -0.5  # nose down
+    cmds[0].throttle = 0.0
+    for _ in range(5000):
+        b.step(2000, cmds)
+        if b.fault:
+            break
+    assert b.fault is not None and "vehicle 1: hit the ground at t = " in b.fault
+    assert b.time_usec < 10_000_000

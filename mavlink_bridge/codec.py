@@ -104,6 +104,8 @@ _CTRL_ZEROS = (0.0,) * 10
 _SERVO_HI_ZEROS = (0,) * 8
 _NBR_ZEROS = (0.0,) * (58 - 16)
 _FORM_ZEROS = (0.0,) * (58 - 12)
+_SOR_HEAD = struct.Struct("<IHHHHHHHH")  # servo1..8; port and servo9..16 are 0
+_SOR_TAIL = bytes(_SOR.size - _SOR_HEAD.size)
 
 # the reasons a typed message is dropped (keys of Counters.dropped, with the link-level ones)
 DROP_NON_FINITE = "non_finite"
@@ -134,37 +136,55 @@ def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple:
 # encode: struct → wire payloads (fast path used by Link) and → pymavlink messages (for tools)
 # ---------------------------------------------------------------------------------------------
 
+# The state's payloads without their always-zero tails (covariance[7..44], estimator_type;
+# xacc..zacc): MAVLink 2 trims trailing zeros anyway, so the frame is the same, and the packers
+# have 17 / 15 fields instead of 57 / 18 (the link's per-tick send path).
+_LPNC_HEAD = struct.Struct("<Q9f7f")
+_HSQ_HEAD = struct.Struct("<Q4ffffiiihhhHH")
+_LPNC_TAIL = bytes(_LPNC.size - _LPNC_HEAD.size)
+_HSQ_TAIL = bytes(_HSQ.size - _HSQ_HEAD.size)
+_I32_MIN, _I32_MAX = -2**31, 2**31 - 1
+_sin, _cos = math.sin, math.cos
+
+
+def state_payloads_head(s: VehicleState) -> tuple:
+    """`state_payloads` without the all-zero tails (the link trims them in any case)."""
+    roll, pitch, yaw = s.roll_rad, s.pitch_rad, s.yaw_rad
+    cr, sr = _cos(roll / 2), _sin(roll / 2)
+    cp, sp = _cos(pitch / 2), _sin(pitch / 2)
+    cy, sy = _cos(yaw / 2), _sin(yaw / 2)
+    vx, vy, vz, v = s.vx_m_s, s.vy_m_s, s.vz_m_s, s.airspeed_m_s
+    lpnc = _LPNC_HEAD.pack(s.time_usec, s.x_m, s.y_m, -s.z_m, vx, vy, -vz, 0.0, 0.0, 0.0,
+                           STATE_LAYOUT_VERSION, s.gamma_rad, v, roll, pitch, yaw, float(s.sysid))
+    # min/max of round(): the same integers as _clamp_int (round of a finite float is an int)
+    tas = min(max(round(v * 100.0), 0), 65535)
+    hsq = _HSQ_HEAD.pack(s.time_usec,
+                         cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                         cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+                         s.rollspeed_rad_s, s.pitchspeed_rad_s, s.yawspeed_rad_s,
+                         min(max(round(s.lat_deg * 1e7), _I32_MIN), _I32_MAX),
+                         min(max(round(s.lon_deg * 1e7), _I32_MIN), _I32_MAX),
+                         min(max(round(s.alt_m * 1000.0), _I32_MIN), _I32_MAX),
+                         min(max(round(vx * 100.0), -32767), 32767),
+                         min(max(round(vy * 100.0), -32767), 32767),
+                         min(max(round(-vz * 100.0), -32767), 32767),
+                         tas, tas)
+    return lpnc, hsq
+
+
 def state_payloads(s: VehicleState) -> tuple:
     """(LOCAL_POSITION_NED_COV payload, HIL_STATE_QUATERNION payload), wire order, untrimmed.
 
     The caller has checked `s.is_finite()` (the integer fields cannot carry NaN)."""
-    q = euler_to_quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad)
-    lpnc = _LPNC.pack(s.time_usec, s.x_m, s.y_m, -s.z_m, s.vx_m_s, s.vy_m_s, -s.vz_m_s,
-                      0.0, 0.0, 0.0,
-                      STATE_LAYOUT_VERSION, s.gamma_rad, s.airspeed_m_s,
-                      s.roll_rad, s.pitch_rad, s.yaw_rad, float(s.sysid), *_COV_ZEROS, 0)
-    tas = _clamp_int(s.airspeed_m_s * 100.0, 0, 65535)
-    hsq = _HSQ.pack(s.time_usec, q[0], q[1], q[2], q[3],
-                    s.rollspeed_rad_s, s.pitchspeed_rad_s, s.yawspeed_rad_s,
-                    _clamp_int(s.lat_deg * 1e7, -2**31, 2**31 - 1),
-                    _clamp_int(s.lon_deg * 1e7, -2**31, 2**31 - 1),
-                    _clamp_int(s.alt_m * 1000.0, -2**31, 2**31 - 1),
-                    _clamp_int(s.vx_m_s * 100.0, -32767, 32767),
-                    _clamp_int(s.vy_m_s * 100.0, -32767, 32767),
-                    _clamp_int(-s.vz_m_s * 100.0, -32767, 32767),
-                    tas, tas, 0, 0, 0)
-    return lpnc, hsq
+    lpnc, hsq = state_payloads_head(s)
+    return lpnc + _LPNC_TAIL, hsq + _HSQ_TAIL
 
 
 def actuator_payloads(a: ActuatorCommand) -> tuple:
     """(SERVO_OUTPUT_RAW payload, HIL_ACTUATOR_CONTROLS payload), wire order."""
     p = a.pwm_us
-    sor = _SOR.pack(a.time_usec & 0xFFFFFFFF,
-                    _clamp_int(p[0], 0, 65535), _clamp_int(p[1], 0, 65535),
-                    _clamp_int(p[2], 0, 65535), _clamp_int(p[3], 0, 65535),
-                    _clamp_int(p[4], 0, 65535), _clamp_int(p[5], 0, 65535),
-                    _clamp_int(p[6], 0, 65535), _clamp_int(p[7], 0, 65535),
-                    0, *_SERVO_HI_ZEROS)
+    sor = _SOR_HEAD.pack(a.time_usec & 0xFFFFFFFF,
+                         *[min(max(round(v), 0), 65535) for v in p[:8]]) + _SOR_TAIL
     hac = _HAC.pack(a.time_usec, FLAG_LOCKSTEP if a.lockstep else 0,
                     a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
                     *_CTRL_ZEROS, MODE_HIL | (MODE_ARMED if a.armed else 0))
@@ -379,3 +399,117 @@ def decode_into(msg, struct_obj):
         if isinstance(struct_obj, FormationTelemetry) and msg.name == "FORM":
             return decode_telemetry_into(msg, struct_obj)
     raise TypeError(f"no translation of {msg.get_type()} into {type(struct_obj).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------
+# fast decode: the per-tick messages straight from their unpacked wire tuple (no pymavlink
+# message object). Same checks, same order, same results as the message-based functions above
+# (hil_tests/unit/test_bridge_fastpath.py compares both over random fields).
+# ---------------------------------------------------------------------------------------------
+
+# wire tuple layouts (pymavlink's unpacker format of each message; see the packers above)
+#   LOCAL_POSITION_NED_COV: time_usec, x, y, z, vx, vy, vz, ax, ay, az, covariance[45], est_type
+#   HIL_STATE_QUATERNION:   time_usec, q[4], rollspeed, pitchspeed, yawspeed, lat, lon, alt, ...
+#   HIL_ACTUATOR_CONTROLS:  time_usec, flags, controls[16], mode
+#   SERVO_OUTPUT_RAW:       time_usec, servo1..8, port, servo9..16
+#   DEBUG_FLOAT_ARRAY:      time_usec, array_id, name (10 bytes), data[58]
+_isfinite = math.isfinite
+
+
+def decode_local_position_t(t, s: VehicleState):
+    if t[10] != STATE_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    if not (_isfinite(sum(t[1:7])) and _isfinite(sum(t[11:17]))):
+        return DROP_NON_FINITE
+    sid = t[16]
+    if not (0.0 <= t[12] <= AIRSPEED_MAX_M_S and abs(t[13]) <= ROLL_LIMIT_RAD
+            and abs(t[14]) <= PITCH_LIMIT_RAD and abs(t[11]) <= PITCH_LIMIT_RAD
+            and 0.0 <= sid <= 255.0 and sid == int(sid)):
+        return DROP_OUT_OF_RANGE
+    (s.time_usec, s.x_m, s.y_m, z, s.vx_m_s, s.vy_m_s, vz) = t[:7]
+    s.z_m = -z
+    s.vz_m_s = -vz
+    s.sysid = int(sid)
+    s.gamma_rad, s.airspeed_m_s, s.roll_rad, s.pitch_rad, s.yaw_rad = t[11:16]
+    return None
+
+
+def decode_hil_state_t(t, s: VehicleState):
+    if not (_isfinite(sum(t[1:5])) and _isfinite(sum(t[5:8]))):
+        return DROP_NON_FINITE
+    qn = t[1] * t[1] + t[2] * t[2] + t[3] * t[3] + t[4] * t[4]
+    if not (abs(qn - 1.0) < 1e-3 and abs(t[8]) <= 900000000 and abs(t[9]) <= 1800000000):
+        return DROP_OUT_OF_RANGE
+    if t[0] != s.time_usec:
+        return DROP_INCOMPLETE
+    s.rollspeed_rad_s, s.pitchspeed_rad_s, s.yawspeed_rad_s = t[5:8]
+    s.lat_deg = t[8] * 1e-7
+    s.lon_deg = t[9] * 1e-7
+    s.alt_m = t[10] * 1e-3
+    return None
+
+
+def decode_servo_t(t, a: ActuatorCommand):
+    p = t[1:9]
+    if min(p) < PWM_MIN_US or max(p) > PWM_MAX_US:
+        return DROP_OUT_OF_RANGE
+    a.pwm_us[:] = p
+    return None
+
+
+def decode_actuator_t(t, sysid: int, a: ActuatorCommand):
+    c = t[2:8]
+    if not _isfinite(sum(c)):
+        return DROP_NON_FINITE
+    if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
+            and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
+            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD):
+        return DROP_OUT_OF_RANGE
+    a.sysid = sysid
+    a.time_usec = t[0]
+    a.lockstep = bool(t[1] & FLAG_LOCKSTEP)
+    a.armed = bool(t[18] & MODE_ARMED)
+    a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad = c
+    return None
+
+
+def decode_neighbour_t(t, sysid: int, n: NeighbourState):
+    if t[1] != NBR_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    if not _isfinite(sum(t[3:19])):
+        return DROP_NON_FINITE
+    topo, valid = t[16], t[17]
+    if not (0.0 <= topo <= 255.0 and topo == int(topo) and (valid == 0.0 or valid == 1.0)):
+        return DROP_OUT_OF_RANGE
+    n.sysid = sysid
+    n.time_usec = t[0]
+    n.e_m[:] = t[3:6]
+    n.ftilde_m_s[:] = t[6:9]
+    n.edot_m_s[:] = t[9:12]
+    n.ftilde_dot_m_s2[:] = t[12:15]
+    n.theta_rad = t[15] + t[18]
+    n.topology = int(topo)
+    n.valid = valid == 1.0
+    return None
+
+
+def decode_telemetry_t(t, sysid: int, tel: FormationTelemetry):
+    if t[1] != FORM_LAYOUT_VERSION:
+        return DROP_BAD_LAYOUT
+    d = t[3:15]
+    if not _isfinite(sum(d)):
+        return DROP_NON_FINITE
+    g, ctl, fs = d[8], d[10], d[11]
+    if not (g >= 0.0 and g == int(g) and ctl in (0.0, 1.0, 2.0) and fs in (0.0, 1.0)
+            and d[6] >= 0.0):
+        return DROP_OUT_OF_RANGE
+    tel.sysid = sysid
+    tel.time_usec = t[0]
+    tel.e_m[:] = d[0:3]
+    tel.ftilde_m_s[:] = d[3:6]
+    tel.w3_norm, tel.e_h = d[6], d[7]
+    tel.gamma_op = int(g)
+    tel.ff_share = d[9]
+    tel.controller = int(ctl)
+    tel.failsafe = fs == 1.0
+    return None

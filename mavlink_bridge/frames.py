@@ -86,3 +86,83 @@ def decode_frame(frame, hdr, plen, msgid, seq, sysid, compid, incompat, compat):
     m._crc = frame[hdr + plen] | (frame[hdr + plen + 1] << 8)
     m._header = _Header(msgid, incompat, compat, plen, seq, sysid, compid)
     return m
+
+
+# --- the fast path's message: ids and frame at hand, the pymavlink message built only on demand ---
+# The link's per-tick messages (state, actuator, neighbour) are unpacked with one precompiled
+# struct straight into the typed structs; building the pymavlink object for them (~4 µs) is what
+# the fast path saves. A handler that reads a field (msg.covariance, msg.to_dict(), …) gets the
+# full pymavlink message built then, from the same frame, by `decode_frame`: same values.
+
+FAST_MSGIDS = frozenset((64, 115, 93, 36, 350))  # LPNC, HSQ, HIL_ACTUATOR_CONTROLS, SOR, DFA
+# msgid → (unpack_from, unpack, wire size) of the full (untrimmed) payload
+FAST_UNPACK = {mid: (CLASSES[mid].unpacker.unpack_from, CLASSES[mid].unpacker.unpack,
+                     CLASSES[mid].unpacker.size) for mid in FAST_MSGIDS}
+ZERO_PAD = tuple(bytes(k) for k in range(256))  # the trimmed tail of a MAVLink 2 payload
+
+
+class FastMessage:
+    """A message decoded by the fast path. Has pymavlink's accessors (`get_msgId`, `get_type`,
+    `get_srcSystem`, `get_srcComponent`, `get_seq`, `get_msgbuf`, `name` of DEBUG_FLOAT_ARRAY);
+    any other attribute comes from the pymavlink message, built on first use."""
+
+    __slots__ = ("_frame", "_hdr_len", "_plen", "_msgid", "_seq", "_sysid", "_compid",
+                 "_incompat", "_full", "name")
+
+    def __init__(self, frame, hdr_len, plen, msgid, seq, sysid, compid, incompat, name=None):
+        self._frame = frame
+        self._hdr_len = hdr_len
+        self._plen = plen
+        self._msgid = msgid
+        self._seq = seq
+        self._sysid = sysid
+        self._compid = compid
+        self._incompat = incompat
+        self._full = None
+        if name is not None:
+            self.name = name
+
+    def get_msgId(self):
+        return self._msgid
+
+    def get_type(self):
+        return NAMES[self._msgid]
+
+    def get_srcSystem(self):
+        return self._sysid
+
+    def get_srcComponent(self):
+        return self._compid
+
+    def get_seq(self):
+        return self._seq
+
+    def get_msgbuf(self):
+        return self._frame
+
+    def full(self):
+        """The pymavlink message of this frame (built once)."""
+        m = self._full
+        if m is None:
+            m = self._full = decode_frame(self._frame, self._hdr_len, self._plen, self._msgid,
+                                          self._seq, self._sysid, self._compid, self._incompat, 0)
+        return m
+
+    def __getattr__(self, attr):  # only for what the slots and methods above do not have
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        return getattr(self.full(), attr)
+
+    def __eq__(self, other):
+        return self.full() == (other.full() if isinstance(other, FastMessage) else other)
+
+    def __ne__(self, other):
+        return not self.__eq__(other)
+
+    __hash__ = None
+
+    def __str__(self):
+        return str(self.full())
+
+    def __repr__(self):
+        return repr(self.full())

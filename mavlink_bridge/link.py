@@ -14,6 +14,8 @@ The send path packs the project's typed messages straight from `codec`'s wire-or
 from __future__ import annotations
 
 import hashlib
+import math
+import operator
 import os
 import select
 import socket
@@ -26,8 +28,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from tools.errors import UserError
 
 from . import codec
-from .frames import (CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2,
-                     NAMES, SIG_LEN, crc_with_extra, decode_frame)
+from .frames import (CRC_EXTRA, FAST_UNPACK, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2,
+                     NAMES, SIG_LEN, ZERO_PAD, FastMessage, crc_with_extra, decode_frame)
 from .signing import load_key, signing_timestamp_now
 from .structs import ActuatorCommand, FormationTelemetry, NeighbourState, VehicleState
 from .tlog import TlogWriter
@@ -139,11 +141,12 @@ class _Udp:
     def fds(self):
         return (self.sock.fileno(),)
 
-    def read(self, link) -> int:
-        """Drain every waiting datagram into the parser; returns the number read."""
+    def read(self, link, max_reads=MAX_READS_PER_POLL) -> int:
+        """Drain every waiting datagram (at most `max_reads`) into the parser; returns the number
+        read."""
         sock, rbuf, n_dgrams = self.sock, self.rbuf, 0
         recvfrom_into = sock.recvfrom_into
-        while n_dgrams < MAX_READS_PER_POLL:  # a flooding peer cannot keep poll from returning
+        while n_dgrams < max_reads:  # a flooding peer cannot keep poll from returning
             try:
                 n, addr = recvfrom_into(rbuf)
             except (BlockingIOError, InterruptedError):
@@ -272,7 +275,7 @@ class _Stream:
             s.setblocking(False)
             self.conns.append(_StreamConn(s, s.recv, s.send))
 
-    def read(self, link) -> int:
+    def read(self, link, max_reads=MAX_READS_PER_POLL) -> int:  # streams: always drained
         if self.listener is not None:
             self._accept()
         n_reads = 0
@@ -409,6 +412,9 @@ class Link:
         self.local_port = self._transport.local_port
         self._max_dgram = (MAX_LOOPBACK_DATAGRAM_BYTES if kind in ("udpin", "udpout")
                            and host.startswith("127.") else MAX_DATAGRAM_BYTES)
+        # the fast receive path for the per-tick messages (off: every message through pymavlink's
+        # classes, as before; the tests compare both). Never used on a signing link.
+        self.fast_rx = True
         self.closed = False
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -506,10 +512,10 @@ class Link:
         self._queue(frame, msgid, flush)
 
     def send_state(self, s: VehicleState, *, flush=True) -> bool:
-        if not s.is_finite():
+        if not _state_finite(s):
             self.counters.tx_dropped["non_finite"] += 1
             return False
-        lpnc, hsq = codec.state_payloads(s)
+        lpnc, hsq = codec.state_payloads_head(s)  # the zero tails would be trimmed anyway
         self._queue(self._frame(codec.MSG_LOCAL_POSITION_NED_COV, lpnc),
                     codec.MSG_LOCAL_POSITION_NED_COV, False)
         self._queue(self._frame(codec.MSG_HIL_STATE_QUATERNION, hsq),
@@ -543,15 +549,19 @@ class Link:
         self._queue(self._frame(codec.MSG_HEARTBEAT, payload), codec.MSG_HEARTBEAT, flush)
 
     # -- receiving ----------------------------------------------------------------------------
-    def poll(self, handler) -> int:
+    def poll(self, handler, max_datagrams: int = MAX_READS_PER_POLL) -> int:
         """Drain everything waiting without blocking; `handler(msg, struct_or_None)` per message.
 
         The struct is this link's buffer for that sender (filled in place): copy it to keep it
-        past the next message of its kind. Returns the number of messages handed over."""
+        past the next message of its kind. Returns the number of messages handed over.
+        `max_datagrams` (UDP): read at most that many; a caller woken by a level-triggered
+        selector can pass 1 and save the read that would only find the socket empty.
+        `msg` is a pymavlink message, or for the per-tick messages a `frames.FastMessage` (same
+        accessors; any field read builds the pymavlink message)."""
         self._sink = handler
         self._n_delivered = 0
         try:
-            self._transport.read(self)
+            self._transport.read(self, max_datagrams)
         finally:
             self._sink = None
         return self._n_delivered
@@ -678,6 +688,9 @@ class Link:
         if last is not None and seq != last:  # the same seq again is a duplicate, not a loss
             c.seq_gaps += (seq - last - 1) & 0xFF
         self._last_seq[key] = seq
+        if msgid in FAST_UNPACK and self.fast_rx and self._key is None:
+            self._fast_frame(buf, i, nxt, hdr, plen, msgid, seq, sysid, compid, incompat)
+            return nxt
         try:
             msg = decode_frame(frame, hdr, plen, msgid, seq, sysid, compid,
                                incompat if hdr == HDR_V2 else 0, 0)
@@ -694,6 +707,74 @@ class Link:
             self._tlog.write(frame)
         self._typed(msg, msgid, sysid)
         return nxt
+
+    def _fast_frame(self, buf, i, nxt, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
+        """The per-tick messages (FAST_UNPACK): one precompiled unpack of the payload (its trimmed
+        zeros put back) into the sender's struct, with codec's tuple checks, and a FastMessage
+        for the handler instead of a pymavlink object. Same counters and results as `_typed`."""
+        unpack_from, unpack, size = FAST_UNPACK[msgid]
+        p0 = i + hdr
+        if plen >= size:
+            t = unpack_from(buf, p0)
+        else:  # MAVLink 2 trims trailing zero bytes: pad them back
+            t = unpack(bytes(buf[p0:p0 + plen]) + ZERO_PAD[size - plen])
+        frame = buf[i:nxt]
+        c = self.counters
+        c.msgs_in += 1
+        name = NAMES[msgid]
+        c.in_by_type[name] = c.in_by_type.get(name, 0) + 1
+        if self._tlog is not None:
+            self._tlog.write(frame)
+        obj = mname = None
+        if msgid == 115:  # HIL_STATE_QUATERNION
+            st = self.states.get(sysid)
+            if st is None:
+                st = self.states[sysid] = VehicleState(sysid)
+                st.time_usec = -1
+            reason = codec.decode_hil_state_t(t, st)
+            obj = st
+        elif msgid == 64:  # LOCAL_POSITION_NED_COV
+            st = self.states.get(sysid)
+            if st is None:
+                st = self.states[sysid] = VehicleState(sysid)
+            reason = codec.decode_local_position_t(t, st)
+            if reason is not None:
+                st.time_usec = -1  # an HIL_STATE_QUATERNION must not complete a refused state
+        elif msgid == 93:  # HIL_ACTUATOR_CONTROLS
+            a = self.actuators.get(sysid)
+            if a is None:
+                a = self.actuators[sysid] = ActuatorCommand(sysid)
+            reason = codec.decode_actuator_t(t, sysid, a)
+            obj = a
+        elif msgid == 36:  # SERVO_OUTPUT_RAW
+            a = self.actuators.get(sysid)
+            if a is None:
+                a = self.actuators[sysid] = ActuatorCommand(sysid)
+            reason = codec.decode_servo_t(t, a)
+        else:  # DEBUG_FLOAT_ARRAY: pymavlink's name is the bytes before the first NUL, as ASCII
+            raw = t[2].split(b"\x00", 1)[0]
+            reason = None
+            if raw == b"NBR":
+                mname = "NBR"
+                nb = self.neighbours.get(sysid)
+                if nb is None:
+                    nb = self.neighbours[sysid] = NeighbourState(sysid)
+                reason = codec.decode_neighbour_t(t, sysid, nb)
+                obj = nb
+            elif raw == b"FORM":
+                mname = "FORM"
+                tl = self.telemetry.get(sysid)
+                if tl is None:
+                    tl = self.telemetry[sysid] = FormationTelemetry(sysid)
+                reason = codec.decode_telemetry_t(t, sysid, tl)
+                obj = tl
+            else:
+                mname = raw.decode("ascii", errors="replace")
+        if reason is not None:
+            c.dropped[reason] += 1
+            return
+        self._n_delivered += 1
+        self._sink(FastMessage(frame, hdr, plen, msgid, seq, sysid, compid, incompat, mname), obj)
 
     def _signature_ok(self, frame, signed, sysid, compid) -> bool:
         if not signed:
@@ -763,6 +844,17 @@ class Link:
             return
         self._n_delivered += 1
         self._sink(msg, obj)
+
+
+_state_floats = operator.attrgetter(*VehicleState.__slots__[2:])
+
+
+def _state_finite(s) -> bool:
+    """`s.is_finite()` in one C-level pass: NaN and ±Inf propagate through a sum; a finite
+    sum means every term is finite, and only a non-finite one (or an overflow) needs the full
+    check."""
+    v = _state_floats(s)
+    return math.isfinite(sum(v)) or all(map(math.isfinite, v))
 
 
 def _finite(*xs) -> bool:

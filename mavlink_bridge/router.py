@@ -69,16 +69,17 @@ class Router:
 
         The frames are queued on the output links (`flush()` or the output's own next send
         sends them)."""
-        hdr = msg._header
-        mid = hdr.msgId
-        sysid = hdr.srcSystem
+        # accessors only (no _header / _msgbuf): a link's fast-path FastMessage has them without
+        # building its pymavlink object, so forwarding a neighbour state decodes nothing more
+        mid = msg.get_msgId()
+        sysid = msg.get_srcSystem()
         links = self.seen_sys.get(sysid)
         if links is None:
             links = self.seen_sys[sysid] = set()
         if src not in links:
             links.add(src)
-        self.seen_comp[(sysid, hdr.srcComponent)] = src
-        frame = msg._msgbuf
+        self.seen_comp[(sysid, msg.get_srcComponent())] = src
+        frame = msg.get_msgbuf()
         n = 0
         tsys = msg.target_system if _TARGETED.get(mid) else 0
         if tsys:

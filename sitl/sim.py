@@ -389,20 +389,22 @@ class Simulator:
         for k, ln in enumerate(self.gcs_links):
             ln.poll(self._gcs_handlers[k])
 
-    def poll_ready(self, timeout_s: float) -> None:
+    def poll_ready(self, timeout_s: float, max_datagrams: int = 4096) -> None:
         """Wait up to timeout_s for input, then drain only the links that have some: the cost
-        per wake-up is that of the ready links, not of all N (no scanning)."""
+        per wake-up is that of the ready links, not of all N (no scanning). `max_datagrams` = 1
+        (the lockstep wait): read one datagram per ready vehicle link and let the (level-
+        triggered) selector report what is left, which saves the read that finds a socket empty."""
         n = self.n
         for key, _ in self._sel.select(max(0.0, timeout_s)):
             k = key.data
             if k < n:
-                self._poll_vehicle(k)
+                self._poll_vehicle(k, max_datagrams)
             else:
                 self.gcs_links[k - n].poll(self._gcs_handlers[k - n])
 
-    def _poll_vehicle(self, i: int) -> None:
+    def _poll_vehicle(self, i: int, max_datagrams: int = 4096) -> None:
         ln = self.links[i]
-        ln.poll(self._handlers[i])
+        ln.poll(self._handlers[i], max_datagrams)
         # Actuator messages the link refused (NaN, out of range) are answers all the same:
         # counted as rejected, the vehicle keeps its last good command.
         seen = ln.counters.in_by_type.get("HIL_ACTUATOR_CONTROLS", 0)
@@ -540,7 +542,7 @@ class Simulator:
                 continue
             self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
             remaining_ns = gate.timeout_ns - (self.clock_ns() - gate.opened_ns)
-            self.poll_ready(min(0.05, remaining_ns / 1e9))
+            self.poll_ready(min(0.05, remaining_ns / 1e9), 1)
 
     def _run_realtime(self):
         backend, pacer, tick_us = self.backend, self.pacer, self.tick_us

@@ -7,6 +7,13 @@ has not been heard for longer than `timeout_us` (`firmware.neighbour_timeout_ms`
 default) on the firmware's own clock, or has never been heard, or says it is invalid (in
 failsafe); it drops out of the graph and comes back the tick it is heard again. Drop-outs and
 returns are counted.
+
+A sample only counts from a later tick on: `fill(now)` uses, per neighbour, the newest sample
+stamped before `now`. In lockstep (stamps = the senders' tick times) a neighbour that computes
+tick k before this vehicle has processed its own state k may have its tick-k sample forwarded in
+the same drain as its tick-(k−1) one; the law must still see the tick-(k−1) one, as in the
+in-process loop, or the flight would depend on process scheduling. So each neighbour has the
+row in use and one staged row (the newest sample, not yet old enough).
 """
 from __future__ import annotations
 
@@ -21,6 +28,10 @@ class NeighbourGraph:
         self.timeout_us = int(timeout_us)
         self.rows = np.zeros((self.n, 4, 3))
         self.heard_us = np.zeros(self.n, dtype=np.int64)
+        self.staged = np.zeros((self.n, 4, 3))
+        self.staged_us = np.zeros(self.n, dtype=np.int64)
+        self.staged_valid = np.zeros(self.n, dtype=bool)
+        self.has_staged = np.zeros(self.n, dtype=bool)
         self.ever_heard = np.zeros(self.n, dtype=bool)
         self.sender_valid = np.zeros(self.n, dtype=bool)
         self.present = np.zeros(self.n, dtype=bool)  # in the graph as of the last fill
@@ -45,21 +56,34 @@ class NeighbourGraph:
             if a - a != 0.0 or b - b != 0.0 or c - c != 0.0 or d - d != 0.0:
                 self.rejected += 1
                 return False
+        if self.has_staged[i] and self.staged_us[i] < now_us:
+            self._promote(i)  # the staged sample is older than this one: it becomes the row
+        r = self.staged[i]
         for k in range(3):
             r[0, k] = e[k]
             r[1, k] = f[k]
             r[2, k] = ed[k]
             r[3, k] = fd[k]
-        self.heard_us[i] = now_us
-        self.ever_heard[i] = True
-        self.sender_valid[i] = bool(ns.valid)
+        self.staged_us[i] = now_us
+        self.staged_valid[i] = bool(ns.valid)
+        self.has_staged[i] = True
         self.received += 1
         return True
+
+    def _promote(self, i: int) -> None:
+        self.rows[i] = self.staged[i]
+        self.heard_us[i] = self.staged_us[i]
+        self.sender_valid[i] = self.staged_valid[i]
+        self.ever_heard[i] = True
+        self.has_staged[i] = False
 
     def fill(self, now_us: int, adjacency, nbr: np.ndarray, nbr_valid: np.ndarray,
              adjacency_row: np.ndarray) -> int:
         """Fill the law's inputs; returns how many neighbours are in the graph."""
         own = self.own_index
+        for j in range(self.n):
+            if self.has_staged[j] and self.staged_us[j] < now_us:
+                self._promote(j)
         nbr[...] = self.rows
         count = 0
         for j in range(self.n):

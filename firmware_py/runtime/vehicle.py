@@ -211,7 +211,11 @@ class VehicleLoop:
         self._rx_bad = False
 
     def on_neighbour(self, ns: NeighbourState, port=None) -> None:
-        self.neighbours.on_neighbour(ns, self.now_us())
+        # Lockstep: a neighbour's age is simulator time (its tick's time_usec against ours), so
+        # a simulator that stalls does not age anyone and the flight stays deterministic. Real
+        # time: arrival on the own clock.
+        self.neighbours.on_neighbour(ns, ns.time_usec if self.pacing == "lockstep"
+                                     else self.now_us())
 
     def on_param_request_list(self, port) -> None:
         self.param_queue = [(port, i) for i in range(len(PARAMS))]
@@ -340,7 +344,11 @@ class VehicleLoop:
         st = self.state
         sim_time = st.time_usec if time_usec is None else time_usec
         fs = self.failsafe.active
-        if timer and not fs:
+        if timer and (not fs or self.pacing == "lockstep"):
+            # Lockstep: the simulator is not stepping (it waits, or is gone), so there is no tick
+            # to command; a failsafe there is reported (STATUSTEXT, HEARTBEAT CRITICAL) but sends
+            # no actuator or neighbour message that could stand in for the answer of the current
+            # tick. When states come back the first one clears it before the law runs.
             self._gcs(sim_time)
             return
         if not fs and self.failsafe.have_state:
@@ -443,7 +451,8 @@ class VehicleLoop:
         own[4] = st.gamma_rad
         own[5] = st.airspeed_m_s
         self.graph.update(time_usec)
-        self.neighbours.fill(self.now_us(), self.graph.adjacency, self.nbr, self.nbr_valid,
+        self.neighbours.fill(time_usec if self.pacing == "lockstep" else self.now_us(),
+                             self.graph.adjacency, self.nbr, self.nbr_valid,
                              self.adj_row)
         rc = self.controller.update(time_usec, own, self.nbr, self.nbr_valid, self.adj_row,
                                     self.cout)

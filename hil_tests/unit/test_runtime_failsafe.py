@@ -25,26 +25,26 @@ def test_failsafe_timer_alone():
 
 
 def test_failsafe_entry_wings_level_hold_altitude_and_exit():
-    loop, clock, sim, law, _ = make_loop()
+    loop, clock, sim, law, _ = make_loop(pacing="realtime")
     for k in range(20):
         feed_tick(loop, sim, clock, k, state(1, 0, z_m=480.0, airspeed=28.0, roll=0.2))
     assert not loop.failsafe.active
     assert sim.of("actuator")[-1][5] == 0.1  # the law's φ_c
-    calls = law.calls
-    roll_int = loop.inner.roll_int
-    # the simulator goes silent: timer ticks every 2 ms on the own clock
+    # the simulator goes silent: real-time ticks every 2 ms on the own clock
     for _ in range(99):
-        loop.tick(loop.state.time_usec, timer=True)
+        loop.tick(None)
         clock.advance_us(2000)
     assert not loop.failsafe.active  # 198 ms: not yet
     for _ in range(3):
-        loop.tick(loop.state.time_usec, timer=True)
+        loop.tick(None)
         clock.advance_us(2000)
     assert loop.failsafe.active and loop.failsafe.entries == 1
     assert any("failsafe: no state for 200 ms" in t for t in _texts(sim))
+    calls = law.calls
+    roll_int = loop.inner.roll_int
     sim.sent.clear()
     for _ in range(10):
-        loop.tick(loop.state.time_usec, timer=True)
+        loop.tick(None)
         clock.advance_us(2000)
     acts = sim.of("actuator")
     assert len(acts) == 10  # still commanding the aircraft
@@ -121,3 +121,35 @@ def test_a_state_arriving_during_a_timer_tick_is_answered():
     loop.tick(0, timer=True)
     assert law.calls == calls + 1
     assert sim.of("actuator")[-1][0] == 2000
+
+
+def test_lockstep_failsafe_is_reported_but_leaves_the_flight_unchanged():
+    """A simulator that stalls for 300 ms in lockstep: the firmware says so, sends nothing that
+    could stand in for the current tick's answer, and the flight after the stall is tick for tick
+    the one without it (neighbour ages are simulator time in lockstep)."""
+    from _runtime_fakes import neighbour
+
+    def run(stall: bool):
+        loop, clock, sim, law, _ = make_loop()
+        answers = []
+        for k in range(60):
+            ns = neighbour(2, 0.1 * k)
+            ns.time_usec = k * 2000
+            sim.push_neighbour(ns)
+            if stall and k == 30:
+                n_before = len(sim.of("actuator"))
+                for _ in range(150):  # 300 ms of timer ticks, no state
+                    loop.tick(loop.state.time_usec, timer=True)
+                    clock.advance_us(2000)
+                assert loop.failsafe.active
+                assert len(sim.of("actuator")) == n_before
+                assert any("failsafe:" in t for _, t in sim.of("statustext"))
+            feed_tick(loop, sim, clock, k, state(1, 0, roll=0.01 * k))
+            answers.append(sim.of("actuator")[-1])
+        return answers, loop, law
+
+    plain, _, law_plain = run(False)
+    stalled, loop, law_stalled = run(True)
+    assert stalled == plain
+    assert not loop.failsafe.active and loop.failsafe.entries == 1
+    assert law_stalled.last_adj.tolist() == law_plain.last_adj.tolist() == [0.0, 1.0, 0.0]

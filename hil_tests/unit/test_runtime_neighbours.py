@@ -64,17 +64,37 @@ def test_non_finite_or_stranger_neighbour_rejected_and_counted():
 def test_loop_zeroes_adjacency_of_a_silent_neighbour():
     loop, clock, sim, law, _ = make_loop()  # UAV 1 of jsbsim-a: star about 1, a_12 = a_13 = 1
     timeout_ticks = loop.params.FW_NBR_TMO_MS * 1000 // 2000
+    def nb(sysid, k):
+        ns = neighbour(sysid, 0.5)
+        ns.time_usec = k * 2000  # lockstep: a neighbour's age is simulator time
+        return ns
+
     for k in range(5):
-        sim.push_neighbour(neighbour(2, 0.5))
-        sim.push_neighbour(neighbour(3, 0.5))
+        sim.push_neighbour(nb(2, k))
+        sim.push_neighbour(nb(3, k))
         feed_tick(loop, sim, clock, k)
     assert law.last_adj.tolist() == [0.0, 1.0, 1.0]
     assert law.last_nbr[1, 0, 0] == 0.5
     for k in range(5, 5 + timeout_ticks + 2):
-        sim.push_neighbour(neighbour(2, 0.5))
+        sim.push_neighbour(nb(2, k))
         feed_tick(loop, sim, clock, k)
     assert law.last_adj.tolist() == [0.0, 1.0, 0.0]
     assert law.last_valid.tolist() == [False, True, False]
-    sim.push_neighbour(neighbour(3, 0.5))
+    sim.push_neighbour(nb(3, 100))
     feed_tick(loop, sim, clock, 100)
     assert law.last_adj.tolist() == [0.0, 1.0, 1.0]
+
+
+def test_a_sample_of_the_current_tick_waits_for_the_next_tick():
+    g = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    g.on_neighbour(neighbour(2, 1.0), 2000)  # tick 1 sample
+    g.on_neighbour(neighbour(2, 2.0), 4000)  # tick 2 sample, same drain
+    nbr, valid, _ = _fill(g, 4000, A)  # tick 2 uses tick 1's sample
+    assert valid[1] and nbr[1, 0, 0] == 1.0
+    nbr, valid, _ = _fill(g, 6000, A)
+    assert nbr[1, 0, 0] == 2.0
+    # a lone sample of the current tick: not heard yet
+    g2 = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    g2.on_neighbour(neighbour(3, 1.0), 2000)
+    _, valid, _ = _fill(g2, 2000, A)
+    assert not valid.any()

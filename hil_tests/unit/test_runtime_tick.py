@@ -48,7 +48,9 @@ def test_real_law_tick_sends_neighbour_then_actuator_and_stays_finite():
     loop.start()
     for k in range(200):
         sim.push_state(_state(sc, 0, k))
-        sim.push_neighbour(neighbour(2, 0.1))
+        nb = neighbour(2, 0.1)
+        nb.time_usec = k * 2000
+        sim.push_neighbour(nb)
         loop.tick(k * 2000)
         clock.advance_us(2000)
     kinds = [kd for kd, _ in sim.sent if kd in ("neighbour", "actuator")]

@@ -21,11 +21,15 @@ import numpy as np
 
 
 class NeighbourGraph:
-    def __init__(self, sysids: list[int], own_index: int, timeout_us: int) -> None:
+    def __init__(self, sysids: list[int], own_index: int, timeout_us: int,
+                 strict: bool = False) -> None:
         self.n = len(sysids)
         self.index_of = {s: i for i, s in enumerate(sysids)}
         self.own_index = own_index
         self.timeout_us = int(timeout_us)
+        # strict (lockstep, stamps are tick times): only samples stamped before `now` are used;
+        # else (real time, stamps are arrival times) samples stamped up to `now`.
+        self.strict = bool(strict)
         self.rows = np.zeros((self.n, 4, 3))
         self.heard_us = np.zeros(self.n, dtype=np.int64)
         self.staged = np.zeros((self.n, 4, 3))
@@ -82,7 +86,8 @@ class NeighbourGraph:
         """Fill the law's inputs; returns how many neighbours are in the graph."""
         own = self.own_index
         for j in range(self.n):
-            if self.has_staged[j] and self.staged_us[j] < now_us:
+            if self.has_staged[j] and (self.staged_us[j] < now_us or
+                                       (not self.strict and self.staged_us[j] == now_us)):
                 self._promote(j)
         nbr[...] = self.rows
         count = 0

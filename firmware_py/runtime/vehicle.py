@@ -134,7 +134,8 @@ class VehicleLoop:
                                gamma_trim_rad=vehicle.gamma_rad)
         self.airspeed_ref_m_s = float(vehicle.airspeed_m_s)
         self.iout = InnerLoopOutput()
-        self.neighbours = NeighbourGraph(sysids, self.index, self.params.FW_NBR_TMO_MS * 1000)
+        self.neighbours = NeighbourGraph(sysids, self.index, self.params.FW_NBR_TMO_MS * 1000,
+                                         strict=pacing == "lockstep")
         self.failsafe = Failsafe(self.params.FW_FS_TMO_MS * 1000)
         self.scheduler = Scheduler(clock, self.tick_us)
         self.gc = GcPolicy(gc_mode)

@@ -80,13 +80,13 @@ def test_loop_zeroes_adjacency_of_a_silent_neighbour():
         feed_tick(loop, sim, clock, k)
     assert law.last_adj.tolist() == [0.0, 1.0, 0.0]
     assert law.last_valid.tolist() == [False, True, False]
-    sim.push_neighbour(nb(3, 100))
+    sim.push_neighbour(nb(3, 99))  # heard again (its tick-99 sample), used at tick 100
     feed_tick(loop, sim, clock, 100)
     assert law.last_adj.tolist() == [0.0, 1.0, 1.0]
 
 
 def test_a_sample_of_the_current_tick_waits_for_the_next_tick():
-    g = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    g = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000, strict=True)
     g.on_neighbour(neighbour(2, 1.0), 2000)  # tick 1 sample
     g.on_neighbour(neighbour(2, 2.0), 4000)  # tick 2 sample, same drain
     nbr, valid, _ = _fill(g, 4000, A)  # tick 2 uses tick 1's sample
@@ -94,7 +94,7 @@ def test_a_sample_of_the_current_tick_waits_for_the_next_tick():
     nbr, valid, _ = _fill(g, 6000, A)
     assert nbr[1, 0, 0] == 2.0
     # a lone sample of the current tick: not heard yet
-    g2 = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    g2 = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000, strict=True)
     g2.on_neighbour(neighbour(3, 1.0), 2000)
     _, valid, _ = _fill(g2, 2000, A)
     assert not valid.any()

@@ -180,8 +180,8 @@ def supervising_script(tmp_path: Path, n: int) -> Path:
             for k in kids:
                 sup.wait_ready(k)
             open({str(tmp_path / 'pids.json')!r}, 'w').write(json.dumps([k.pid for k in kids]))
-            print('ready', flush=True)
-            try:
+            try:  # 'ready' inside the try: the test may signal as soon as it reads the line
+                print('ready', flush=True)
                 sup.wait_for(kids[0])
             except KeyboardInterrupt:
                 print('interrupted', flush=True)

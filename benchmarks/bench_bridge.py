@@ -74,6 +74,14 @@ def bench_codec(seconds):
     sink = lambda m, o: None  # noqa: E731
     r["decode state datagram (2 msgs, typed)"] = 2 * _rate(lambda: rx.feed(st_dgram, sink), seconds)
     r["decode neighbour (typed)"] = _rate(lambda: rx.feed(nbr_dgram, sink), seconds)
+    slow = open_link("udpin:127.0.0.1:0", sysid=1, compid=1)
+    slow.fast_rx = False  # the same checks through pymavlink's message classes
+    r["  same, fast path off (pymavlink message objects)"] = 2 * _rate(
+        lambda: slow.feed(st_dgram, sink), seconds)
+    r["decode neighbour, fast path off"] = _rate(lambda: slow.feed(nbr_dgram, sink), seconds)
+    r["decode state datagram (fast path, again: drift check)"] = 2 * _rate(
+        lambda: rx.feed(st_dgram, sink), seconds)
+    slow.close()
     pm = mavlink.MAVLink(None)
     r["baseline pymavlink parse_buffer (2 msgs, untyped)"] = 2 * _rate(
         lambda: pm.parse_buffer(st_dgram), seconds)

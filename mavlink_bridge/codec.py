@@ -423,7 +423,7 @@ def decode_local_position_t(t, s: VehicleState):
         return DROP_NON_FINITE
     sid = t[16]
     if not (0.0 <= t[12] <= AIRSPEED_MAX_M_S and abs(t[13]) <= ROLL_LIMIT_RAD
-            and abs(t[14]) <= PITCH_LIMIT_RAD
+            and abs(t[14]) <= PITCH_LIMIT_RAD and abs(t[11]) <= PITCH_LIMIT_RAD
             and 0.0 <= sid <= 255.0 and sid == int(sid)):
         return DROP_OUT_OF_RANGE
     (s.time_usec, s.x_m, s.y_m, z, s.vx_m_s, s.vy_m_s, vz) = t[:7]

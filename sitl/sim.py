@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import os
+import select
 import selectors
 import signal
 import time
@@ -313,10 +314,18 @@ class Simulator:
             self.router.add_link(ln, name=f"gcs{k}")
         self._handlers = [self._make_handler(i) for i in range(self.n)]
         self._gcs_handlers = [self._make_gcs_handler(k) for k in range(len(self.gcs_links))]
-        self._sel = selectors.DefaultSelector()
+        # epoll straight (Linux): `selectors` builds a key object list per wake-up; here a
+        # wake-up costs one poll and a dict look-up per ready fd, whatever N is.
+        self._ep = select.epoll() if hasattr(select, "epoll") else None
+        self._sel = None if self._ep is not None else selectors.DefaultSelector()
+        self._fd_index: dict = {}
         for i, ln in enumerate(self.links + self.gcs_links):
             for fd in ln.fds():
-                self._sel.register(fd, selectors.EVENT_READ, i)
+                self._fd_index[fd] = i
+                if self._ep is not None:
+                    self._ep.register(fd, select.EPOLLIN)
+                else:
+                    self._sel.register(fd, selectors.EVENT_READ, i)
 
     def _init_commands(self) -> None:
         """Before a vehicle's first answer its command is the trim (JSBSim) or level flight."""
@@ -395,8 +404,12 @@ class Simulator:
         (the lockstep wait): read one datagram per ready vehicle link and let the (level-
         triggered) selector report what is left, which saves the read that finds a socket empty."""
         n = self.n
-        for key, _ in self._sel.select(max(0.0, timeout_s)):
-            k = key.data
+        if self._ep is not None:
+            idx = self._fd_index
+            ready = [idx[fd] for fd, _ in self._ep.poll(max(0.0, timeout_s))]
+        else:
+            ready = [key.data for key, _ in self._sel.select(max(0.0, timeout_s))]
+        for k in ready:
             if k < n:
                 self._poll_vehicle(k, max_datagrams)
             else:
@@ -621,7 +634,7 @@ class Simulator:
         return out
 
     def close(self) -> None:
-        self._sel.close()
+        (self._ep or self._sel).close()
         self.router.close()
         for ln in self.links + self.gcs_links:
             ln.close()

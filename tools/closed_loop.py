@@ -101,12 +101,20 @@ def _first_nonfinite_state(row: np.ndarray) -> str | None:
 
 def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | None = None,
                     record_every: int = 10, blowup_m: float = BLOWUP_M,
-                    progress_every: int = 500, controller_factory=None) -> ClosedLoopResult:
+                    progress_every: int = 500, controller_factory=None,
+                    wire_float32: bool = False) -> ClosedLoopResult:
     """Fly `scenario` with every vehicle under controller `kind`; see the module docstring.
 
     `progress(n)` is called with the number of ticks done since its last call (tqdm's `update`).
     `controller_factory(scenario, index, kind)` builds each vehicle's controller (default:
     `FormationController`); tests pass a subclass that records what it was given.
+    `wire_float32=True` rounds to float32 whatever the full stack carries as float32 over
+    MAVLink (docs/contracts.md, mavlink_bridge/codec.py): each controller's own state
+    [x, y, z, ψ, γ, V] (LOCAL_POSITION_NED_COV), the neighbours' rows e, f̃, ė, f̃̇ (NBR) and the
+    commands φ_c, γ_c the fleet flies (HIL_ACTUATOR_CONTROLS). With it the loop is the full
+    stack's lockstep flight on the kinematic backend, bit for bit; without it (the default)
+    everything stays float64. The proposed law amplifies that rounding (docs/reproduction.md,
+    "Sensitivity to float32 rounding"), so a like-for-like comparison with the stack needs it.
     """
     from firmware_py.core.formation import ControlOutput, FormationController
     from firmware_py.core.graph import SwitchingGraph
@@ -133,6 +141,14 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     nbr_prev = np.zeros((n, 4, 3))
     nbr_next = np.zeros((n, 4, 3))
     nbr_valid = np.zeros(n, dtype=bool)
+    # wire_float32: the float32 images of what crosses MAVLink, and their float64 views
+    own_f32 = np.zeros((n, 6), dtype=np.float32)
+    own_wire = np.zeros((n, 6))
+    nbr_f32 = np.zeros((n, 4, 3), dtype=np.float32)
+    nbr_wire = np.zeros((n, 4, 3))
+    cmd_f32 = np.zeros(n, dtype=np.float32)
+    phi_max = float(scenario.limits.phi_max_rad)
+    gamma_max = float(scenario.limits.gamma_max_rad)
     adj_row = np.zeros(n)
     phi_c = np.zeros(n)
     gamma_c = np.zeros(n)
@@ -154,11 +170,19 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
         graph.update(t_us)
         adjacency = graph.adjacency
         state = fleet.state
+        if wire_float32:  # what the firmware reads off LOCAL_POSITION_NED_COV and the NBR rows
+            np.copyto(own_f32, state, casting="same_kind")
+            np.copyto(own_wire, own_f32)
+            np.copyto(nbr_f32, nbr_prev, casting="same_kind")
+            np.copyto(nbr_wire, nbr_f32)
+            own_in, nbr_in = own_wire, nbr_wire
+        else:
+            own_in, nbr_in = state, nbr_prev
         bad = None
         for i in range(n):
             np.multiply(adjacency[i], nbr_valid, out=adj_row)
             adj_row[i] = 0.0
-            status = ctrls[i].update(t_us, state[i], nbr_prev, nbr_valid, adj_row, outs[i])
+            status = ctrls[i].update(t_us, own_in[i], nbr_in, nbr_valid, adj_row, outs[i])
             o = outs[i]
             if o.diverged:
                 at = o.diverged_at_usec
@@ -216,6 +240,15 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
 
         nbr_prev, nbr_next = nbr_next, nbr_prev
         nbr_valid[...] = True
+        if wire_float32:  # HIL_ACTUATOR_CONTROLS controls[4], controls[5] are float32
+            np.copyto(cmd_f32, phi_c, casting="same_kind")
+            np.copyto(phi_c, cmd_f32)
+            np.copyto(cmd_f32, gamma_c, casting="same_kind")
+            np.copyto(gamma_c, cmd_f32)
+            # the simulator clamps to [limits] as it reads them (sitl.backend.CommandGuard): a
+            # saturated command can round up past its limit by half a float32 ulp
+            np.clip(phi_c, -phi_max, phi_max, out=phi_c)
+            np.clip(gamma_c, -gamma_max, gamma_max, out=gamma_c)
         fleet.step(tick_us, phi_c, gamma_c, wind)
         if not math.isfinite(fleet.state.sum()):  # rare path: name the vehicle and quantity
             for i in range(n):

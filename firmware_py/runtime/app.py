@@ -54,6 +54,12 @@ class Host:
     def run(self, duration_s: float | None = None, idle_exit_s: float | None = 5.0,
             connect_timeout_s: float | None = None, freeze_after: int = 10) -> None:
         duration_us = None if duration_s is None else int(round(duration_s * 1e6))
+        # The start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects) is collected and
+        # frozen before the first state: that full collection takes ~85 ms here, and done at tick
+        # 10 it was a hole of that length in the flight (in real time a burst of skipped states
+        # and a failsafe at start). The freeze after `freeze_after` ticks then only walks what
+        # the first ticks allocated.
+        self.loops[0].gc.freeze()
         if self.pacing == "realtime":
             self._run_realtime(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
         else:
@@ -94,6 +100,11 @@ class Host:
                         gc.freeze()
                         frozen = True
                     gc.maybe_collect(tick_ns - l.last_tick_ns, clock, l.perf_gc)
+                elif l.resend_pending:
+                    # the simulator re-sent the state of a tick already answered: re-send the
+                    # cached answer (idempotent, the law is not stepped again)
+                    l.reanswer()
+                    last[k] = clock.now_ns()
                 elif now - last[k] >= tick_ns:
                     l.tick(l.state.time_usec if l.failsafe.have_state else 0, timer=True)
                     last[k] = now
@@ -263,6 +274,10 @@ def perf_dict(loop) -> dict:
         "tick_p50_us": pt.percentile_us(50), "tick_p99_us": pt.percentile_us(99),
         "tick_p999_us": pt.percentile_us(99.9), "tick_max_us": pt.max_ns / 1e3,
         "stages": stages, "states": loop.states_received, "rejected_states": loop.rejected_states,
+        "stale_states": loop.stale_states, "superseded_states": loop.superseded_states,
+        "duplicate_states": loop.duplicate_states, "reanswers": loop.reanswers,
+        "held_ticks": loop.held_ticks, "gap_states": loop.gap_states,
+        "gap_substeps": loop.gap_substeps,
         "failsafe_entries": loop.failsafe.entries, "errors": loop.errors,
         "neighbours_received": loop.neighbours.received,
         "neighbour_dropouts": loop.neighbours.dropouts, "gc_collections": loop.gc.collections,

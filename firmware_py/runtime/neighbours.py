@@ -42,6 +42,7 @@ class NeighbourGraph:
         self.received = 0
         self.unknown_sender = 0
         self.rejected = 0
+        self.stale = 0  # older than the sample held: dropped
         self.dropouts = 0
         self.returns = 0
 
@@ -60,6 +61,12 @@ class NeighbourGraph:
             if a - a != 0.0 or b - b != 0.0 or c - c != 0.0 or d - d != 0.0:
                 self.rejected += 1
                 return False
+        if ((self.has_staged[i] and now_us < self.staged_us[i])
+                or (self.ever_heard[i] and now_us < self.heard_us[i])):
+            # Older than a sample already held (lockstep stamps: a duplicate of an earlier tick,
+            # e.g. re-sent with a lost answer, arriving late): it must not replace a newer one.
+            self.stale += 1
+            return False
         if self.has_staged[i] and self.staged_us[i] < now_us:
             self._promote(i)  # the staged sample is older than this one: it becomes the row
         r = self.staged[i]

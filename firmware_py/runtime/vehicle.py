@@ -80,6 +80,13 @@ def _set_law_param(controller, name: str, value: float) -> None:
 
 STAGES = ("rx", "law", "inner", "tx", "gcs")
 PARAMS_PER_TICK = 4  # PARAM_VALUEs streamed per tick after a PARAM_REQUEST_LIST
+# A state whose time_usec is more than one tick after the law's last step (states skipped: real
+# time under load, or lost) is integrated in sub-steps of at most one tick, holding the newest
+# inputs, so that θ and the learning states follow time_usec without one explicit step over the
+# whole gap (k3 = 100 /s makes a step of ≳ 20 ms unstable: measured, a realtime flight whose
+# firmware missed 94 states in one gap oscillated in θ up to 1.5 km of error). At most this many
+# sub-steps per state (bounds the catch-up compute); a longer gap is split into equal steps.
+MAX_SUBSTEPS = 64
 
 
 def _make_controller(scenario, index: int, kind: str):
@@ -152,6 +159,14 @@ class VehicleLoop:
         self.rx_state = VehicleState(sysid)  # the newest state received this tick
         self.have_new_state = False
         self._rx_bad = False
+        # Lockstep re-answer: the simulator re-sends the state of a tick it has not heard this
+        # vehicle answer (the state or the answer was lost). `_answered_usec` is the time_usec of
+        # the last state this loop answered (after stepping its law on it); a state with that time
+        # is answered again from the cached NeighbourState and ActuatorCommand, without stepping
+        # anything (idempotent: the flight is the one without the loss).
+        self._answered_usec = -1
+        self.resend_pending = False
+        self._law_usec = -1  # time_usec of the law's last step (sub-steps over gaps)
         self.cmd = ActuatorCommand(sysid)
         self.cmd.lockstep = pacing == "lockstep"
         self.nstate = NeighbourState(sysid)
@@ -172,6 +187,13 @@ class VehicleLoop:
         self.compute_misses = 0  # ticks whose compute took longer than the tick (lockstep)
         self.rejected_states = 0
         self.states_received = 0
+        self.duplicate_states = 0  # lockstep: a state already answered (re-sent by the simulator)
+        self.reanswers = 0  # cached answers re-sent for them
+        self.stale_states = 0  # older than a state already used or pending: dropped
+        self.superseded_states = 0  # a newer state arrived before this one was used: dropped
+        self.held_ticks = 0  # real time: ticks with no new state (law not stepped, answer held)
+        self.gap_states = 0  # states more than one tick after the law's last step
+        self.gap_substeps = 0  # extra law sub-steps run for them
         self.law_rejections = 0
         self.errors = 0
         self.last_error = ""
@@ -196,15 +218,40 @@ class VehicleLoop:
         return self.clock.now_ns() // 1000
 
     def on_state(self, st: VehicleState, port=None) -> None:
-        """A simulator state (a port decoded HIL_STATE_QUATERNION + LOCAL_POSITION_NED_COV)."""
+        """A simulator state (a port decoded HIL_STATE_QUATERNION + LOCAL_POSITION_NED_COV).
+
+        Only the newest state is used: one older than a state already pending or answered is
+        dropped (counted in `stale_states`); a pending one that a newer state overtakes before
+        the tick is dropped too (`superseded_states`: real time under load). In lockstep a state
+        with the time of the last answered one is the simulator's retransmission: it asks for the
+        cached answer again (`resend_pending`, see `reanswer`)."""
         self.states_received += 1
+        t = st.time_usec
         if not st.is_finite():
             self.rejected_states += 1
+            if self.have_new_state and not self._rx_bad:
+                return  # a good state is pending: that is the one answered
             # Still answer it in lockstep (the simulator waits for this time_usec), with the last
-            # good state's command.
-            self.rx_state.time_usec = st.time_usec
+            # good state's command. Its time is not trusted for ordering (`_answered_usec`).
+            self.rx_state.time_usec = t
             self.have_new_state = True
             self._rx_bad = True
+            return
+        if self.have_new_state and not self._rx_bad:
+            pending = self.rx_state.time_usec
+            if t < pending:
+                self.stale_states += 1
+                return
+            if t == pending:
+                self.duplicate_states += 1  # the same state twice before its tick: one answer
+                return
+            self.superseded_states += 1
+        elif not self.have_new_state and self._answered_usec >= 0 and t <= self._answered_usec:
+            if t == self._answered_usec and self.pacing == "lockstep":
+                self.duplicate_states += 1
+                self.resend_pending = True
+            else:
+                self.stale_states += 1
             return
         self.rx_state.copy_from(st)
         self.rx_state.sysid = self.sysid
@@ -324,6 +371,7 @@ class VehicleLoop:
             time_usec = self.rx_state.time_usec
         if new_state:
             self.have_new_state = False
+            self.resend_pending = False  # a newer state supersedes a retransmitted one
             if not self._rx_bad:
                 self.state.copy_from(self.rx_state)
                 st = self.state
@@ -345,6 +393,14 @@ class VehicleLoop:
         st = self.state
         sim_time = st.time_usec if time_usec is None else time_usec
         fs = self.failsafe.active
+        # Real time, no new state since the last tick (the simulator is late, or its state is
+        # lost): the law and the inner loop are not stepped on the state they already used (their
+        # integration follows the state's time_usec); the held answer is sent again, as a
+        # flight controller keeps driving its outputs.
+        hold = (time_usec is None and not new_state and not fs and self._answered_usec >= 0
+                and self.failsafe.have_state)
+        if hold:
+            self.held_ticks += 1
         if timer and (not fs or self.pacing == "lockstep"):
             # Lockstep: the simulator is not stepping (it waits, or is gone), so there is no tick
             # to command; a failsafe there is reported (STATUSTEXT, HEARTBEAT CRITICAL) but sends
@@ -352,7 +408,10 @@ class VehicleLoop:
             # tick. When states come back the first one clears it before the law runs.
             self._gcs(sim_time)
             return
-        if not fs and self.failsafe.have_state:
+        if hold:
+            phi_c = self.cmd.phi_c_rad
+            gamma_c = self.cmd.gamma_c_rad
+        elif not fs and self.failsafe.have_state:
             try:
                 self._run_law(sim_time)
                 phi_c = self.cout.phi_c_rad
@@ -373,7 +432,8 @@ class VehicleLoop:
         # Inner loop and mixing.
         pi.begin(t2)
         io = self.iout
-        rc = self.inner.update(self._dt_us(sim_time), phi_c, gamma_c, st, io, integrate=not fs)
+        rc = 1 if hold else self.inner.update(self._dt_us(sim_time), phi_c, gamma_c, st, io,
+                                              integrate=not fs)
         if rc == 0 and new_state and not fs and self.jsbsim and sim_time >= self.transient_us:
             tm, ts = self.track_max, self.track_sumsq
             for k, e in enumerate((io.e_phi_rad, io.e_gamma_rad, io.e_airspeed_m_s)):
@@ -387,7 +447,9 @@ class VehicleLoop:
         cmd.gamma_c_rad = gamma_c
         cmd.armed = self.armed
         pwm = cmd.pwm_us
-        if self.armed:
+        if hold:
+            pass  # the held answer, unchanged
+        elif self.armed:
             cmd.aileron = io.aileron
             cmd.elevator = io.elevator
             cmd.throttle = io.throttle
@@ -418,6 +480,8 @@ class VehicleLoop:
                 if not new_state:
                     cmd.time_usec = sim_time
                 sp.send_actuator(cmd)
+                if new_state and not self._rx_bad:
+                    self._answered_usec = cmd.time_usec
         t4 = clock.now_ns()
         pt.end(t4)
 
@@ -431,6 +495,25 @@ class VehicleLoop:
         if dt > self.tick_us * 1000:
             self.compute_misses += 1
         self.ticks += 1
+
+    def reanswer(self) -> bool:
+        """Lockstep: the simulator re-sent the state this loop last answered (its answer, or the
+        state, was lost). Send the cached NeighbourState and ActuatorCommand of that tick again,
+        unchanged and without stepping the law or the inner loop, so the tick's answer is the one
+        it would have been without the loss. A retransmitted state is the simulator alive and
+        waiting: it counts as a good state for the failsafe. Returns True when it sent."""
+        self.resend_pending = False
+        sp = self.sim_port
+        if sp is None or self._answered_usec < 0 or self.cmd.time_usec != self._answered_usec:
+            return False
+        st = self.state
+        if self.failsafe.good_state(self.now_us(), st.z_m, st.airspeed_m_s):
+            self.inner.airspeed_ref_m_s = self.airspeed_ref_m_s
+            self._statustext(P.MAV_SEVERITY_NOTICE, "failsafe cleared: state is back")
+        sp.send_neighbour(self.nstate)
+        sp.send_actuator(self.cmd)
+        self.reanswers += 1
+        return True
 
     def _dt_us(self, sim_time: int) -> int:
         last = self._last_tick_usec
@@ -455,6 +538,21 @@ class VehicleLoop:
         self.neighbours.fill(time_usec if self.pacing == "lockstep" else self.now_us(),
                              self.graph.adjacency, self.nbr, self.nbr_valid,
                              self.adj_row)
+        last = self._law_usec
+        self._law_usec = time_usec
+        gap = time_usec - last
+        tick = self.tick_us
+        if last >= 0 and gap > tick:
+            # States were skipped (real time under load) or lost: catch up in sub-steps of at
+            # most one tick (MAX_SUBSTEPS at most), holding the newest state and neighbours and
+            # the topology of `time_usec`, so that the law's integration follows time_usec.
+            steps = min(-(-gap // tick), MAX_SUBSTEPS)
+            self.gap_states += 1
+            self.gap_substeps += steps - 1
+            ctrl, nbr, valid, adj, cout = (self.controller, self.nbr, self.nbr_valid,
+                                           self.adj_row, self.cout)
+            for j in range(1, steps):
+                ctrl.update(last + gap * j // steps, own, nbr, valid, adj, cout)
         rc = self.controller.update(time_usec, own, self.nbr, self.nbr_valid, self.adj_row,
                                     self.cout)
         if rc != 0:
@@ -562,6 +660,11 @@ class VehicleLoop:
                      f"p99.9 {pt.percentile_us(99.9):.1f} max {pt.max_ns / 1e3:.1f} us; "
                      f"misses {self.misses} (deadline {self.scheduler.misses}, compute "
                      f"{self.compute_misses}, skipped {self.scheduler.skipped}) of {self.ticks}")
+        lines.append(f"states {self.states_received} rejected {self.rejected_states} stale "
+                     f"{self.stale_states} superseded {self.superseded_states} duplicate "
+                     f"{self.duplicate_states} re-answered {self.reanswers}; held ticks "
+                     f"{self.held_ticks}; gaps {self.gap_states} (+{self.gap_substeps} law "
+                     f"sub-steps)")
         lines.append(f"states {self.states_received} rejected {self.rejected_states}; "
                      f"neighbours rx {self.neighbours.received} rejected {self.neighbours.rejected}"
                      f" dropouts {self.neighbours.dropouts} returns {self.neighbours.returns}; "

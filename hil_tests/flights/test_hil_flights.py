@@ -127,9 +127,14 @@ def test_flight_through_the_full_stack_stays_within_bounds(scenario, controller,
 
 
 # Agreement of the full stack with the in-process loop. The two fly the same law on the same
-# model; they differ by float32 on the wire and by how the run's error is rebuilt from the ground
-# truth and the logged θ_i. Measured (paper-b/proposed, 3 s): x and z agree to 0.1 %; the
-# along-track (y) figures differ by up to 0.17 m, about 3 ticks of travel at 30 m/s. Bounds: 2 %
+# model; the in-process reference rounds to float32 what crosses MAVLink as float32 (own state,
+# neighbour rows, commands: `run_closed_loop(..., wire_float32=True)`), so the comparison is like
+# for like: the proposed law amplifies that rounding (µ saturates on ~97 % of ticks and a 1e-12 m
+# change of one initial position moves UAV 1's along-track max fluctuation from 1.18 to 0.59 m;
+# docs/reproduction.md, "Sensitivity to float32 rounding"). What is left is how the run's error is
+# rebuilt from the float64 ground truth and the logged θ_i. Measured (paper-b/proposed, 3 s,
+# 2026-12-13 15:00 UTC): θ_i bit-identical on every tick, metrics within 3e-5 m (all-float64
+# reference: x and z within 0.003, along-track y max fluctuation off by up to 0.74 m). Bounds: 2 %
 # relative plus AGREE_ABS_M (metres) or AGREE_ABS_M × duration (IAE, m·s).
 AGREE_REL = 0.02
 AGREE_ABS_M = 0.25
@@ -146,7 +151,7 @@ def test_kinematic_flight_agrees_with_the_in_process_closed_loop(scenario, contr
     from tools.closed_loop import run_closed_loop
 
     sc, res = fly(scenario, controller, run_dir)
-    ref = run_closed_loop(sc, controller)
+    ref = run_closed_loop(sc, controller, wire_float32=True)
     got, want = _get(res, "metrics"), ref.metrics
     for uav in want:
         for ax in "xyz":

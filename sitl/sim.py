@@ -131,6 +131,12 @@ class RealtimePacer:
                 "mean_late_us": self.sum_late_ns / self.ticks / 1000 if self.ticks else 0.0}
 
 
+# Lockstep: the state of a tick is re-sent to a vehicle that has not answered it after this much
+# wall time (a lost datagram costs this, not `sitl.vehicle_timeout_ms`). 15 ms: above a loaded
+# firmware's usual answer time (p99 tick ~2-5 ms here), well under its 200 ms failsafe.
+RETRANSMIT_MS = 15
+
+
 class LockstepGate:
     """Which vehicles answered the current tick, and which are overdue.
 
@@ -149,11 +155,13 @@ class LockstepGate:
         self.answered = [False] * n
         self.lost = [False] * n
         self.time_usec = -1
+        self.prev_time_usec = -1  # the tick before the current one (a dropped vehicle's rejoin)
         self.opened_ns = 0
         self.waiting = n
         self.stale = [0] * n
 
     def begin(self, time_usec: int) -> None:
+        self.prev_time_usec = self.time_usec
         self.time_usec = time_usec
         self.opened_ns = self.clock_ns()
         self.answered = list(self.lost)  # lost vehicles count as answered (held)
@@ -162,6 +170,13 @@ class LockstepGate:
     def answer(self, i: int, time_usec: int) -> bool:
         if time_usec != self.time_usec:
             self.stale[i] += 1
+            if self.lost[i] and time_usec == self.prev_time_usec:
+                # A dropped vehicle answers again, one tick behind (it is sent each state once
+                # and the others answer first): wait for it again from the next tick on, where
+                # it is re-sent its state like any other (issue 4: it rarely got back in step).
+                self.lost[i] = False
+                log.warning("vehicle %d answers again at t = %.3f s", self.sysids[i],
+                            time_usec / 1e6)
             return False
         if self.lost[i]:
             self.lost[i] = False
@@ -295,6 +310,7 @@ class Simulator:
         self.rejected_answers = [0] * self.n  # actuator messages the link dropped (NaN, range)
         self.foreign_answers = [0] * self.n  # an actuator from another sysid on this link
         self.timeouts = [0] * self.n
+        self.retransmits = [0] * self.n  # lockstep: states re-sent to a vehicle not yet answered
         self.forwarded = 0
         self.last_answer_ns = [0] * self.n  # realtime: wall time of each vehicle's newest answer
         self._reported = [False] * self.n
@@ -522,6 +538,13 @@ class Simulator:
         tick = 0
         self._send_states()
         gate.begin(backend.time_usec)
+        # Retransmission (a lost state or answer must not stall the fleet for the vehicle
+        # timeout): every RETRANSMIT_MS of wall time without a complete tick, the tick's state is
+        # sent again to each vehicle that has not answered it. The firmware answers a state it
+        # has already answered with its cached answer, without stepping again (idempotent), so
+        # the flight stays deterministic; the vehicle timeout still catches a dead firmware.
+        retransmit_ns = RETRANSMIT_MS * 1_000_000
+        sent_ns = self.clock_ns()
         while True:
             if gate.complete:
                 # Step every vehicle, then send every state: measured 2x faster than sending
@@ -540,6 +563,7 @@ class Simulator:
                     return EXIT_DONE, "end of scenario", tick
                 self.flush_gcs()
                 gate.begin(backend.time_usec)
+                sent_ns = gate.opened_ns
                 if self.stop_signal is not None:
                     return (*self._stop_status(), tick)
                 continue
@@ -553,9 +577,18 @@ class Simulator:
                                 f"{self.timeout_ms} ms at t = {backend.time_usec / 1e6:.3f} s", tick)
                     gate.mark_lost(i)
                 continue
+            now = self.clock_ns()
+            if now - sent_ns >= retransmit_ns:
+                answered = gate.answered
+                for i in range(n):
+                    if not answered[i]:
+                        self.links[i].send_state(self.states[i])  # the current tick's state
+                        self.retransmits[i] += 1
+                sent_ns = now
             self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
-            remaining_ns = gate.timeout_ns - (self.clock_ns() - gate.opened_ns)
-            self.poll_ready(min(0.05, remaining_ns / 1e9), 1)
+            remaining_ns = min(gate.timeout_ns - (now - gate.opened_ns),
+                               sent_ns + retransmit_ns - now)
+            self.poll_ready(min(0.05, max(0, remaining_ns) / 1e9), 1)
 
     def _run_realtime(self):
         backend, pacer, tick_us = self.backend, self.pacer, self.tick_us
@@ -619,6 +652,7 @@ class Simulator:
                 "stale_answers": self.gate.stale[i],
                 "foreign_answers": self.foreign_answers[i],
                 "timeouts": self.timeouts[i],
+                "retransmits": self.retransmits[i],
                 # Every link counter (a superset of dropped / msgs_in / msgs_out): CRC, parse and
                 # truncation errors too, so a test can account for every rejected input.
                 "link": self.links[i].counters.as_dict(),

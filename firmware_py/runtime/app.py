@@ -243,17 +243,21 @@ def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_url
             for sig, h in old.items():
                 signal.signal(sig, h)
             loops[0].gc.restore()
-        report = {}
-        for l in loops:
-            lines = l.perf_report_lines()
-            print(f"formation firmware {l.sysid}: stopped ({host.stop_reason or 'done'})",
-                  file=sys.stderr)
-            for line in lines:
-                print(f"  {line}", file=sys.stderr)
-            report[str(l.sysid)] = perf_dict(l)
-        sys.stderr.flush()
+        # What must survive a stop deadline first: the tlogs (closing flushes them) and the JSON
+        # report; then the printed report, whose Pixhawk-fit lines build the n = 1000 reservoir
+        # (measured 3.1 s at load 10: a supervisor's SIGTERM 5 s after SIGINT used to kill the
+        # firmware there, before its tlog tail and report were written).
+        report = {str(l.sysid): perf_dict(l) for l in loops}
+        for link in links:
+            link.close()
         if report_path is not None:
             Path(report_path).write_text(json.dumps(report, indent=1))
+        for l in loops:
+            print(f"formation firmware {l.sysid}: stopped ({host.stop_reason or 'done'})",
+                  file=sys.stderr)
+            for line in l.perf_report_lines():
+                print(f"  {line}", file=sys.stderr)
+        sys.stderr.flush()
         if stopped_by:
             return 130 if stopped_by[0] == signal.SIGINT else 143
         return 0

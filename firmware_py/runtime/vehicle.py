@@ -78,6 +78,22 @@ def _set_law_param(controller, name: str, value: float) -> None:
         raise AttributeError(f"{type(controller).__name__} has no {path}")
     setattr(obj, attr, float(value))
 
+_FIT_CACHE: dict = {}
+
+
+def _fit_lines(scenario) -> list[str]:
+    """The Pixhawk-fit lines, once per scenario object in the process: they build the reservoirs
+    (n = 1000 takes seconds on a loaded machine), and every hosted vehicle and every perf dump
+    would otherwise build them again."""
+    key = id(scenario)
+    hit = _FIT_CACHE.get(key)
+    if hit is None or hit[0] is not scenario:
+        from firmware_py.runtime.pixhawk_fit import fit_lines
+
+        hit = _FIT_CACHE[key] = (scenario, fit_lines(scenario))
+    return hit[1]
+
+
 STAGES = ("rx", "law", "inner", "tx", "gcs")
 PARAMS_PER_TICK = 4  # PARAM_VALUEs streamed per tick after a PARAM_REQUEST_LIST
 # A state whose time_usec is more than one tick after the law's last step (states skipped: real
@@ -677,9 +693,7 @@ class VehicleLoop:
             lines.append(f"inner loop after {self.transient_us / 1e6:g} s ({self.track_n} ticks): "
                          f"roll rms {r[0]:.4f} max {m[0]:.4f} rad, flight path rms {r[1]:.4f} "
                          f"max {m[1]:.4f} rad, airspeed rms {r[2]:.3f} max {m[2]:.3f} m/s")
-        from firmware_py.runtime.pixhawk_fit import fit_lines
-
-        lines.extend(fit_lines(self.scenario))
+        lines.extend(_fit_lines(self.scenario))
         return lines
 
     # ----------------------------------------------------------------------------- running

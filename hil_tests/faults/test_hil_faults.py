@@ -2,9 +2,10 @@
 
 - Packet loss of 1, 5 and 20 % with 0–20 ms latency (lossy_proxy) on every firmware's simulator
   link, which also carries its neighbour traffic (the simulator's router forwards it), in
-  lockstep: the flight completes, every process is alive to the end, the metrics are finite and
-  the worst steady error stays within LOSS_GROWTH_LIMIT × the clean flight's (plus 1 m); the
-  growth is printed (and recorded in hil_tests/README.md).
+  lockstep with the simulator's retransmission and the firmware's idempotent re-answer: the
+  flight completes, every process is alive to the end, no vehicle times out, every tick has
+  every vehicle's θ, and each worst metric stays within LOSS_METRIC_LIMIT × the clean flight's;
+  the growth is printed (and recorded in hil_tests/README.md).
 - The simulator's state stops for 0.5 s (the simulator process is stopped with SIGSTOP and
   resumed with SIGCONT): every firmware enters its failsafe at its 200 ms timeout (not before,
   and within FAILSAFE_SLACK_MS after) and leaves it within EXIT_AFTER_STATE_MS of the first state.
@@ -137,10 +138,11 @@ def _clean_flight(procs, tmp_path):
 
 
 # How much loss may change the flight: each worst figure (IAE, max fluctuation, offset) stays
-# within LOSS_GROWTH_LIMIT × the clean flight's. From the measured runs (hil_tests/README.md,
-# "Last measured figures"): the largest ratio over 1/5/20 % loss was LOSS_MEASURED_MAX_GROWTH;
-# the limit is that plus a margin for other seeds and load, not a figure tuned to pass.
-LOSS_METRIC_LIMIT = 3.0  # placeholder until measured
+# within LOSS_METRIC_LIMIT × the clean flight's. Measured (hil_tests/README.md, "Last measured
+# figures", 6 lossy flights: 1/5/20 % in two sessions at load 4 and 11): ×1.000 for every figure
+# (retransmission makes the lossy flight the clean one, except for neighbour samples one tick
+# older after a lost simulator → firmware datagram). The limit is that plus a 5 % margin.
+LOSS_METRIC_LIMIT = 1.05
 # A killed firmware: the others' error without it stays within this many times their error
 # before the kill (plus a metre).
 LOSS_GROWTH_LIMIT = 3.0
@@ -166,7 +168,7 @@ def test_flight_completes_under_packet_loss_and_latency(loss, procs, tmp_path):
     growth = {k: m[k] / clean[k] if clean[k] else math.inf for k in m}
     print(f"\nLOSS {loss:.0%} (measured {share:.1%}, delay 0-20 ms; ticks with every θ known "
           f"{used} (clean {clean_used}); per vehicle {per}): worst "
-          + ", ".join(f"{k}={m[k]:.4g} (clean {clean[k]:.4g}, x{growth[k]:.3f})" for k in m))
+          + ", ".join(f"{k}={m[k]:.4g} (clean {clean[k]:.4g}, x{growth[k]:.5f})" for k in m))
     # Every loss was repaired by retransmission, none waited for the vehicle timeout.
     assert all(v["timeouts"] == 0 for v in per.values()), per
     assert sum(v["retransmits"] for v in per.values()) > 0, per
@@ -196,10 +198,7 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
         _wait_flying(flight)
         flight.sim.signal(signal.SIGSTOP)
         t_stop = time.monotonic()
-        # The last state left the simulator no later than its last datagram to its GCS output:
-        # the router sends forwarded frames ahead of the state, in the same tick.
         time.sleep(0.5)
-        last_gcs = max(t for t, _, _ in flight.gcs.raw)
         flight.sim.signal(signal.SIGCONT)
         t_cont = time.monotonic()
         entries, exits = {}, {}
@@ -217,16 +216,22 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
         flight.stop_firmwares()
         flight.close()
     # State is back when the simulator sends its first state after SIGCONT (its tlog stamps
-    # each frame with the wall clock, µs).
-    t_back = {}
+    # each frame with the wall clock, µs). The last state before the stop is the last one it
+    # sent to that vehicle before SIGCONT (with retransmission it may be a re-sent copy; the
+    # simulator's last GCS datagram is no bound: under load it came 5.6 ms after a vehicle's
+    # last state, and the entry then looked early).
+    t_back, t_last = {}, {}
     for s in flight.sysids:
         for ts, m in read_tlog_messages(flight.folder / f"sim-vehicle{s}.tlog"):
             t = ts * 1e-6 - wall_minus_mono
-            if m.get_type() == "HIL_STATE_QUATERNION" and t > t_cont:
+            if m.get_type() != "HIL_STATE_QUATERNION":
+                continue
+            if t <= t_cont:
+                t_last[s] = t
+            elif s not in t_back:
                 t_back[s] = t
-                break
     assert all(alive.values()), alive
-    lat = {s: (entries[s] - last_gcs) * 1e3 for s in flight.sysids}
+    lat = {s: (entries[s] - t_last[s]) * 1e3 for s in flight.sysids}
     back = {s: (exits[s] - t_back[s]) * 1e3 for s in flight.sysids}
     print(f"\nFAILSAFE entry after last state (ms): "
           + ", ".join(f"UAV{s} {v:.1f}" for s, v in lat.items())

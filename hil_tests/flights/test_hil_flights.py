@@ -52,9 +52,13 @@ MEASURED: dict[tuple[str, str], dict[str, float]] = {
     ("jsbsim-a", "proposed"): {"iae": 11.5, "max_fluctuation": 3.851, "offset": 2.906},
     ("jsbsim-a", "backstepping"): {"iae": 11.51, "max_fluctuation": 3.839, "offset": 2.908},
     ("jsbsim-a", "dob"): {"iae": 11.42, "max_fluctuation": 3.657, "offset": 1.903},
-    ("jsbsim-b", "proposed"): {"iae": 52.97, "max_fluctuation": 19.94, "offset": 16.3},
-    ("jsbsim-b", "backstepping"): {"iae": 28.91, "max_fluctuation": 12.43, "offset": 7.389},
-    ("jsbsim-b", "dob"): {"iae": 29.18, "max_fluctuation": 8.154, "offset": 4.827},
+    # jsbsim-b re-measured 2026-12-13 15:26-15:34 UTC (pytest -m slow -k "jsbsim-b and full_stack",
+    # same FLIGHT overrides) after the scenario's path (ax 1000 -> 2000 m) and its mu/theta_dot
+    # limits (10 -> 0.003 rad/s^2, 10 -> 0.05 rad/s) changed; each also passed the old bound.
+    # Before: proposed 52.97/19.94/16.3, backstepping 28.91/12.43/7.389, dob 29.18/8.154/4.827.
+    ("jsbsim-b", "proposed"): {"iae": 36.76, "max_fluctuation": 14.17, "offset": 9.293},
+    ("jsbsim-b", "backstepping"): {"iae": 30.04, "max_fluctuation": 13.49, "offset": 8.108},
+    ("jsbsim-b", "dob"): {"iae": 29.22, "max_fluctuation": 10.69, "offset": 6.922},
 }
 MEASURED_FROM = ("lockstep full-stack flights of 2026-12-13 14:00 UTC (tools.fly.fly_scenario with the "
                  "FLIGHT overrides; hil_tests/README.md lists them)")
@@ -287,7 +291,14 @@ def _payloads(run_dir: Path) -> dict[tuple, list[bytes]]:
             if int(m.time_usec) >= (last if m.get_type() != "SERVO_OUTPUT_RAW" else last & 0xFFFFFFFF):
                 continue
             key = (p.name, m.get_srcSystem(), m.get_srcComponent(), m.get_type())
-            out.setdefault(key, []).append(bytes(m.get_payload()))
+            payload = bytes(m.get_payload())
+            stream = out.setdefault(key, [])
+            # A lockstep retransmission (the simulator re-sends a tick's state after 15 ms without
+            # an answer; the firmware re-sends its cached answer) repeats the previous payload
+            # byte for byte; how many there are depends on scheduling, not on the flight.
+            if stream and stream[-1] == payload:
+                continue
+            stream.append(payload)
     return out
 
 

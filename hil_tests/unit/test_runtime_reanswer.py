@@ -234,3 +234,34 @@ def test_neighbour_sample_older_than_the_held_one_is_dropped():
     assert g.on_neighbour(neighbour(2, 1.0), 4000)  # the same sample again: harmless
     g.fill(8000, adj, nbr, valid, row)
     assert nbr[1, 0, 0] == 1.0 and valid[1]
+
+
+def test_simulator_gate_takes_a_dropped_vehicle_back_on_its_answer_to_the_previous_tick():
+    """The simulator's side (sitl.sim.LockstepGate): a vehicle dropped after the timeout is not
+    waited for; its answer to the tick before the current one (it is sent each state once, the
+    others answer first) makes the gate wait for it again from the next tick on."""
+    from sitl.sim import LockstepGate
+
+    now = [0]
+    g = LockstepGate(2, 300, lambda: now[0], (1, 2))
+    g.begin(0)
+    assert g.answer(0, 0) and not g.complete
+    now[0] = 301_000_000
+    assert g.overdue() == [1]
+    g.mark_lost(1)
+    assert g.complete
+    g.begin(2000)
+    assert g.waiting == 1  # the dropped one is not waited for
+    assert g.answer(0, 2000) and g.complete
+    g.begin(4000)
+    assert not g.answer(1, 0) and g.stale[1] == 1  # two ticks behind: stale, not a rejoin
+    assert g.lost[1]
+    assert g.answer(0, 4000) and g.complete
+    g.begin(6000)
+    assert g.waiting == 1
+    assert not g.answer(1, 4000)  # one tick behind: taken back
+    assert not g.lost[1]
+    assert g.answer(0, 6000) and g.complete  # this tick it still counts as answered (held)
+    g.begin(8000)
+    assert g.waiting == 2  # from the next tick on it is waited for again
+    assert g.answer(1, 8000) and g.answer(0, 8000) and g.complete

@@ -594,6 +594,14 @@ class Link:
             self._sink = None
         return self._n_delivered
 
+    def _skip_junk(self, buf, i, n) -> int:
+        """Count the bytes before the next frame magic as one parse error; return its index."""
+        j2, j1 = buf.find(b"\xfd", i, n), buf.find(b"\xfe", i, n)
+        j = min(j for j in (j2, j1, n) if j >= 0)
+        self.counters.parse_errors += 1
+        self.counters.junk_bytes += j - i
+        return j
+
     def _ingest_datagram(self, buf, n) -> None:
         c = self.counters
         c.datagrams_in += 1
@@ -602,11 +610,7 @@ class Link:
         while i < n:
             b = buf[i]
             if b != MAGIC_V2 and b != MAGIC_V1:
-                j2, j1 = buf.find(b"\xfd", i, n), buf.find(b"\xfe", i, n)
-                j = min(j for j in (j2, j1, n) if j >= 0)
-                c.parse_errors += 1
-                c.junk_bytes += j - i
-                i = j
+                i = self._skip_junk(buf, i, n)
                 continue
             i = self._one_frame(buf, i, n, False)
 
@@ -618,11 +622,7 @@ class Link:
         while i < n:
             b = buf[i]
             if b != MAGIC_V2 and b != MAGIC_V1:
-                j2, j1 = buf.find(b"\xfd", i, n), buf.find(b"\xfe", i, n)
-                j = min(j for j in (j2, j1, n) if j >= 0)
-                c.parse_errors += 1
-                c.junk_bytes += j - i
-                i = j
+                i = self._skip_junk(buf, i, n)
                 continue
             k = self._one_frame(buf, i, n, True)
             if k < 0:  # incomplete frame: wait for more bytes

@@ -45,9 +45,14 @@ class Sink:
                 return
             self.got.append((data, time.monotonic()))
 
-    def take(self, quiet_s: float = 0.3, deadline_s: float = 10.0) -> list[bytes]:
-        """Wait until nothing new arrived for `quiet_s`; return and forget what arrived."""
+    def take(self, quiet_s: float = 0.3, deadline_s: float = 20.0,
+             expect: int | None = None) -> list[bytes]:
+        """Wait until `expect` datagrams arrived (when given) and then nothing new for `quiet_s`;
+        return and forget what arrived. Waiting for the count first matters on a loaded machine,
+        where the proxy's thread can pause for longer than `quiet_s`."""
         end = time.monotonic() + deadline_s
+        while expect is not None and len(self.got) < expect and time.monotonic() < end:
+            time.sleep(0.01)
         n = -1
         while time.monotonic() < end and n != len(self.got):
             n = len(self.got)
@@ -79,12 +84,12 @@ def test_clean_proxy_forwards_every_datagram_both_ways_in_order():
         with LossyProxy() as proxy:
             port = proxy.add_route(_port(sim))
             _send_numbered(fw.sock, ("127.0.0.1", port), 1000)
-            up = sim.take()
+            up = sim.take(expect=1000)
             assert [struct.unpack("<Id", d)[0] for d in up] == list(range(1000))
             # The simulator answers the address it heard from (the proxy's upstream socket).
             upstream = proxy.routes[0].upstream.getsockname()
             _send_numbered(sim.sock, upstream, 500)
-            down = fw.take()
+            down = fw.take(expect=500)
             assert [struct.unpack("<Id", d)[0] for d in down] == list(range(500))
             c = proxy.counters()["total"]
     finally:
@@ -100,7 +105,14 @@ def _dropped_ids(seed: int, loss: float, n: int) -> tuple[set[int], dict]:
         with LossyProxy(loss=loss, seed=seed) as proxy:
             port = proxy.add_route(_port(sim))
             _send_numbered(fw.sock, ("127.0.0.1", port), n)
-            got = {struct.unpack("<Id", d)[0] for d in sim.take()}
+            # Let the proxy decide every datagram first, then wait for all it forwarded.
+            end = time.monotonic() + 20.0
+            while time.monotonic() < end:
+                counters = proxy.counters()["total"][UP]
+                if counters["forwarded"] + counters["dropped"] >= n:
+                    break
+                time.sleep(0.01)
+            got = {struct.unpack("<Id", d)[0] for d in sim.take(expect=counters["forwarded"])}
             counters = proxy.counters()["total"][UP]
     finally:
         sim.close()

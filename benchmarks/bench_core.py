@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "hil_tests" / "unit"))
-from _core_scenarios import own_state, paper_b  # noqa: E402
+from _core_scenarios import fixed_neighbours, own_state, paper_b  # noqa: E402
 
 from firmware_py.core.formation import ControlOutput, FormationController  # noqa: E402
 
@@ -45,11 +45,7 @@ class Case:
         self.c = FormationController(sc, 0, kind)
         self.out = ControlOutput()
         self.own = own_state(sc, 0)
-        self.nbr = np.zeros((3, 4, 3))
-        self.nbr[1, 0] = [1.0, -2.0, 0.5]
-        self.nbr[2, 1] = [0.3, 0.1, -0.2]
-        self.valid = np.array([False, True, True])
-        self.adj = np.array([0.0, 1.0, 1.0])
+        self.nbr, self.valid, self.adj = fixed_neighbours()
 
     def tick(self, k: int) -> None:
         self.own[1] += 0.06

@@ -355,40 +355,35 @@ def _check_value(where: str, key: str, spec: Field, value: Any) -> Any:
     raise AssertionError(f"unknown field kind {kind}")
 
 
-def _check_section(where: str, name: str, given: Any) -> dict[str, Any]:
-    spec = SCHEMA[name]
-    if not isinstance(given, dict):
-        raise _fail(where, name, "a table [" + name + "]", given)
+def _check_fields(where: str, prefix: str, spec: dict[str, Field], given: dict[str, Any],
+                  unknown_expected: str) -> dict[str, Any]:
+    """Check a table against its field specs: unknown keys refused, defaults filled in."""
     for key in given:
         if key not in spec:
-            raise _fail(where, f"{name}.{key}", "one of the fields " + ", ".join(spec), key)
+            raise _fail(where, f"{prefix}.{key}", unknown_expected, key)
     out: dict[str, Any] = {}
     for key, fspec in spec.items():
         if key in given:
-            out[key] = _check_value(where, f"{name}.{key}", fspec, given[key])
+            out[key] = _check_value(where, f"{prefix}.{key}", fspec, given[key])
         elif fspec.default is REQUIRED:
-            raise _fail(where, f"{name}.{key}", "a value (the field is required)", "nothing")
+            raise _fail(where, f"{prefix}.{key}", "a value (the field is required)", "nothing")
         else:
             out[key] = fspec.default
     return out
 
 
+def _check_section(where: str, name: str, given: Any) -> dict[str, Any]:
+    spec = SCHEMA[name]
+    if not isinstance(given, dict):
+        raise _fail(where, name, "a table [" + name + "]", given)
+    return _check_fields(where, name, spec, given, "one of the fields " + ", ".join(spec))
+
+
 def _check_leader(where: str, leader: dict[str, Any]) -> None:
     spec = PATH_PARAMS[leader["path"]]
-    params = leader["params"]
-    for key in params:
-        if key not in spec:
-            raise _fail(where, f"leader.params.{key}",
-                        f"a parameter of path '{leader['path']}' (" + ", ".join(spec) + ")", key)
-    checked = {}
-    for key, fspec in spec.items():
-        if key in params:
-            checked[key] = _check_value(where, f"leader.params.{key}", fspec, params[key])
-        elif fspec.default is REQUIRED:
-            raise _fail(where, f"leader.params.{key}", "a value (the field is required)", "nothing")
-        else:
-            checked[key] = fspec.default
-    leader["params"] = checked
+    leader["params"] = _check_fields(
+        where, "leader.params", spec, leader["params"],
+        f"a parameter of path '{leader['path']}' (" + ", ".join(spec) + ")")
 
 
 def _check_square(where: str, key: str, m: list[list[float]], n: int, symmetric: bool) -> None:
@@ -473,18 +468,8 @@ def scenario_from_dict(doc: Mapping[str, Any], where: str = "<dict>",
         vw = f"vehicle[{i}]"
         if not isinstance(vd, dict):
             raise _fail(where, vw, "a table", vd)
-        for key in vd:
-            if key not in VEHICLE_FIELDS:
-                raise _fail(where, f"{vw}.{key}", "one of " + ", ".join(VEHICLE_FIELDS), key)
-        v = {}
-        for key, fspec in VEHICLE_FIELDS.items():
-            if key in vd:
-                v[key] = _check_value(where, f"{vw}.{key}", fspec, vd[key])
-            elif fspec.default is REQUIRED:
-                raise _fail(where, f"{vw}.{key}", "a value (the field is required)", "nothing")
-            else:
-                v[key] = fspec.default
-        vehicles.append(v)
+        vehicles.append(_check_fields(where, vw, VEHICLE_FIELDS, vd,
+                                      "one of " + ", ".join(VEHICLE_FIELDS)))
     sysids = [v["sysid"] for v in vehicles]
     if len(set(sysids)) != len(sysids):
         raise _fail(where, "vehicle.sysid", "distinct system ids", sysids)

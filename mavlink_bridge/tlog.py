@@ -160,6 +160,17 @@ class TlogReader:
             p = r + 1
         return None
 
+    def _skip_bad_record(self, data, o, last_ts, no_resync_reason):
+        """After a bad record at o: the offset to go on from, or None (with `stop_reason` set)
+        when reading stops there (`resync` off, or nothing plausible left in the file)."""
+        if not self.resync:
+            self.stop_reason = no_resync_reason
+            return None
+        r = self._resync_from(data, o, last_ts)
+        if r is None:
+            self.stop_reason = f"corrupt from byte {o} to the end of the file"
+        return r
+
     def __iter__(self):
         data = self._data
         n = len(data)
@@ -172,14 +183,9 @@ class TlogReader:
             fl = self._frame_len(data, o + 8)
             if fl is None:
                 self._error(o, "corrupt: no MAVLink frame start after the timestamp")
-                if not self.resync:
-                    self.stop_reason = f"corrupt record at byte {o}"
+                o = self._skip_bad_record(data, o, last_ts, f"corrupt record at byte {o}")
+                if o is None:
                     return
-                r = self._resync_from(data, o, last_ts)
-                if r is None:
-                    self.stop_reason = f"corrupt from byte {o} to the end of the file"
-                    return
-                o = r
                 continue
             hdr, plen, msgid, flen = fl
             if msgid < 0 or o + 8 + flen > n:
@@ -193,14 +199,9 @@ class TlogReader:
             if ok is False:
                 self.crc_errors += 1
                 self._error(o, f"CRC error in message id {msgid}")
-                if not self.resync:
-                    self.stop_reason = f"CRC error at byte {o}"
+                o = self._skip_bad_record(data, o, last_ts, f"CRC error at byte {o}")
+                if o is None:
                     return
-                r = self._resync_from(data, o, last_ts)
-                if r is None:
-                    self.stop_reason = f"corrupt from byte {o} to the end of the file"
-                    return
-                o = r
                 continue
             last_ts = ts
             self.end_offset = o + 8 + flen

@@ -157,24 +157,35 @@ def _pids_mentioning(text: str) -> list[int]:
     return out
 
 
-def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path) -> None:
-    run = tmp_path / "interrupted"
+def _start_flight(procs, run: Path, watch_sysid: int):
+    """A 120 s `formation fly` into `run`, once it is under way: the firmware of `watch_sysid` is
+    answering the simulator (its simulator-side tlog has grown past 50 kB)."""
     fly = procs.start(formation_cmd("fly", "--duration", "120", "--run-dir", str(run),
                                     "--no-progress"), name="fly")
-    # Wait until the flight is under way: the firmwares are answering the simulator.
-    wait_for(lambda: (run / "sim-vehicle1.tlog").exists()
-             and (run / "sim-vehicle1.tlog").stat().st_size > 50_000, 120,
+    tlog = run / f"sim-vehicle{watch_sysid}.tlog"
+    wait_for(lambda: tlog.exists() and tlog.stat().st_size > 50_000, 120,
              what="the flight to start")
+    return fly
+
+
+def _assert_nothing_left_running(run: Path) -> None:
+    """Within 10 s of the fly process's exit, no live process mentions the run folder."""
+    deadline = time.monotonic() + 10
+    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _pids_mentioning(str(run)) == []
+
+
+def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path) -> None:
+    run = tmp_path / "interrupted"
+    fly = _start_flight(procs, run, watch_sysid=1)
     children = [p for p in _pids_mentioning(str(run)) if p != fly.pid]
     assert len(children) >= 4  # the simulator and three firmwares
     fly.popen.send_signal(signal.SIGINT)  # to the fly process alone, as a terminal's Ctrl-C
     rc = fly.wait(60)
     assert rc == 130, fly.stderr()
     assert "Traceback" not in fly.stderr()
-    deadline = time.monotonic() + 10
-    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert _pids_mentioning(str(run)) == []
+    _assert_nothing_left_running(run)
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "incomplete" and "interrupted" in status["reason"]
     # What was recorded is kept: the tlogs and the ground truth of the part that was flown.
@@ -189,11 +200,7 @@ def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path)
 
 def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) -> None:
     run = tmp_path / "crashed"
-    fly = procs.start(formation_cmd("fly", "--duration", "120", "--run-dir", str(run),
-                                    "--no-progress"), name="fly")
-    wait_for(lambda: (run / "sim-vehicle2.tlog").exists()
-             and (run / "sim-vehicle2.tlog").stat().st_size > 50_000, 120,
-             what="the flight to start")
+    fly = _start_flight(procs, run, watch_sysid=2)
 
     def firmware2() -> list[int]:
         out = []
@@ -211,10 +218,7 @@ def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) ->
     rc = fly.wait(90)
     assert rc == 1, fly.stderr()
     assert "Traceback" not in fly.stderr()
-    deadline = time.monotonic() + 10
-    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert _pids_mentioning(str(run)) == []
+    _assert_nothing_left_running(run)
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "incomplete"
     assert "firmware-2" in status["reason"] and "signal 9" in status["reason"]

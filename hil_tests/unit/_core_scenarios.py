@@ -34,6 +34,17 @@ def own_state(sc, i: int) -> np.ndarray:
     return np.array([*v.position_m, v.psi_rad, v.gamma_rad, v.airspeed_m_s])
 
 
+def fixed_neighbours():
+    """(nbr, valid, adj) for vehicle 0 of scenario B with two fixed neighbours: the input of the
+    single-controller rigs (allocation test, core benchmark), which need no model in the loop."""
+    nbr = np.zeros((3, 4, 3))
+    nbr[1, 0] = [1.0, -2.0, 0.5]
+    nbr[2, 1] = [0.3, 0.1, -0.2]
+    valid = np.array([False, True, True])
+    adj = np.array([0.0, 1.0, 1.0])
+    return nbr, valid, adj
+
+
 class MiniLoop:
     """A tiny in-process closed loop on model (1) without wind (tests only; the real one is
     tools/closed_loop.py): N controllers, neighbours one tick old, Euler at the tick."""

@@ -3,16 +3,8 @@ import time
 
 import pytest
 
+from _bridge_helpers import drain
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, NeighbourState, Router, open_link
-
-
-def _drain(link, pred, timeout_s=3.0):
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while not pred(out) and time.monotonic() < deadline:
-        link.wait(0.02)
-        link.poll(lambda m, s: out.append(m))
-    return out
 
 
 def _pump(router, timeout_s=0.5):
@@ -45,7 +37,7 @@ def test_gcs_sees_every_vehicles_heartbeat_and_vehicles_do_not(fleet):
     for fw in fws:
         fw.send_heartbeat()
     _pump(router, 0.3)
-    got = _drain(gcs, lambda o: len(o) >= 3)
+    got = drain(gcs, lambda o: len(o) >= 3)
     assert sorted(m.get_srcSystem() for m in got if m.get_type() == "HEARTBEAT") == [1, 2, 3]
     for fw in fws:  # heartbeats are not in the vehicles' broadcast filter
         assert fw.recv_all() == []
@@ -59,9 +51,9 @@ def test_neighbour_states_reach_every_other_vehicle_and_the_gcs(fleet):
         fw.send_neighbour(n)
     _pump(router, 0.3)
     for i, fw in enumerate(fws):
-        got = _drain(fw, lambda o: len(o) >= 2)
+        got = drain(fw, lambda o: len(o) >= 2)
         assert sorted(m.get_srcSystem() for m in got) == sorted({1, 2, 3} - {i + 1})
-    got = _drain(gcs, lambda o: len(o) >= 3)
+    got = drain(gcs, lambda o: len(o) >= 3)
     assert sorted(m.get_srcSystem() for m in got) == [1, 2, 3]
     assert router.forwarded == 3 * 3
 
@@ -71,11 +63,11 @@ def test_targeted_message_goes_only_to_its_system(fleet):
     for fw in fws:
         fw.send_heartbeat()
     _pump(router, 0.3)
-    _drain(gcs, lambda o: len(o) >= 3)
+    drain(gcs, lambda o: len(o) >= 3)
     # the GCS asks vehicle 2 for its parameters: only firmware 2 gets it
     gcs.send(gcs.mav.param_request_list_encode(2, 1))
     _pump(router, 0.3)
-    assert [m.get_type() for m in _drain(fws[1], lambda o: len(o) >= 1)] == ["PARAM_REQUEST_LIST"]
+    assert [m.get_type() for m in drain(fws[1], lambda o: len(o) >= 1)] == ["PARAM_REQUEST_LIST"]
     assert fws[0].recv_all() == [] and fws[2].recv_all() == []
     # a target nobody has been heard from goes nowhere and is counted
     gcs.send(gcs.mav.param_request_list_encode(42, 1))
@@ -105,7 +97,7 @@ def test_broadcast_from_limits_a_link_to_its_neighbours():
         for i, fw in enumerate(fws):
             fw.send_neighbour(NeighbourState(i + 1))
         _pump(router, 0.3)
-        heard = [sorted(m.get_srcSystem() for m in _drain(fw, lambda o: False, 0.2)) for fw in fws]
+        heard = [sorted(m.get_srcSystem() for m in drain(fw, lambda o: False, 0.2)) for fw in fws]
         assert heard == [[2], [1, 3], [2]]
     finally:
         router.close()

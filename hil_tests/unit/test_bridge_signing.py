@@ -6,17 +6,9 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from _bridge_helpers import drain
 from mavlink_bridge import NeighbourState, load_key, open_link
 from tools.errors import UserError
-
-
-def _drain(link, pred, timeout_s=2.0):
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while not pred(out) and time.monotonic() < deadline:
-        link.wait(0.02)
-        link.poll(lambda m, s: out.append(m))
-    return out
 
 
 @pytest.fixture
@@ -58,7 +50,7 @@ def test_signed_link_accepts_its_peer_and_rejects_unsigned_and_wrong_key(tmp_pat
                 wrong.send_neighbour(n)
                 good.send_neighbour(n)
                 good.send_heartbeat()
-            got = _drain(rx, lambda o: len(o) >= 10)
+            got = drain(rx, lambda o: len(o) >= 10, timeout_s=2.0)
             time.sleep(0.05)
             got += rx.recv_all()
             assert len(got) == 10 and {m.get_srcSystem() for m in got} == {1}
@@ -66,7 +58,7 @@ def test_signed_link_accepts_its_peer_and_rejects_unsigned_and_wrong_key(tmp_pat
             assert rx.counters.dropped["bad_signature"] == 10
             # the peer accepts the signed side's answers, which are signed with the same key
             rx.send_heartbeat()
-            assert len(_drain(good, lambda o: len(o) >= 1)) == 1
+            assert len(drain(good, lambda o: len(o) >= 1, timeout_s=2.0)) == 1
             assert good.counters.dropped["bad_signature"] == 0
 
 

@@ -7,20 +7,12 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from _bridge_helpers import drain
 from mavlink_bridge import ActuatorCommand, NeighbourState, VehicleState, open_link, read_tlog
 from mavlink_bridge.tlog import TlogWriter
 from tools.errors import UserError
 
 REAL_LOG = "/work/shared/logs/ardupilot-pixhawk-2018-09-25.tlog"
-
-
-def _drain(link, pred, timeout_s=3.0):
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while not pred(out) and time.monotonic() < deadline:
-        link.wait(0.02)
-        link.poll(lambda m, s: out.append(m))
-    return out
 
 
 @pytest.fixture
@@ -30,14 +22,14 @@ def written(tmp_path):
     sim = open_link("udpin:127.0.0.1:0", sysid=250, compid=1, tlog_path=pa)
     fw = open_link(f"udpout:127.0.0.1:{sim.local_port}", sysid=1, compid=1, tlog_path=pb)
     fw.send_heartbeat()
-    _drain(sim, lambda o: len(o) >= 1)
+    drain(sim, lambda o: len(o) >= 1)
     for k in range(200):
         s = VehicleState(1)
         s.time_usec = 2000 * k
         s.x_m = 0.5 * k
         s.airspeed_m_s = 20.0
         sim.send_state(s)
-        _drain(fw, lambda o: len(o) >= 2)
+        drain(fw, lambda o: len(o) >= 2)
         a = ActuatorCommand(1)
         a.time_usec = s.time_usec
         n = NeighbourState(1)
@@ -45,7 +37,7 @@ def written(tmp_path):
         with fw.hold():
             fw.send_neighbour(n)
             fw.send_actuator(a)
-        _drain(sim, lambda o: len(o) >= 3)
+        drain(sim, lambda o: len(o) >= 3)
     sim.close()
     fw.close()
     return pa, pb

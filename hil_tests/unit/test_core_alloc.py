@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from firmware_py.core.formation import ControlOutput, FormationController
-from _core_scenarios import own_state, paper_b
+from _core_scenarios import fixed_neighbours, own_state, paper_b
 
 DOMAIN = np.lib.tracemalloc_domain
 CORE = "firmware_py/core/"
@@ -29,11 +29,7 @@ class _Rig:
         self.c = ctrl_cls(sc, 0, kind)
         self.out = ControlOutput()
         self.own = own_state(sc, 0)
-        self.nbr = np.zeros((3, 4, 3))
-        self.nbr[1, 0] = [1.0, -2.0, 0.5]
-        self.nbr[2, 1] = [0.3, 0.1, -0.2]
-        self.valid = np.array([False, True, True])
-        self.adj = np.array([0.0, 1.0, 1.0])
+        self.nbr, self.valid, self.adj = fixed_neighbours()
         self.k = 0
 
     def tick(self):

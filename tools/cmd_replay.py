@@ -72,7 +72,7 @@ def run(args) -> int:
         overrides = param_overrides(args.param)
         rep = reexecute(log, sysid, sc, overrides=overrides)
         print(f"formation replay: {rep.states_fed} states of vehicle {sysid} fed "
-              f"({rep.timer_ticks} timer ticks) in {rep.wall_s:.2f} s")
+              f"({rep.timer_ticks} timer ticks, {rep.reanswers} re-answers) in {rep.wall_s:.2f} s")
         if overrides:
             print("with " + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ":")
             print(comparison_table(rep))

@@ -296,6 +296,7 @@ class ReplayReport:
     overrides: dict
     states_fed: int = 0
     timer_ticks: int = 0
+    reanswers: int = 0  # cached answers re-sent for states the simulator re-sent
     logged: list = field(default_factory=list)  # actuator keys, in order
     replayed: list = field(default_factory=list)
     logged_nbr: list = field(default_factory=list)  # (time_usec, e_m, valid)
@@ -403,11 +404,17 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
                     pending_sor = None
                     rep.logged.append(key)
                     if answered_last or key[0] != last_state_usec:
-                        # Not the answer to a new state: a timer tick's (failsafe) command.
+                        # Not the answer to a new state. As the firmware's lockstep loop does
+                        # (runtime/app.py): a re-sent state of the tick already answered gets the
+                        # cached answer again; otherwise it is a timer tick's (failsafe) command.
                         clock.t_ns = ts * 1000
-                        loop.tick(loop.state.time_usec if loop.failsafe.have_state else 0,
-                                  timer=True)
-                        rep.timer_ticks += 1
+                        if loop.resend_pending:
+                            loop.reanswer()
+                            rep.reanswers += 1
+                        else:
+                            loop.tick(loop.state.time_usec if loop.failsafe.have_state else 0,
+                                      timer=True)
+                            rep.timer_ticks += 1
                     answered_last = True
                 elif mid == _DFA and msg.name == "NBR":
                     if codec.decode_neighbour_into(msg, ns) is None:

@@ -3,8 +3,9 @@ import time
 
 import pytest
 
-from _bridge_helpers import drain
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, NeighbourState, Router, open_link
+
+from _bridge_helpers import drain
 
 
 def _pump(router, timeout_s=0.5):

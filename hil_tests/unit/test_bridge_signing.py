@@ -6,9 +6,10 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from _bridge_helpers import drain
 from mavlink_bridge import NeighbourState, load_key, open_link
 from tools.errors import UserError
+
+from _bridge_helpers import drain
 
 
 @pytest.fixture

@@ -7,10 +7,11 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from _bridge_helpers import drain
 from mavlink_bridge import ActuatorCommand, NeighbourState, VehicleState, open_link, read_tlog
 from mavlink_bridge.tlog import TlogWriter
 from tools.errors import UserError
+
+from _bridge_helpers import drain
 
 REAL_LOG = "/work/shared/logs/ardupilot-pixhawk-2018-09-25.tlog"
 

@@ -202,3 +202,43 @@ def test_log_without_its_run_folder_needs_the_scenario(flown, tmp_path) -> None:
                        timeout_s=120)
     assert cp.returncode == 0, cp.stderr
     assert "vehicle 2: all" in cp.stdout and "reproduced exactly" in cp.stdout
+
+
+def _msgid(data: bytes, off: int) -> int | None:
+    """The message id of the MAVLink 2 frame of the tlog record at `off` (None for MAVLink 1)."""
+    if data[off + 8] != 0xFD:
+        return None
+    return int.from_bytes(data[off + 15:off + 18], "little")
+
+
+def test_replay_reproduces_a_retransmitted_state_and_its_re_answer(flown, tmp_path) -> None:
+    """A lockstep flight under load has the simulator re-send a state whose answer was late; the
+    firmware then re-sends its cached answer (NBR, SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS).
+    Splice exactly that into a real firmware-side log, after the answer of a mid-flight tick:
+    re-execution must reproduce every actuator message, the re-answer included."""
+    src = (flown / "firmware1_sim.tlog").read_bytes()
+    offs = record_offsets(src)
+    ends = offs[1:] + [len(src)]
+    ids = [_msgid(src, o) for o in offs]
+    # The first state pair (LOCAL_POSITION_NED_COV 64, HIL_STATE_QUATERNION 115) past the middle,
+    # and the firmware's answer to it: NBR (350), SERVO_OUTPUT_RAW (36), HIL_ACTUATOR_CONTROLS (93).
+    k = next(j for j in range(len(offs) // 2, len(offs) - 1) if ids[j] == 64 and ids[j + 1] == 115)
+    state = [k, k + 1]
+    hac = next(j for j in range(k + 2, len(offs)) if ids[j] == 93)
+    answer = [j for j in range(k + 2, hac + 1) if ids[j] in (350, 36, 93)]
+    assert [ids[j] for j in answer][-2:] == [36, 93]
+
+    def record(j: int, dt_us: int) -> bytes:
+        ts = int.from_bytes(src[offs[j]:offs[j] + 8], "big") + dt_us
+        return ts.to_bytes(8, "big") + src[offs[j] + 8:ends[j]]
+
+    splice = b"".join(record(j, 100) for j in state) + b"".join(record(j, 150) for j in answer)
+    spliced = src[:ends[hac]] + splice + src[ends[hac]:]
+    log = tmp_path / "retransmit.tlog"
+    log.write_bytes(spliced)
+    cp = run_formation(["replay", str(log), "--scenario", str(flown / "scenario.toml")],
+                       timeout_s=120)
+    assert "Traceback" not in cp.stderr, cp.stderr
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    assert "reproduced exactly" in cp.stdout
+    assert "1 re-answers" in cp.stdout

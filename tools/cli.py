@@ -28,7 +28,10 @@ SUBCOMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="formation", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="formation",
+        description="Fly, replay, time and reproduce learning-based fixed-wing formation "
+                    "controllers in software-in-the-loop (JSBSim + MAVLink).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         try:

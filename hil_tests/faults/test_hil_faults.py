@@ -231,6 +231,12 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
             elif s not in t_back:
                 t_back[s] = t
     assert all(alive.values()), alive
+    # The entry the stop caused is the first one after the vehicle's last state before the stop:
+    # on a loaded machine an earlier stall may already have put a firmware in failsafe (and out
+    # again) within the second before SIGSTOP, and that entry says nothing of this stop.
+    for s in flight.sysids:
+        entries[s] = _first_text(flight.fw_gcs[s], "failsafe:", t_last[s])
+        assert entries[s] is not None, f"firmware {s}: no failsafe entry after its last state"
     lat = {s: (entries[s] - t_last[s]) * 1e3 for s in flight.sysids}
     back = {s: (exits[s] - t_back[s]) * 1e3 for s in flight.sysids}
     print(f"\nFAILSAFE entry after last state (ms): "

@@ -346,14 +346,19 @@ campaign.run_campaign(plan, {out!r}, workers=2, runner=t.stand_in, progress=Fals
 """
 
 
+def _start_child_campaign(spec: Path, out: Path, sleep_s: str, stderr) -> subprocess.Popen:
+    """The CHILD campaign as a real process in its own session, each run slowed by `sleep_s`."""
+    env = dict(os.environ, CAMPAIGN_TEST_SLEEP_S=sleep_s)
+    return subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), spec=str(spec),
+                                                                 out=str(out))],
+                            cwd=REPO, env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=stderr)
+
+
 def test_killed_campaign_resumes_to_the_same_table(tmp_path):
     spec = write_spec(tmp_path, SEEDS)
     out = tmp_path / "killed"
-    env = dict(os.environ, CAMPAIGN_TEST_SLEEP_S="0.15")
-    proc = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), spec=str(spec),
-                                                                  out=str(out))],
-                            cwd=REPO, env=env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = _start_child_campaign(spec, out, sleep_s="0.15", stderr=subprocess.PIPE)
     results = out / campaign.RESULTS_NAME
     deadline = time.monotonic() + 60.0
     try:
@@ -394,11 +399,7 @@ def test_pool_workers_die_with_a_killed_campaign(tmp_path):
     psutil = pytest.importorskip("psutil")
     spec = write_spec(tmp_path, SEEDS)
     out = tmp_path / "orphans"
-    env = dict(os.environ, CAMPAIGN_TEST_SLEEP_S="0.3")
-    proc = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), spec=str(spec),
-                                                                  out=str(out))],
-                            cwd=REPO, env=env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = _start_child_campaign(spec, out, sleep_s="0.3", stderr=subprocess.DEVNULL)
     results = out / campaign.RESULTS_NAME
     workers = []
     try:

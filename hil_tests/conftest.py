@@ -67,6 +67,21 @@ def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = 
         time.sleep(interval_s)
 
 
+def wall_minus_monotonic_s(samples: int = 50) -> float:
+    """time.time() − time.monotonic(), s, to map another process's wall-clock stamps onto this
+    process's monotonic clock. Read as the tightest of `samples` monotonic-wall-monotonic
+    sandwiches: a single pair of reads, descheduled between them on a loaded machine, was off by
+    5 ms (a failsafe exit then seemed to precede the state that caused it)."""
+    best_width, best = float("inf"), 0.0
+    for _ in range(samples):
+        m0 = time.monotonic()
+        w = time.time()
+        m1 = time.monotonic()
+        if m1 - m0 < best_width:
+            best_width, best = m1 - m0, w - 0.5 * (m0 + m1)
+    return best
+
+
 def module_missing(name: str) -> bool:
     """True when module `name` (dotted) cannot be found: a dependency not written yet."""
     try:

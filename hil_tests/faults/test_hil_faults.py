@@ -24,7 +24,7 @@ import time
 import numpy as np
 import pytest
 
-from hil_tests.conftest import need, wait_for
+from hil_tests.conftest import need, wait_for, wall_minus_monotonic_s
 from hil_tests.lossy_proxy import LossyProxy
 from hil_tests.stack import ManualFlight, read_tlog_messages, worst
 
@@ -201,42 +201,45 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
         time.sleep(0.5)
         flight.sim.signal(signal.SIGCONT)
         t_cont = time.monotonic()
-        entries, exits = {}, {}
+        # Wait until every firmware has entered failsafe and left it again. The simulator is
+        # stopped from before t_stop until after t_stop + 0.5 s (t_cont may be read much later if
+        # this process is descheduled), so t_stop + 0.25 s is inside the stop whatever happens.
+        t_mid = t_stop + 0.25
         for s in flight.sysids:
-            entries[s] = wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe:", t_stop - 1),
-                                  10, what=f"firmware {s} entering failsafe")
-            exits[s] = wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe cleared",
-                                                        t_cont - 0.01),
-                                10, what=f"firmware {s} leaving failsafe")
+            wait_for(lambda s=s: _first_text(flight.fw_gcs[s], "failsafe cleared", t_mid), 10,
+                     what=f"firmware {s} entering failsafe and leaving it")
         alive = {s: p.alive() for s, p in flight.fw.items()}
-        wall_minus_mono = time.time() - time.monotonic()
+        wall_minus_mono = wall_minus_monotonic_s()
     finally:
         flight.sim.signal(signal.SIGCONT)
         flight.sim.stop()  # SIGINT: it writes its tlogs
         flight.stop_firmwares()
         flight.close()
-    # State is back when the simulator sends its first state after SIGCONT (its tlog stamps
-    # each frame with the wall clock, µs). The last state before the stop is the last one it
-    # sent to that vehicle before SIGCONT (with retransmission it may be a re-sent copy; the
-    # simulator's last GCS datagram is no bound: under load it came 5.6 ms after a vehicle's
-    # last state, and the entry then looked early).
-    t_back, t_last = {}, {}
-    for s in flight.sysids:
-        for ts, m in read_tlog_messages(flight.folder / f"sim-vehicle{s}.tlog"):
-            t = ts * 1e-6 - wall_minus_mono
-            if m.get_type() != "HIL_STATE_QUATERNION":
-                continue
-            if t <= t_cont:
-                t_last[s] = t
-            elif s not in t_back:
-                t_back[s] = t
     assert all(alive.values()), alive
+    # The stop is the gap in the states the simulator sent each vehicle (its tlog stamps each
+    # frame with the wall clock, µs, when it is queued): the last state before the gap and the
+    # first after it. The test's own t_stop and t_cont do not bound it: they are read after the
+    # kill() calls return, and on a loaded machine the simulator has resumed and sent a state
+    # before this process reads t_cont (CI saw that: the state counted as "last" then came after
+    # the entry). With retransmission the last state may be a re-sent copy, which is still the
+    # last state the firmware got.
+    t_last, t_back = {}, {}
+    for s in flight.sysids:
+        stamps = [ts * 1e-6 - wall_minus_mono
+                  for ts, m in read_tlog_messages(flight.folder / f"sim-vehicle{s}.tlog")
+                  if m.get_type() == "HIL_STATE_QUATERNION"]
+        gaps = [(b - a, a, b) for a, b in zip(stamps, stamps[1:]) if a <= t_mid <= b]
+        assert gaps, f"vehicle {s}: no gap in the simulator's states around the stop"
+        _, t_last[s], t_back[s] = gaps[0]
     # The entry the stop caused is the first one after the vehicle's last state before the stop:
     # on a loaded machine an earlier stall may already have put a firmware in failsafe (and out
     # again) within the second before SIGSTOP, and that entry says nothing of this stop.
+    entries, exits = {}, {}
     for s in flight.sysids:
         entries[s] = _first_text(flight.fw_gcs[s], "failsafe:", t_last[s])
         assert entries[s] is not None, f"firmware {s}: no failsafe entry after its last state"
+        exits[s] = _first_text(flight.fw_gcs[s], "failsafe cleared", entries[s])
+        assert exits[s] is not None, f"firmware {s}: no failsafe exit after its entry"
     lat = {s: (entries[s] - t_last[s]) * 1e3 for s in flight.sysids}
     back = {s: (exits[s] - t_back[s]) * 1e3 for s in flight.sysids}
     print(f"\nFAILSAFE entry after last state (ms): "

@@ -38,6 +38,22 @@ _SCALARS = ("phi_c_rad", "gamma_c_rad", "mu_rad_s2", "theta_rad", "theta_dot_rad
 _VECTORS = ("e_m", "ftilde_m_s", "u", "u_fb", "u_ff", "fid_ff")
 
 BLOWUP_M = 1e5  # a tracking error beyond 100 km is a divergence even while still finite
+# A wall-clock deadline (`deadline_s`) is checked every this many ticks: a tick costs ~0.1–1 ms of
+# Python, so the check (one time.monotonic() call) is free and the overrun is a fraction of a
+# second at most.
+DEADLINE_CHECK_TICKS = 256
+
+
+class RunTimedOut(TimeoutError):
+    """A run stopped at its wall-clock deadline (`run_closed_loop(deadline_s=...)`, and the
+    campaign's SITL runner when `formation fly` times out). Not a divergence: the run did not
+    end, so it has no result; what is known is how far it got."""
+
+    def __init__(self, message: str, *, sim_s_run: float | None = None,
+                 sim_s_planned: float | None = None):
+        super().__init__(message)
+        self.sim_s_run = sim_s_run
+        self.sim_s_planned = sim_s_planned
 
 
 @dataclass
@@ -102,7 +118,8 @@ def _first_nonfinite_state(row: np.ndarray) -> str | None:
 def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | None = None,
                     record_every: int = 10, blowup_m: float = BLOWUP_M,
                     progress_every: int = 500, controller_factory=None,
-                    wire_float32: bool = False) -> ClosedLoopResult:
+                    wire_float32: bool = False, deadline_s: float | None = None
+                    ) -> ClosedLoopResult:
     """Fly `scenario` with every vehicle under controller `kind`; see the module docstring.
 
     `progress(n)` is called with the number of ticks done since its last call (tqdm's `update`).
@@ -115,6 +132,9 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     stack's lockstep flight on the kinematic backend, bit for bit; without it (the default)
     everything stays float64. The proposed law amplifies that rounding (docs/reproduction.md,
     "Sensitivity to float32 rounding"), so a like-for-like comparison with the stack needs it.
+    `deadline_s` (a `time.monotonic()` instant) stops the run with RunTimedOut once passed,
+    checked every DEADLINE_CHECK_TICKS ticks (cooperative: works in a Dask worker thread, where
+    no signal can interrupt it).
     """
     from firmware_py.core.formation import ControlOutput, FormationController
     from firmware_py.core.graph import SwitchingGraph
@@ -166,6 +186,12 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     wall0 = time.perf_counter()
     k = 0
     for k in range(n_ticks):
+        if deadline_s is not None and k % DEADLINE_CHECK_TICKS == 0 and \
+                time.monotonic() > deadline_s:
+            sim_s = k * dt_s
+            raise RunTimedOut(f"wall-clock deadline passed after {time.perf_counter() - wall0:.3g}"
+                              f" s of the loop, at {sim_s:g} of {n_ticks * dt_s:g} s simulated",
+                              sim_s_run=sim_s, sim_s_planned=n_ticks * dt_s)
         t_us = k * tick_us
         graph.update(t_us)
         adjacency = graph.adjacency

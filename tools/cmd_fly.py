@@ -1,15 +1,18 @@
 """`formation fly [SCENARIO]`: fly a formation in SITL over real processes, leave a run folder.
 
     formation fly [SCENARIO] [--realtime] [--controller proposed|backstepping|dob] [--gcs URL]
-                  [--duration S] [--set SECTION.FIELD=VALUE …] [--out DIR] [--no-progress]
+                  [--duration S] [--set SECTION.FIELD=VALUE …] [--out DIR] [--timeout S]
+                  [--no-progress]
 
 With no argument it flies `jsbsim-b`: the paper's coordinated-turn formation (Scenario B) on three
 JSBSim aircraft, in lockstep. The simulator and one firmware per UAV run as processes; every one of
 them is stopped at the end, on Ctrl-C and when any of them crashes. The run folder
 `runs/<time>-<scenario>/` gets the .tlog of every link, the ground truth, metrics.json (Table III
 per UAV and axis, deadline misses, link counters), plots, a Tacview ACMI file and status.json
-(`complete`, or `incomplete` with the reason, keeping what was recorded).
-Exit status: 0 complete; 1 incomplete (a process failed); 130 interrupted; 2 bad input.
+(`complete`, or `incomplete` with the reason, keeping what was recorded). `--timeout S` stops a
+flight still going after S seconds of wall time (incomplete, "timed out after S s (wall)").
+Exit status: 0 complete; 1 incomplete (a process failed, or timed out); 130 interrupted;
+2 bad input.
 """
 from __future__ import annotations
 
@@ -37,6 +40,8 @@ def add_parser(sub) -> None:
                    help="where run folders are created (default: runs)")
     p.add_argument("--run-dir", default=None, metavar="DIR",
                    help="use exactly this folder instead of a new one under --out")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="stop the flight after S seconds of wall time (default: no limit)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -53,7 +58,7 @@ def run(args) -> int:
         overrides["scenario.duration_s"] = args.duration
     res = fly_scenario(args.scenario, args.controller, args.run_dir, lockstep=not args.realtime,
                        gcs=args.gcs, progress=not args.no_progress, overrides=overrides,
-                       runs_root=args.out)
+                       runs_root=args.out, timeout_s=args.timeout)
     print(f"formation fly: {res.scenario_name} · {res.controller}: {res.status}"
           + (f" ({res.reason})" if res.reason else ""))
     if res.metrics:

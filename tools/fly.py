@@ -56,6 +56,7 @@ class FlyResult:
     metrics: dict | None = None  # Table III of the flight ({sysid: {axis: {...}}})
     summary: dict = field(default_factory=dict)  # deadline misses, counters, wall time
     interrupted: bool = False
+    timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
 
     @property
     def ok(self) -> bool:
@@ -111,12 +112,22 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                  lockstep: bool = True, gcs: str | list[str] | None = None,
                  progress: bool = True, overrides: dict | None = None,
                  runs_root: str | Path = "runs", ready_timeout_s: float = 60.0,
-                 stop_deadline_s: float = 5.0, analyse: bool = True) -> FlyResult:
-    """Fly `scenario` over real processes; see the module docstring. Never leaves a process."""
+                 stop_deadline_s: float = 5.0, analyse: bool = True,
+                 timeout_s: float | None = None) -> FlyResult:
+    """Fly `scenario` over real processes; see the module docstring. Never leaves a process.
+
+    `timeout_s` bounds the wall time from the start of the simulator to the end of the flight:
+    past it every process is stopped (as on any failure) and the result is "incomplete",
+    `timed_out`, with the reason "timed out after X s (wall)"; the analysis of what was recorded
+    runs after, outside the limit."""
     from tools.procs import ChildFailed, Ready, Supervisor, signals_as_interrupt
     from tools.runfolder import RunFolder
     from tools.scenario_toml import write_scenario_toml
 
+    if timeout_s is not None and (isinstance(timeout_s, bool) or
+                                  not isinstance(timeout_s, (int, float)) or
+                                  not math.isfinite(timeout_s) or timeout_s <= 0):
+        raise UserError(f"--timeout: expected a positive number of seconds, got {timeout_s!r}")
     sc = load_for_flight(scenario, controller, overrides)
     kind = sc.controller.kind
     if sc.n_ticks < 1:
@@ -142,7 +153,10 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     reason: str | None = None
     interrupted = False
+    timed_out = False
     wall0 = time.perf_counter()
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    timeout_reason = None if timeout_s is None else f"timed out after {timeout_s:g} s (wall)"
     sup = Supervisor(folder / "logs", stop_deadline_s=stop_deadline_s)
     watcher = None
     bar = None
@@ -157,8 +171,9 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                         "--connect-timeout-s", f"{ready_timeout_s:g}"]
             for url in gcs_urls + ([watcher.url] if watcher else []):
                 sim_argv += ["--gcs", url]
+            ready_s = ready_timeout_s if timeout_s is None else min(ready_timeout_s, timeout_s)
             sim = sup.start("sim", sim_argv,
-                            ready=Ready(path=folder / PORTS_FILE, timeout_s=ready_timeout_s))
+                            ready=Ready(path=folder / PORTS_FILE, timeout_s=ready_s))
             ports = sup.wait_ready(sim)["vehicles"]
             firmwares = []
             for v in sc.vehicles:
@@ -179,6 +194,8 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                 bar.set_description(f"{sc.scenario.name} {kind}")
 
             def on_poll() -> None:
+                if deadline is not None and time.monotonic() > deadline:
+                    raise _FlightTimedOut()
                 if watcher is not None:
                     t = watcher.poll()
                     if bar is not None and t > bar.n:
@@ -194,8 +211,15 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     except KeyboardInterrupt:
         interrupted = True
         reason = "interrupted (Ctrl-C or SIGTERM) before the end of the flight"
+    except _FlightTimedOut:
+        timed_out = True
+        reason = timeout_reason
     except ChildFailed as exc:
         reason = str(exc)
+        if deadline is not None and time.monotonic() > deadline:
+            # The start-up waits are capped by the limit too: a simulator not ready in time.
+            timed_out = True
+            reason = f"{timeout_reason}: {reason}"
     finally:
         if bar is not None:
             bar.close()
@@ -205,7 +229,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     wall = time.perf_counter() - wall0
 
     result = FlyResult(folder, "incomplete" if reason else "complete", reason, sc.scenario.name,
-                       kind, interrupted=interrupted)
+                       kind, interrupted=interrupted, timed_out=timed_out)
     status.update({"ended_utc": _utc_now(), "wall_s": round(wall, 3)})
     if analyse:
         try:
@@ -218,8 +242,14 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
             result.reason = f"{result.reason}; {note}" if result.reason else note
             result.status = "incomplete"
     status.update({"status": result.status, "reason": result.reason})
+    if timeout_s is not None:
+        status.update({"timeout_s": timeout_s, "timed_out": timed_out})
     _write_status(folder, status)
     return result
+
+
+class _FlightTimedOut(Exception):
+    """Raised from the supervisor's poll when `timeout_s` has passed (caught in fly_scenario)."""
 
 
 def _signals_deferred_if_main():

@@ -11,7 +11,9 @@ Runs execute on a local process pool (default) or on an existing Dask distribute
 so both give the same rows. Each finished run is appended to `results.jsonl` in the campaign
 folder as one JSON line, flushed and fsync'd before the next is taken, so a killed campaign loses
 nothing done and `resume` runs only the runs without a row. A run that raises or diverges is
-recorded with its reason; the campaign goes on.
+recorded with its reason; the campaign goes on. A run still going after `run_timeout_s` of wall
+time is stopped by its runner (a cooperative deadline, so it works in Dask's worker threads too)
+and recorded as `timeout`.
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ SPEC_COPY = "spec.toml"
 SCENARIO_COPY = "scenario.toml"
 
 STACKS = ("kinematic", "sitl")
-CAMPAIGN_FIELDS = ("name", "description", "scenario", "controllers", "stack")
+CAMPAIGN_FIELDS = ("name", "description", "scenario", "controllers", "stack", "run_timeout_s")
 SPEC_SECTIONS = ("campaign", "overrides", "axes")
 
 # Convenience axis names -> what they set. `seed` moves every random source of the scenario that
@@ -95,6 +97,9 @@ class Plan:
     fixed: dict[str, Any]  # [overrides] of the spec
     axes: tuple[Axis, ...]
     runs: tuple[Run, ...] = field(repr=False)
+    # Wall-clock limit of one run (None: no limit). Not part of what a run computes, so not in
+    # run_id: `--run-timeout` may change it on resume without changing the plan.
+    run_timeout_s: float | None = None
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description (campaign.json): what the report needs besides the rows."""
@@ -107,6 +112,7 @@ class Plan:
             "scenario_sha256": self.scenario_sha256,
             "overrides": _jsonable(self.fixed),
             "axes": [{"name": a.name, "values": _jsonable(list(a.values))} for a in self.axes],
+            "run_timeout_s": self.run_timeout_s,
             "n_runs": len(self.runs),
             "runs": [{"index": r.index, "run_id": r.run_id, "controller": r.controller,
                       "point": _jsonable(r.point)} for r in self.runs],
@@ -122,6 +128,11 @@ def _err(where: str, key: str, expected: str, got: Any) -> UserError:
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def is_timeout_s(v: Any) -> bool:
+    """A usable run time limit: a finite number of seconds above zero."""
+    return _is_number(v) and math.isfinite(v) and v > 0
 
 
 def _expand_range(where: str, key: str, spec: Mapping[str, Any]) -> tuple[Any, ...]:
@@ -319,6 +330,12 @@ def load_plan(spec_path: str | os.PathLike, *, scenario_file: str | os.PathLike 
             raise _err(where, f"campaign.controllers[{i}]", "one of " + ", ".join(CONTROLLERS), c)
     if len(set(controllers)) != len(controllers):
         raise _err(where, "campaign.controllers", "distinct controllers", controllers)
+    run_timeout_s = camp.get("run_timeout_s")
+    if run_timeout_s is not None:
+        if not is_timeout_s(run_timeout_s):
+            raise _err(where, "campaign.run_timeout_s", "a positive number of seconds",
+                       run_timeout_s)
+        run_timeout_s = float(run_timeout_s)
 
     scen_name = camp.get("scenario")
     if not isinstance(scen_name, str) or not scen_name:
@@ -388,7 +405,7 @@ def load_plan(spec_path: str | os.PathLike, *, scenario_file: str | os.PathLike 
         raise _err(where, "axes", "at least one combination", 0)
 
     plan = Plan(spec_path, name, description, stack, tuple(controllers), scenario_where, scen_text,
-                scen_doc, sha, fixed, tuple(axes), tuple(runs))
+                scen_doc, sha, fixed, tuple(axes), tuple(runs), run_timeout_s)
     if check:
         check_plan(plan)
     return plan
@@ -444,7 +461,9 @@ class RunTask:
     scenario_where: str
     stack: str
     run_dir: str | None  # stack = sitl: the run's folder (as `formation fly` makes them)
-    runner: Callable | None = None  # (scenario, controller, run_dir) -> result; None = the stack's
+    # (scenario, controller, run_dir[, deadline_s=]) -> result; None = the stack's
+    runner: Callable | None = None
+    timeout_s: float | None = None  # wall-clock limit of the run (None: none)
 
 
 def kinematic_runner() -> Callable:
@@ -453,8 +472,8 @@ def kinematic_runner() -> Callable:
     except ImportError as exc:
         raise UserError(f"stack=kinematic needs tools.closed_loop.run_closed_loop ({exc})") from None
 
-    def run(scenario, controller, run_dir):
-        return run_closed_loop(scenario, controller)
+    def run(scenario, controller, run_dir, deadline_s=None):
+        return run_closed_loop(scenario, controller, deadline_s=deadline_s)
 
     return run
 
@@ -476,11 +495,19 @@ def sitl_runner() -> Callable:
         raise UserError("stack=sitl needs formation fly (tools.fly.fly_scenario), which is not "
                         "there yet; use stack = \"kinematic\"")
 
-    def run(scenario, controller, run_dir, _fly=fly):
-        res = _fly(scenario, controller, run_dir, lockstep=True, progress=False)
+    def run(scenario, controller, run_dir, deadline_s=None, _fly=fly):
+        kw = {}
+        if deadline_s is not None:
+            # What is left of the run's limit (fly counts from the simulator's start).
+            kw["timeout_s"] = max(deadline_s - time.monotonic(), 1e-3)
+        res = _fly(scenario, controller, run_dir, lockstep=True, progress=False, **kw)
         if getattr(res, "interrupted", False):
             # Stopped from outside: not a result. No row, so --resume flies it again.
             raise KeyboardInterrupt(f"SITL flight in {run_dir} interrupted")
+        if getattr(res, "timed_out", False):
+            from tools.closed_loop import RunTimedOut
+
+            raise RunTimedOut(f"SITL flight stopped ({run_dir})")
         if getattr(res, "status", "complete") != "complete":
             raise RuntimeError(f"SITL flight {getattr(res, 'status', '?')} ({run_dir}): "
                                f"{getattr(res, 'reason', None)}")
@@ -501,8 +528,25 @@ def _one_line(exc: BaseException) -> str:
     return line if len(line) <= 300 else line[:297] + "..."
 
 
+def _timeout_reason(timeout_s: float | None, exc: BaseException) -> str:
+    """"timed out after X s (wall)" and how far the run got, one line."""
+    text = f"timed out after {timeout_s:g} s (wall)" if timeout_s else "timed out"
+    run_s, planned_s = getattr(exc, "sim_s_run", None), getattr(exc, "sim_s_planned", None)
+    if run_s is not None and planned_s is not None:
+        text += f", at {run_s:g} of {planned_s:g} s simulated"
+    elif str(exc):
+        text += f": {str(exc).splitlines()[0]}"
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
 def execute_run(task: RunTask) -> dict[str, Any]:
-    """Run one combination and return its row; never raises (a failure is a row too)."""
+    """Run one combination and return its row; never raises (a failure is a row too).
+
+    With `task.timeout_s` the runner gets `deadline_s` (a time.monotonic() instant, on this
+    worker's clock, counted from here: time queued does not count) and must stop by raising
+    tools.closed_loop.RunTimedOut: the row's status is then "timeout"."""
+    from tools.closed_loop import RunTimedOut
+
     run = task.run
     row: dict[str, Any] = {
         "run_id": run.run_id, "index": run.index, "controller": run.controller,
@@ -511,6 +555,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     }
     t0 = time.perf_counter()
     c0 = time.process_time()
+    deadline_s = None if task.timeout_s is None else time.monotonic() + task.timeout_s
     try:
         scenario = build_scenario(task.scenario_doc, task.scenario_where, run.overrides,
                                   run.vehicle_overrides)
@@ -519,7 +564,10 @@ def execute_run(task: RunTask) -> dict[str, Any]:
             runner = sitl_runner() if task.stack == "sitl" else kinematic_runner()
         if task.run_dir is not None:
             Path(task.run_dir).mkdir(parents=True, exist_ok=True)
-        result = runner(scenario, run.controller, task.run_dir)
+        if deadline_s is None:
+            result = runner(scenario, run.controller, task.run_dir)
+        else:
+            result = runner(scenario, run.controller, task.run_dir, deadline_s=deadline_s)
         row["metrics"] = _jsonable(_get(result, "metrics", None))
         if _get(result, "diverged", False):
             row["status"] = "diverged"
@@ -530,6 +578,9 @@ def execute_run(task: RunTask) -> dict[str, Any]:
             row["reason"] = str(reason)
         else:
             row["status"] = "ok"
+    except RunTimedOut as exc:
+        row["status"] = "timeout"
+        row["reason"] = _timeout_reason(task.timeout_s, exc)
     except BaseException as exc:  # noqa: BLE001 - a failed run is recorded, never raised
         if isinstance(exc, KeyboardInterrupt):
             raise
@@ -760,6 +811,7 @@ class CampaignOutcome:
     n_ok: int = 0
     n_diverged: int = 0
     n_failed: int = 0
+    n_timeout: int = 0
     wall_s: float = 0.0
 
 
@@ -805,12 +857,15 @@ def load_campaign_dir(out_dir: str | os.PathLike, spec_path: str | os.PathLike |
 
 def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, runner: Callable | None = None,
-                 progress: bool = True, limit: int | None = None) -> CampaignOutcome:
+                 progress: bool = True, limit: int | None = None,
+                 run_timeout_s: float | None = None) -> CampaignOutcome:
     """Run the plan's runs that have no row in out_dir/results.jsonl yet, appending their rows.
 
     `runner(scenario, controller, run_dir) -> result` replaces the stack's runner (tests, tools);
-    it must be picklable by reference (a module-level function). `limit` runs at most that many
-    (then stops; `resume` finishes). Returns counts and the run ids this call executed."""
+    it must be picklable by reference (a module-level function), and with a time limit it is
+    called with `deadline_s=` too (see execute_run). `limit` runs at most that many (then stops;
+    `resume` finishes). `run_timeout_s` overrides the spec's `run_timeout_s` (--run-timeout).
+    Returns counts and the run ids this call executed."""
     out = Path(out_dir)
     if resume:
         if not (out / PLAN_NAME).exists():
@@ -830,13 +885,17 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
         workers = max(1, min(os.cpu_count() or 1, len(todo) or 1))
     if workers < 1:
         raise UserError(f"--workers: expected 1 or more, got {workers}")
+    if run_timeout_s is not None and not is_timeout_s(run_timeout_s):
+        raise UserError(f"--run-timeout: expected a positive number of seconds, got "
+                        f"{run_timeout_s!r}")
+    timeout_s = run_timeout_s if run_timeout_s is not None else plan.run_timeout_s
     tasks = []
     for r in todo:
         run_dir = None
         if plan.stack == "sitl":
             run_dir = str((out / "runs" / f"{r.index:05d}-{r.controller}-{r.run_id}").resolve())
         tasks.append(RunTask(r, plan.scenario_doc, plan.scenario_where, plan.stack, run_dir,
-                             runner))
+                             runner, timeout_s))
 
     bar = None
     if progress and tasks:
@@ -857,11 +916,15 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
                         outcome.n_ok += 1
                     elif status == "diverged":
                         outcome.n_diverged += 1
+                    elif status == "timeout":
+                        outcome.n_timeout += 1
                     else:
                         outcome.n_failed += 1
                     if bar is not None:
-                        bar.set_postfix(failed=outcome.n_failed, diverged=outcome.n_diverged,
-                                        refresh=False)
+                        post = {"failed": outcome.n_failed, "diverged": outcome.n_diverged}
+                        if timeout_s is not None:
+                            post["timeout"] = outcome.n_timeout
+                        bar.set_postfix(post, refresh=False)
                         bar.update(1)
     finally:
         if bar is not None:

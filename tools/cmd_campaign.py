@@ -2,7 +2,8 @@
 
 Rows go to DIR/results.jsonl as runs finish; `--resume DIR` runs only the runs without a row.
 Runs on a local process pool, or on an existing Dask cluster with `--scheduler tcp://HOST:PORT`.
-See docs/campaign.md for the spec format.
+`--run-timeout S` (or the spec's `campaign.run_timeout_s`) stops a run still going after S seconds
+of wall time and records it as `timeout`. See docs/campaign.md for the spec format.
 """
 from __future__ import annotations
 
@@ -25,6 +26,10 @@ def add_parser(sub) -> None:
                    "runs without a row in DIR/results.jsonl")
     p.add_argument("--out", metavar="DIR",
                    help="campaign folder (default: runs/campaign-NAME-UTCSTAMP)")
+    # Parsed here, not by argparse's type=float, so a bad value is one line like the others.
+    p.add_argument("--run-timeout", metavar="S", help="stop a run after S seconds of wall time "
+                   "and record it as timeout (overrides the spec's campaign.run_timeout_s; "
+                   "default: the spec's, else no limit)")
     p.add_argument("--dry-run", action="store_true",
                    help="check the spec and every run's scenario, print the plan, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -34,6 +39,15 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from tools import campaign
 
+    run_timeout_s = None
+    if args.run_timeout is not None:
+        try:
+            run_timeout_s = float(args.run_timeout)
+        except ValueError:
+            run_timeout_s = None
+        if run_timeout_s is None or not campaign.is_timeout_s(run_timeout_s):
+            raise UserError(f"--run-timeout: expected a positive number of seconds, got "
+                            f"{args.run_timeout!r}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers: expected 1 or more, got {args.workers}")
     if args.scheduler is not None and args.workers is not None:
@@ -54,14 +68,17 @@ def run(args: argparse.Namespace) -> int:
         out = args.out or str(campaign.default_out_dir(plan))
 
     axes = ", ".join(f"{a.name} ({len(a.values)})" for a in plan.axes) or "no axes"
+    limit_s = run_timeout_s if run_timeout_s is not None else plan.run_timeout_s
+    limit = f"; {limit_s:g} s per run at most" if limit_s is not None else ""
     print(f"campaign {plan.name}: {len(plan.runs)} runs = {len(plan.controllers)} controllers × "
-          f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}", file=sys.stderr)
+          f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}{limit}", file=sys.stderr)
     if args.dry_run:
         return 0
     try:
         outcome = campaign.run_campaign(plan, out, workers=args.workers,
                                         scheduler=args.scheduler, resume=bool(args.resume),
-                                        progress=not args.no_progress)
+                                        progress=not args.no_progress,
+                                        run_timeout_s=run_timeout_s)
     except KeyboardInterrupt:
         print(f"campaign {plan.name}: stopped; every finished run is in {out}/"
               f"{campaign.RESULTS_NAME}; continue with: formation campaign --resume {out}",
@@ -70,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     rate = (len(outcome.executed) / outcome.wall_s * 60.0) if outcome.wall_s > 0 else 0.0
     print(f"campaign {plan.name}: {len(outcome.executed)} runs in {outcome.wall_s:.1f} s "
           f"({rate:.1f} runs/min): {outcome.n_ok} ok, {outcome.n_diverged} diverged, "
-          f"{outcome.n_failed} failed; {outcome.n_skipped} already done", file=sys.stderr)
+          f"{outcome.n_failed} failed, {outcome.n_timeout} timed out; {outcome.n_skipped} already "
+          f"done", file=sys.stderr)
     print(outcome.out_dir)
     return 0

@@ -40,7 +40,8 @@ def add_parser(sub) -> None:
                    help="where run folders are created (default: runs)")
     p.add_argument("--run-dir", default=None, metavar="DIR",
                    help="use exactly this folder instead of a new one under --out")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
+    # A string here, checked in run(): a bad value is one line, not argparse's usage message.
+    p.add_argument("--timeout", default=None, metavar="S",
                    help="stop the flight after S seconds of wall time (default: no limit)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -51,14 +52,22 @@ def _fmt(x) -> str:
 
 
 def run(args) -> int:
+    from tools.errors import UserError
     from tools.fly import fly_scenario
 
+    timeout_s = None
+    if args.timeout is not None:
+        try:
+            timeout_s = float(args.timeout)
+        except ValueError:
+            raise UserError(f"--timeout: expected a positive number of seconds, got "
+                            f"{args.timeout!r}") from None
     overrides = dict(parse_override(t) for t in args.set)
     if args.duration is not None:
         overrides["scenario.duration_s"] = args.duration
     res = fly_scenario(args.scenario, args.controller, args.run_dir, lockstep=not args.realtime,
                        gcs=args.gcs, progress=not args.no_progress, overrides=overrides,
-                       runs_root=args.out, timeout_s=args.timeout)
+                       runs_root=args.out, timeout_s=timeout_s)
     print(f"formation fly: {res.scenario_name} · {res.controller}: {res.status}"
           + (f" ({res.reason})" if res.reason else ""))
     if res.metrics:

@@ -201,6 +201,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "base_port": Field("int", 4560, lo=0, hi=65535),
         "vehicle_timeout_ms": Field("int", 2000, lo=1, hi=600_000),
         "on_timeout": Field("str", "hold", choices=("hold", "stop")),
+        # Lockstep: a tick's state is re-sent to a vehicle that has not answered it after this
+        # much wall time, so a lost datagram costs this, not the vehicle timeout (sitl/sim.py).
+        # At most half of both timeouts (cross-field check below).
+        "retransmit_ms": Field("int", 15, lo=1, hi=60_000),
     },
     "firmware": {
         "neighbour_timeout_ms": Field("int", 100, lo=1, hi=60_000),
@@ -424,6 +428,16 @@ def _check_cross(where: str, s: dict[str, dict[str, Any]], n: int) -> None:
     for k, m in enumerate(f["change_offsets_m"]):
         if len(m) != n or len(m[0]) != 3:
             raise _fail(where, f"formation.change_offsets_m[{k}]", f"{n} rows of 3 numbers", m)
+    # A lost state must be re-sent (twice, for a second loss) before the simulator gives the
+    # vehicle up (sitl.vehicle_timeout_ms) and before the firmware, waiting for it on its wall
+    # clock, enters its failsafe (firmware.failsafe_timeout_ms).
+    rt = s["sitl"]["retransmit_ms"]
+    limit_ms = min(s["sitl"]["vehicle_timeout_ms"], s["firmware"]["failsafe_timeout_ms"]) // 2
+    if rt > limit_ms:
+        raise _fail(where, "sitl.retransmit_ms",
+                    f"a value <= {limit_ms} (half of the smaller of sitl.vehicle_timeout_ms "
+                    f"{s['sitl']['vehicle_timeout_ms']} and firmware.failsafe_timeout_ms "
+                    f"{s['firmware']['failsafe_timeout_ms']})", rt)
     if s["jsbsim"]["physics_hz"] * s["scenario"]["tick_us"] % 1_000_000 != 0:
         raise _fail(where, "jsbsim.physics_hz",
                     f"a whole multiple of the tick rate {1e6 / s['scenario']['tick_us']:g} Hz",

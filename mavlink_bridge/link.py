@@ -58,8 +58,9 @@ class Counters:
     """What a link saw and did. `dropped` and `tx_dropped` are dicts keyed by reason."""
 
     __slots__ = ("msgs_in", "msgs_out", "bytes_in", "bytes_out", "datagrams_in", "datagrams_out",
-                 "in_by_type", "out_by_type", "crc_errors", "seq_gaps", "parse_errors",
-                 "truncated", "junk_bytes", "unknown_msgid", "dropped", "tx_dropped")
+                 "in_by_type", "out_by_type", "crc_errors", "seq_gaps", "seq_gaps_forwarded",
+                 "parse_errors", "truncated", "junk_bytes", "unknown_msgid", "dropped",
+                 "tx_dropped")
 
     def __init__(self) -> None:
         self.msgs_in = self.msgs_out = 0
@@ -68,7 +69,11 @@ class Counters:
         self.in_by_type: dict = {}
         self.out_by_type: dict = {}
         self.crc_errors = 0
-        self.seq_gaps = 0  # messages lost, from the senders' sequence numbers
+        # Messages missing from the senders' sequence numbers: of the link's direct peers (lost
+        # on this link), and of the other senders, whose frames a router forwarded (lost before
+        # or on the way, or not forwarded by the router's filters: not told apart).
+        self.seq_gaps = 0
+        self.seq_gaps_forwarded = 0
         self.parse_errors = 0  # runs of bytes that are not a frame start, bad incompat flags
         self.truncated = 0  # frames cut short by the end of a datagram (or of the link)
         self.junk_bytes = 0
@@ -117,6 +122,7 @@ def _accepted(c) -> int:
 
 class _Udp:
     datagram = True
+    fd_generation = 0  # one socket for the link's life
 
     def __init__(self, kind, host, port):
         self.kind = kind
@@ -207,6 +213,9 @@ class _Stream:
     def __init__(self, kind, host, port):
         self.kind = kind
         self.conns = []
+        # bumped whenever fds() changes (a tcpin client accepted or gone): a caller waiting on
+        # the fds re-registers them (an fd number can be reused by the next client)
+        self.fd_generation = 0
         self.listener = None
         self.local_port = 0
         self.serial_fd = None
@@ -274,6 +283,7 @@ class _Stream:
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             s.setblocking(False)
             self.conns.append(_StreamConn(s, s.recv, s.send))
+            self.fd_generation += 1
 
     def read(self, link, max_reads=MAX_READS_PER_POLL) -> int:  # streams: always drained
         if self.listener is not None:
@@ -308,6 +318,7 @@ class _Stream:
                 if c.closed and not isinstance(c.obj, int):
                     c.obj.close()
             self.conns = [c for c in self.conns if not c.closed]
+            self.fd_generation += 1
         return n_reads
 
     def _flush_backlog(self, c, counters):
@@ -369,7 +380,7 @@ class Link:
     """One MAVLink 2 link. Open with `open_link`; see the module docstring and docs/mavlink.md."""
 
     def __init__(self, url, *, sysid, compid, tlog_path=None, signing_key=None,
-                 allowed_sysids=None, link_id=0):
+                 allowed_sysids=None, link_id=0, peer_sysids=None):
         if not (0 <= int(sysid) <= 255 and 0 <= int(compid) <= 255):
             raise UserError(f"link {url}: sysid/compid must be 0..255, got {sysid}/{compid}")
         kind, host, port = parse_url(url)
@@ -379,6 +390,10 @@ class Link:
         self.compid = int(compid)
         self.counters = Counters()
         self.allowed_sysids = None if allowed_sysids is None else frozenset(allowed_sysids)
+        # the systems at the other end (their gaps are `seq_gaps`); None: every sender
+        if peer_sysids is None:
+            peer_sysids = allowed_sysids
+        self.peer_sysids = None if peer_sysids is None else frozenset(peer_sysids)
         # signing: our tx MAVLink object signs pymavlink-packed messages; the fast path signs itself
         self._key = None if signing_key is None else load_key(signing_key)
         # `mav` builds any pymavlink message for `send` (link.mav.statustext_encode(...)); its seq
@@ -436,6 +451,11 @@ class Link:
     def fds(self):
         """File descriptors to wait on (selectors/select) before `poll`."""
         return self._transport.fds()
+
+    @property
+    def fd_generation(self) -> int:
+        """Changes whenever `fds()` does (tcpin: a client accepted or gone; others: never)."""
+        return self._transport.fd_generation
 
     def fileno(self):
         fds = self._transport.fds()
@@ -686,7 +706,13 @@ class Link:
         key = (sysid << 8) | compid
         last = self._last_seq.get(key)
         if last is not None and seq != last:  # the same seq again is a duplicate, not a loss
-            c.seq_gaps += (seq - last - 1) & 0xFF
+            gap = (seq - last - 1) & 0xFF
+            if gap:
+                peers = self.peer_sysids
+                if peers is None or sysid in peers:
+                    c.seq_gaps += gap
+                else:
+                    c.seq_gaps_forwarded += gap
         self._last_seq[key] = seq
         if msgid in FAST_UNPACK and self.fast_rx and self._key is None:
             self._fast_frame(buf, i, nxt, hdr, plen, msgid, seq, sysid, compid, incompat)
@@ -865,11 +891,14 @@ def _finite(*xs) -> bool:
 
 
 def open_link(url, *, sysid, compid, tlog_path=None, signing_key=None, allowed_sysids=None,
-              link_id=0) -> Link:
+              link_id=0, peer_sysids=None) -> Link:
     """Open a link: `udpin:H:P`, `udpout:H:P`, `tcp:H:P`, `tcpin:H:P`, `serial:DEV:BAUD`.
 
     Port 0 binds any free port (`link.local_port`). `signing_key`: a key file path or 32 bytes;
     with it, every outgoing frame is signed and unsigned / wrongly signed input is dropped.
-    `allowed_sysids`: when given, frames from other system ids are dropped (`unknown_sender`)."""
+    `allowed_sysids`: when given, frames from other system ids are dropped (`unknown_sender`).
+    `peer_sysids`: the systems at the other end of the link (default: `allowed_sysids`, else
+    every sender); sequence gaps of any other sender, whose frames a router forwarded (maybe
+    filtered), are counted apart, in `seq_gaps_forwarded`, not as loss on this link."""
     return Link(url, sysid=sysid, compid=compid, tlog_path=tlog_path, signing_key=signing_key,
-                allowed_sysids=allowed_sysids, link_id=link_id)
+                allowed_sysids=allowed_sysids, link_id=link_id, peer_sysids=peer_sysids)

@@ -35,7 +35,7 @@ class Router:
         self._sel = selectors.DefaultSelector()
         self._bcast: dict = {}  # (msgid, sysid) → links whose filters admit it
         self._from: dict = {}  # id(link) → frozenset of source sysids or None
-        self._always_poll: list = []
+        self._streams: dict = {}  # id(link) → (fd_generation, fds registered): tcpin links
 
     def add_link(self, link, *, name=None, broadcast_msgids=None, broadcast_from=None) -> None:
         """Route through `link`. `broadcast_msgids`: which untargeted message ids it is sent
@@ -47,10 +47,29 @@ class Router:
         self._names[id(link)] = name or link.url
         self._bcast.clear()
         if link.kind == "tcpin":  # its fds change as clients come and go
-            self._always_poll.append(link)
+            self._streams[id(link)] = (None, ())
+            self._resync(link)
         else:
             for fd in link.fds():
                 self._sel.register(fd, selectors.EVENT_READ, link)
+
+    def _resync(self, link) -> None:
+        """Wait on a tcpin link's current fds (listener and clients), so that a waiting poll
+        wakes for a new client or a client's bytes. All re-registered on any change: a closed
+        client's fd number may already be the next client's (the kernel dropped the old one
+        from the poll set on close; unregistering it is then a no-op)."""
+        gen, old = self._streams[id(link)]
+        if gen == link.fd_generation:
+            return
+        for fd in old:
+            try:
+                self._sel.unregister(fd)
+            except (KeyError, ValueError):
+                pass
+        new = link.fds()
+        for fd in new:
+            self._sel.register(fd, selectors.EVENT_READ, link)
+        self._streams[id(link)] = (link.fd_generation, new)
 
     def close(self) -> None:
         self._sel.close()
@@ -115,7 +134,6 @@ class Router:
         total = 0
         ready = self._sel.select(timeout_s) if self.links else []
         todo = [key.data for key, _ in ready]
-        todo.extend(self._always_poll)
         seen = set()
         for link in todo:
             if id(link) in seen:
@@ -129,5 +147,7 @@ class Router:
                     route(link, m)
                     handler(link, m, s)
                 total += link.poll(h)
+            if id(link) in self._streams:
+                self._resync(link)
         self.flush()
         return total

@@ -15,6 +15,9 @@
                system id; `sitl.on_timeout = "hold"` keeps its last command and flies on (lockstep
                no longer waits for it until it answers a current tick again), `"stop"` ends the
                flight with status 1.
+    retransmit lockstep: every `sitl.retransmit_ms` (15 ms) of wall time without a complete tick,
+               the tick's state is re-sent to the vehicles that have not answered it (counted per
+               vehicle, `retransmits`), so a lost datagram does not wait for the timeout.
     router     `mavlink_bridge.Router`: the other vehicles' DEBUG_FLOAT_ARRAY (neighbour states
                "NBR", telemetry "FORM") go to every vehicle link; everything a firmware sends but
                its per-tick actuator answer goes to every `--gcs` output; a GCS's messages go to
@@ -129,12 +132,6 @@ class RealtimePacer:
                 "late_threshold_us": self.late_threshold_ns / 1000,
                 "worst_late_us": self.worst_late_ns / 1000,
                 "mean_late_us": self.sum_late_ns / self.ticks / 1000 if self.ticks else 0.0}
-
-
-# Lockstep: the state of a tick is re-sent to a vehicle that has not answered it after this much
-# wall time (a lost datagram costs this, not `sitl.vehicle_timeout_ms`). 15 ms: above a loaded
-# firmware's usual answer time (p99 tick ~2-5 ms here), well under its 200 ms failsafe.
-RETRANSMIT_MS = 15
 
 
 class LockstepGate:
@@ -296,6 +293,11 @@ class Simulator:
         self.truth = truth
         self.clock_ns = clock_ns
         self.timeout_ms = int(scenario.sitl.vehicle_timeout_ms)
+        # Lockstep: the state of a tick is re-sent to a vehicle that has not answered it after
+        # `sitl.retransmit_ms` of wall time (a lost datagram costs this, not the vehicle timeout).
+        # Default 15 ms: above a loaded firmware's usual answer time (p99 tick ~2-5 ms here), well
+        # under its 200 ms failsafe (the scenario check keeps it at most half of both timeouts).
+        self.retransmit_ms = int(scenario.sitl.retransmit_ms)
         self.on_timeout = scenario.sitl.on_timeout
         self.late_threshold_us = late_threshold_us
         self.states = [VehicleState(s) for s in self.sysids]
@@ -335,13 +337,39 @@ class Simulator:
         self._ep = select.epoll() if hasattr(select, "epoll") else None
         self._sel = None if self._ep is not None else selectors.DefaultSelector()
         self._fd_index: dict = {}
-        for i, ln in enumerate(self.links + self.gcs_links):
-            for fd in ln.fds():
-                self._fd_index[fd] = i
-                if self._ep is not None:
-                    self._ep.register(fd, select.EPOLLIN)
-                else:
-                    self._sel.register(fd, selectors.EVENT_READ, i)
+        for i, ln in enumerate(self.links):
+            self._watch(i, ln.fds())
+        # A tcpin GCS output's fds change as clients come and go: re-registered after its polls.
+        self._gcs_fds: dict = {}  # k → (fd_generation, fds) of the tcpin GCS links
+        for k, ln in enumerate(self.gcs_links):
+            self._watch(self.n + k, ln.fds())
+            if ln.kind == "tcpin":
+                self._gcs_fds[k] = (ln.fd_generation, ln.fds())
+
+    def _watch(self, i: int, fds) -> None:
+        for fd in fds:
+            self._fd_index[fd] = i
+            if self._ep is not None:
+                self._ep.register(fd, select.EPOLLIN)
+            else:
+                self._sel.register(fd, selectors.EVENT_READ, i)
+
+    def _poll_gcs(self, k: int) -> None:
+        ln = self.gcs_links[k]
+        ln.poll(self._gcs_handlers[k])
+        if k in self._gcs_fds and self._gcs_fds[k][0] != ln.fd_generation:
+            # all re-registered: a closed client's fd number may be the next client's
+            for fd in self._gcs_fds[k][1]:
+                self._fd_index.pop(fd, None)
+                try:
+                    if self._ep is not None:
+                        self._ep.unregister(fd)
+                    else:
+                        self._sel.unregister(fd)
+                except (OSError, KeyError, ValueError):
+                    pass  # closed: the kernel already dropped it
+            self._watch(self.n + k, ln.fds())
+            self._gcs_fds[k] = (ln.fd_generation, ln.fds())
 
     def _init_commands(self) -> None:
         """Before a vehicle's first answer its command is the trim (JSBSim) or level flight."""
@@ -411,8 +439,8 @@ class Simulator:
         """Drain every link (start-up and tests; the loops use `poll_ready`)."""
         for i in range(self.n):
             self._poll_vehicle(i)
-        for k, ln in enumerate(self.gcs_links):
-            ln.poll(self._gcs_handlers[k])
+        for k in range(len(self.gcs_links)):
+            self._poll_gcs(k)
 
     def poll_ready(self, timeout_s: float, max_datagrams: int = 4096) -> None:
         """Wait up to timeout_s for input, then drain only the links that have some: the cost
@@ -429,7 +457,7 @@ class Simulator:
             if k < n:
                 self._poll_vehicle(k, max_datagrams)
             else:
-                self.gcs_links[k - n].poll(self._gcs_handlers[k - n])
+                self._poll_gcs(k - n)
 
     def _poll_vehicle(self, i: int, max_datagrams: int = 4096) -> None:
         ln = self.links[i]
@@ -539,11 +567,11 @@ class Simulator:
         self._send_states()
         gate.begin(backend.time_usec)
         # Retransmission (a lost state or answer must not stall the fleet for the vehicle
-        # timeout): every RETRANSMIT_MS of wall time without a complete tick, the tick's state is
-        # sent again to each vehicle that has not answered it. The firmware answers a state it
+        # timeout): every `sitl.retransmit_ms` of wall time without a complete tick, the tick's
+        # state is sent again to each vehicle that has not answered it. The firmware answers a state it
         # has already answered with its cached answer, without stepping again (idempotent), so
         # the flight stays deterministic; the vehicle timeout still catches a dead firmware.
-        retransmit_ns = RETRANSMIT_MS * 1_000_000
+        retransmit_ns = self.retransmit_ms * 1_000_000
         sent_ns = self.clock_ns()
         while True:
             if gate.complete:

@@ -206,8 +206,11 @@ def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_url
 
             sim_port = None
             if s in sims:
+                # The simulator speaks as system s on this link; the other vehicles' frames its
+                # router forwards (filtered) count their gaps in seq_gaps_forwarded, not as loss.
                 link = open_link(sims[s], sysid=s, compid=MAV_COMP_ID_AUTOPILOT1,
-                                 tlog_path=tlog("sim"), signing_key=signing_key)
+                                 tlog_path=tlog("sim"), signing_key=signing_key,
+                                 peer_sysids=(s,))
                 links.append(link)
                 sim_port = MavPort(link, s, "sim")
             gports = []

@@ -79,7 +79,7 @@ def _wait_flying(flight, timeout_s=60.0, min_ticks=50):
 # ------------------------------------------------------------------------------------------
 
 # Lockstep through the proxy. The loss and delay start once every vehicle flies. A lost state or
-# answer is repaired by the simulator's retransmission (sitl.sim.RETRANSMIT_MS, 15 ms of wall
+# answer is repaired by the simulator's retransmission (sitl.retransmit_ms, 15 ms of wall
 # time without an answer: it re-sends the tick's state to the vehicles that have not answered)
 # and the firmware's idempotent re-answer (a state it has already answered gets its cached
 # NeighbourState and ActuatorCommand again, the law is not stepped twice), so nothing waits for

@@ -158,6 +158,63 @@ def test_a_silent_vehicle_stops_the_flight_when_asked(procs, tmp_path):
     assert "Traceback" not in sim.stderr()
 
 
+def test_lockstep_retransmits_an_unanswered_state_after_the_scenario_interval(procs, tmp_path):
+    """`sitl.retransmit_ms` = 80 (not the default 15): vehicle 1 leaves the state of t = 0
+    unanswered twice; each copy arrives ~80 ms after the one before, then the flight goes on."""
+    import time
+
+    from mavlink_bridge import ActuatorCommand, open_link
+
+    retransmit_ms = 80
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "0.1",
+                               "--param", f"sitl.retransmit_ms={retransmit_ms}",
+                               scenario="paper-b")
+    wait_for(ports.exists, 30, what="ports file")
+    doc = json.loads(ports.read_text())["vehicles"]
+    links = {int(s): open_link(f"udpout:127.0.0.1:{p}", sysid=int(s), compid=1)
+             for s, p in doc.items()}
+    t0_copies = []  # wall time of each copy of vehicle 1's state of t = 0
+
+    def handler(sysid, ln):
+        cmd = ActuatorCommand(sysid)
+
+        def on(msg, obj):
+            if msg.get_msgId() != 115:  # HIL_STATE_QUATERNION completes a state
+                return
+            if sysid == 1 and obj.time_usec == 0:
+                t0_copies.append(time.monotonic())
+                if len(t0_copies) <= 2:
+                    return  # unanswered: the simulator must send it again
+            cmd.time_usec = obj.time_usec
+            ln.send_actuator(cmd)
+
+        return on
+
+    handlers = {s: handler(s, ln) for s, ln in links.items()}
+    try:
+        for ln in links.values():
+            ln.send_heartbeat()
+        deadline = time.monotonic() + 60.0
+        while sim.alive() and time.monotonic() < deadline:
+            for s, ln in links.items():
+                if ln.wait(0.002):
+                    ln.poll(handlers[s])
+    finally:
+        for ln in links.values():
+            ln.close()
+    assert _finish(sim) == 0, sim.describe()
+    s = json.loads(summary.read_text())
+    assert s["ticks"] == 50
+    v = s["counters"]["vehicles"]
+    # every copy the simulator counted arrived (loopback), the third one was answered
+    assert len(t0_copies) >= 3 and v["1"]["retransmits"] == len(t0_copies) - 1, (t0_copies, v)
+    gaps_ms = [(b - a) * 1e3 for a, b in zip(t0_copies, t0_copies[1:3])]
+    # Never before the interval (the simulator re-sends only once it has passed; 15 ms of slack
+    # for this process reading the first copy late); at most 200 ms late on a loaded 2-core VM.
+    assert all(retransmit_ms - 15 <= g <= retransmit_ms + 200 for g in gaps_ms), gaps_ms
+    assert v["1"]["answers"] == 50 and v["1"]["timeouts"] == 0
+
+
 def test_realtime_flight_holds_wall_time_and_counts_late_ticks(procs, tmp_path):
     sim, ports, summary = _sim(procs, tmp_path, "--realtime", "--backend", "kinematic",
                                "--duration-s", "1", scenario="paper-b")
@@ -257,3 +314,58 @@ def test_a_crash_ends_the_flight_with_status_1(procs, tmp_path):
     s = json.loads(summary.read_text())
     assert "hit the ground at t = " in s["reason"] and s["ticks"] < 5000
     assert "Traceback" not in sim.stderr()
+
+
+def test_a_tcpin_gcs_output_wakes_the_simulator_and_serves_client_after_client():
+    """In-process pieces of the simulator's loop (`poll_ready`, `flush_all`) with a `tcpin` GCS
+    output, whose fds change as clients come and go: a client's request reaches the vehicle it
+    targets without waiting out the poll timeout, for a first client and for a second one."""
+    import time
+
+    from firmware_py.scenario import load_scenario
+    from mavlink_bridge import open_link
+    from sitl.sim import Simulator, make_backend, open_links
+
+    sc = load_scenario("paper-b")
+    backend = make_backend(sc, "kinematic")
+    backend.reset()
+    links, gcs = open_links(sc, base_port=0, gcs_urls=["tcpin:127.0.0.1:0"])
+    sim = Simulator(sc, backend, links, gcs_links=gcs)
+    fws = [open_link(f"udpout:127.0.0.1:{ln.local_port}", sysid=s, compid=1)
+           for s, ln in zip(sim.sysids, links)]
+    clients = []
+    try:
+        for fw in fws:
+            fw.send_heartbeat()
+        deadline = time.monotonic() + 5.0
+        while not all(sim.heard) and time.monotonic() < deadline:
+            sim.poll_ready(0.05)
+        assert all(sim.heard)
+        for k in range(2):
+            client = open_link(f"tcp:127.0.0.1:{gcs[0].local_port}", sysid=255, compid=190)
+            clients.append(client)
+            t0 = time.monotonic()
+            sim.poll_ready(2.0)  # the new client wakes it (the listener is waited on)
+            assert time.monotonic() - t0 < 1.0
+            client.send(client.mav.param_request_list_encode(2, 1))
+            t0 = time.monotonic()
+            deadline = t0 + 3.0
+            got = []
+            while not got and time.monotonic() < deadline:
+                sim.poll_ready(2.0)
+                sim.flush_all()
+                fws[1].wait(0.05)
+                got = [m.get_type() for m, _ in fws[1].recv_all()]
+            woke_s = time.monotonic() - t0
+            assert got == ["PARAM_REQUEST_LIST"], got
+            assert woke_s < 1.5, f"the request waited {woke_s:.2f} s for a poll timeout"
+            assert fws[0].recv_all() == [] and fws[2].recv_all() == []
+            client.close()
+            deadline = time.monotonic() + 3.0
+            while len(gcs[0].fds()) > 1 and time.monotonic() < deadline:
+                sim.poll_ready(0.05)
+            assert len(gcs[0].fds()) == 1  # only the listener: the client's end was closed
+    finally:
+        sim.close()
+        for ln in fws + clients:
+            ln.close()

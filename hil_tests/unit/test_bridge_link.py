@@ -240,6 +240,30 @@ def test_sequence_gaps_count_lost_messages():
         rx2.close()
 
 
+def test_sequence_gaps_of_forwarded_senders_are_counted_apart():
+    # peer_sysids: system 1 is at the other end; system 2's frames came through a router
+    with open_link("udpin:127.0.0.1:0", sysid=250, compid=1, peer_sysids=(1,)) as rx:
+        peer, other = mavlink.MAVLink(None, 1, 1), mavlink.MAVLink(None, 2, 1)
+        for i in range(6):
+            f_peer, f_other = _good_nbr(peer, i), _good_nbr(other, i)
+            if i != 2:
+                rx.feed(f_peer)  # one lost
+            if i % 3 == 0:
+                rx.feed(f_other)  # two of three filtered out on the way
+        assert rx.counters.seq_gaps == 1 and rx.counters.seq_gaps_forwarded == 2
+        assert rx.counters.as_dict()["seq_gaps_forwarded"] == 2
+    # default: the allowed senders are the peers; without either every sender is a peer
+    with open_link("udpin:127.0.0.1:0", sysid=250, compid=1, allowed_sysids=(2,)) as rx:
+        assert rx.peer_sysids == frozenset({2})
+    with open_link("udpin:127.0.0.1:0", sysid=250, compid=1) as rx:
+        assert rx.peer_sysids is None
+        other = mavlink.MAVLink(None, 2, 1)
+        rx.feed(_good_nbr(other, 0))
+        other.seq = 5
+        rx.feed(_good_nbr(other, 1))
+        assert rx.counters.seq_gaps == 4 and rx.counters.seq_gaps_forwarded == 0
+
+
 def test_non_finite_state_is_not_sent():
     with open_link("udpin:127.0.0.1:0", sysid=250, compid=1) as a:
         s = VehicleState(1)

@@ -169,6 +169,18 @@ CASES = [
     # --- cross-field ---
     ("physics rate not a multiple of the tick", _set(["jsbsim"], {"physics_hz": 1300}),
      "jsbsim.physics_hz", "a whole multiple of the tick rate 500 Hz"),
+    ("retransmit interval zero", _set(["sitl"], {"retransmit_ms": 0}), "sitl.retransmit_ms",
+     "a value >= 1"),
+    ("retransmit interval not an integer", _set(["sitl"], {"retransmit_ms": 15.5}),
+     "sitl.retransmit_ms", "an integer"),
+    ("retransmit above half the failsafe timeout", _set(["sitl"], {"retransmit_ms": 101}),
+     "sitl.retransmit_ms", "a value <= 100 (half of the smaller of sitl.vehicle_timeout_ms 2000 "
+     "and firmware.failsafe_timeout_ms 200)"),
+    ("retransmit above half the vehicle timeout",
+     _set(["sitl"], {"retransmit_ms": 31, "vehicle_timeout_ms": 60}), "sitl.retransmit_ms",
+     "a value <= 30 (half of the smaller of sitl.vehicle_timeout_ms 60"),
+    ("a short failsafe timeout needs a shorter retransmit interval",
+     _set(["firmware"], {"failsafe_timeout_ms": 20}), "sitl.retransmit_ms", "a value <= 10"),
 ]
 
 
@@ -187,6 +199,16 @@ def test_the_unmodified_paper_scenarios_load():
         sc = load_scenario(name)
         assert sc.n_vehicles == 3
         assert sc.scenario.tick_us == 2000
+
+
+def test_retransmit_interval_defaults_to_15_ms_and_may_reach_half_the_timeouts():
+    assert scenario_from_dict(_doc(), WHERE).sitl.retransmit_ms == 15
+    doc = _doc()
+    doc["sitl"] = {"retransmit_ms": 100}  # exactly half the 200 ms failsafe timeout
+    assert scenario_from_dict(doc, WHERE).sitl.retransmit_ms == 100
+    doc["sitl"] = {"retransmit_ms": 5}
+    doc["firmware"] = {"failsafe_timeout_ms": 10}
+    assert scenario_from_dict(doc, WHERE).sitl.retransmit_ms == 5
 
 
 def test_vehicle_start_is_formation_slot_plus_initial_error():

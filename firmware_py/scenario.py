@@ -200,7 +200,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "sitl": {
         "base_port": Field("int", 4560, lo=0, hi=65535),
         "vehicle_timeout_ms": Field("int", 2000, lo=1, hi=600_000),
-        "on_timeout": Field("str", "hold", choices=("hold", "stop")),
+        "on_timeout": Field("str", "hold", choices=("hold", "trim", "stop")),
         # Lockstep: a tick's state is re-sent to a vehicle that has not answered it after this
         # much wall time, so a lost datagram costs this, not the vehicle timeout (sitl/sim.py).
         # At most half of both timeouts (cross-field check below).

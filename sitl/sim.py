@@ -14,7 +14,8 @@
     timeout    a vehicle that has not answered within `sitl.vehicle_timeout_ms` is reported by
                system id; `sitl.on_timeout = "hold"` keeps its last command and flies on (lockstep
                no longer waits for it until it answers a current tick again), `"stop"` ends the
-               flight with status 1.
+               flight with status 1; `"trim"` sets its command to the trim (surfaces and
+               throttle as trimmed; kinematic: wings level), as a Pixhawk's IO failsafe outputs.
     retransmit lockstep: every `sitl.retransmit_ms` (15 ms) of wall time without a complete tick,
                the tick's state is re-sent to the vehicles that have not answered it (counted per
                vehicle, `retransmits`), so a lost datagram does not wait for the timeout.
@@ -132,6 +133,10 @@ class RealtimePacer:
                 "late_threshold_us": self.late_threshold_ns / 1000,
                 "worst_late_us": self.worst_late_ns / 1000,
                 "mean_late_us": self.sum_late_ns / self.ticks / 1000 if self.ticks else 0.0}
+
+
+_TIMEOUT_ACTION = {"stop": "stopping the flight", "hold": "holding its last command",
+                   "trim": "its command set to trim"}
 
 
 class LockstepGate:
@@ -373,12 +378,19 @@ class Simulator:
 
     def _init_commands(self) -> None:
         """Before a vehicle's first answer its command is the trim (JSBSim) or level flight."""
+        for i in range(self.n):
+            self._trim_command(i)
+
+    def _trim_command(self, i: int) -> None:
+        """Vehicle i's command to its trim: surfaces and throttle as trimmed (JSBSim), or wings
+        level at its initial flight-path angle (kinematic)."""
+        c = self.commands[i]
         trim = getattr(self.backend, "trim_cmd", None)
-        for i, c in enumerate(self.commands):
-            if trim is not None:
-                c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in trim[i])
-            c.gamma_c_rad = float(self.scenario.vehicles[i].gamma_rad)
-            c.time_usec = -1
+        if trim is not None:
+            c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in trim[i])
+        c.phi_c_rad = 0.0
+        c.gamma_c_rad = float(self.scenario.vehicles[i].gamma_rad)
+        c.time_usec = -1
 
     # -- message handling ---------------------------------------------------------------------
     def _make_handler(self, i: int):
@@ -532,8 +544,13 @@ class Simulator:
         if not self._reported[i]:
             log.warning("vehicle %d did not answer within %d ms (t = %.3f s): %s", self.sysids[i],
                         self.timeout_ms, self.backend.time_usec / 1e6,
-                        "stopping the flight" if self.on_timeout == "stop" else "holding its last command")
+                        _TIMEOUT_ACTION[self.on_timeout])
             self._reported[i] = True
+        if self.on_timeout == "trim":
+            # What a Pixhawk's IO co-processor does when the FMU stops updating it: its failsafe
+            # outputs, here the trim, instead of whatever deflection the servos last had (a held
+            # aileron can roll the aircraft over).
+            self._trim_command(i)
         return self.on_timeout == "stop"
 
     def run(self) -> SimResult:

@@ -126,6 +126,7 @@ class FormationController:
         self._ff_started = False
         self._ff_prev = (0.0, 0.0, 0.0)
         self.last_time_usec: int | None = None
+        self.rejoined_at_usec = -1  # a first tick after t = 0: θ was placed by _rejoin
         self.rejected_inputs = 0
         self.rejected_neighbours = 0
         self.ticks = 0
@@ -151,6 +152,58 @@ class FormationController:
         out.diverged_at_usec = self._div_at
         out.first_nonfinite = self._div_what
         return 2
+
+    # A first tick after t = 0 is a firmware (re)started in flight. θ0 is the paper's initial
+    # condition at t = 0 only: kept there, the virtual target would be where the formation was at
+    # the start (kilometres away) and the vehicle would chase it through the consensus for
+    # seconds. Instead θ is placed where the vehicle is: the point of the path nearest to
+    # p − Δp(t), found by Newton's method on (p0(θ) − r)·p0'(θ) = 0 from the nominal
+    # θ0 + θ̇0·t, and θ̇ is the vehicle's speed along the path, (v·p0')/|p0'|².
+    REJOIN_ITERATIONS = 30
+    REJOIN_MAX_STEP_M = 200.0  # a Newton step moves the target at most this far along the path
+
+    def _rejoin(self, time_usec: int, x: float, y: float, zp: float, psi: float, gam: float,
+                V: float) -> None:
+        t_s = time_usec * 1e-6
+        pp = self.theta
+        self.offsets.eval_into(t_s, self.index, self.dp, self.dp_dot, self.dp_ddot)
+        r = (x - float(self.dp[0]), y - float(self.dp[1]), zp - float(self.dp[2]))
+        p0, d1, d2 = self.p0, self.dp0, self.ddp0
+
+        def dist2(th: float) -> float:
+            self.path.eval_into(th, p0, d1, d2)
+            return sum((float(p0[k]) - r[k]) ** 2 for k in range(3))
+
+        th_nom = pp.theta0 + pp.theta_dot0 * t_s
+        best, best_d2 = th_nom, dist2(th_nom)
+        th = th_nom
+        for _ in range(self.REJOIN_ITERATIONS):
+            self.path.eval_into(th, p0, d1, d2)
+            q = [float(p0[k]) - r[k] for k in range(3)]
+            g = q[0] * float(d1[0]) + q[1] * float(d1[1]) + q[2] * float(d1[2])
+            speed2 = float(d1[0]) ** 2 + float(d1[1]) ** 2 + float(d1[2]) ** 2
+            h = speed2 + q[0] * float(d2[0]) + q[1] * float(d2[1]) + q[2] * float(d2[2])
+            if not (math.isfinite(g) and math.isfinite(h)) or speed2 <= 0.0:
+                break
+            step = g / h if h > 0.0 else g / speed2  # away from a maximum of the distance
+            max_step = self.REJOIN_MAX_STEP_M / math.sqrt(speed2)
+            step = max(-max_step, min(max_step, step))
+            th -= step
+            d2_now = dist2(th)
+            if d2_now < best_d2:
+                best, best_d2 = th, d2_now
+            if abs(step) * math.sqrt(speed2) < 1e-6:
+                break
+        self.path.eval_into(best, p0, d1, d2)
+        speed2 = float(d1[0]) ** 2 + float(d1[1]) ** 2 + float(d1[2]) ** 2
+        cg = math.cos(gam)
+        v = (V * math.cos(psi) * cg, V * math.sin(psi) * cg, V * math.sin(gam))
+        phi = pp.theta_dot0
+        if speed2 > 0.0:
+            phi = (v[0] * float(d1[0]) + v[1] * float(d1[1]) + v[2] * float(d1[2])) / speed2
+        pp.theta = best
+        pp.phi = max(-pp.theta_dot_max, min(pp.theta_dot_max, phi))
+        self.rejoined_at_usec = int(time_usec)
 
     def update(self, time_usec: int, own: np.ndarray, nbr: np.ndarray, nbr_valid: np.ndarray,
                adjacency_row: np.ndarray, out: ControlOutput) -> int:
@@ -188,6 +241,9 @@ class FormationController:
                 self.rejected_inputs += 1
                 self.rejected_neighbours += 1
                 rc = 1
+
+        if self.last_time_usec is None and time_usec > 0:
+            self._rejoin(time_usec, x, y, zp, psi, gam, V)
 
         # ---- 2. advance internal states over dt
         dt = 0.0 if self.last_time_usec is None else (time_usec - self.last_time_usec) * 1e-6

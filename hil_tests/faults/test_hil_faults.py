@@ -9,9 +9,10 @@
 - The simulator's state stops for 0.5 s (the simulator process is stopped with SIGSTOP and
   resumed with SIGCONT): every firmware enters its failsafe at its 200 ms timeout (not before,
   and within FAILSAFE_SLACK_MS after) and leaves it within EXIT_AFTER_STATE_MS of the first state.
-- One firmware is killed mid-flight: the simulator reports it (by system id) and flies on, the
-  others drop it from the graph (counted) and keep formation; restarted, it answers again
-  ("answers again"), publishes valid neighbour states and converges back.
+- One firmware is killed mid-flight (jsbsim-b, 10 s in; its command goes to trim while it is
+  dead): the simulator reports it (by system id) and flies on, the others drop it from the graph
+  (counted) and keep formation; restarted, it answers again ("answers again"), reports its rejoin,
+  places its virtual target at the nearest point of its path and comes back to the others' error.
 - The simulator is killed: every firmware enters failsafe and exits cleanly when told to (SIGINT,
   within a deadline, status 130, no traceback); nothing hangs.
 """
@@ -259,17 +260,56 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
 # One firmware killed mid-flight, then restarted
 # ------------------------------------------------------------------------------------------
 
+# Flown on jsbsim-b (an aircraft with an inner loop, the main job's scenario): on paper-b the
+# paper's gains saturate the commands and the held command of a dead firmware spirals the
+# kinematic vehicle away, so its return says little about rejoining. The kill comes 10 s in, when
+# θ0 is far behind the formation: a restarted firmware must place its virtual target where it is
+# (firmware_py/core/formation.py, `_rejoin`). Restarted from θ0 instead, its max |e| was 432 m
+# in its first second back (measured 2026-12-13). While it is dead the simulator sets its
+# command to trim (`sitl.on_timeout = "trim"`, as a Pixhawk's IO failsafe outputs): with the
+# last deflections held ("hold") a held aileron rolled the J3Cub over and it lost 130 m of height
+# before the restart, which says nothing of the rejoin. Checked: the placement against geometry
+# (its first error is its distance to the nearest point of its path) and the return against the
+# others (over the last 2 s its error is of the formation's own level: the proposed controller's
+# along-track error on jsbsim-b is 13–17 m in the turn for every UAV, docs/sitl.md).
+REJOIN_SCENARIO = "jsbsim-b"
+KILL_AFTER_S = 10.0
+REJOIN_FLY_S = 15.0
+PLACEMENT_TOL_M = 0.5  # |e| of its first tick back vs the true distance to the nearest path point
+REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max |e| over the same 2 s
+
+
+def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: float) -> float:
+    """min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near theta_guess: a check of
+    the firmware's Newton placement that shares none of its code but the path and offsets."""
+    from firmware_py.core.offsets import FormationOffsets
+    from firmware_py.core.paths import make_path
+
+    path = make_path(sc.leader.path, sc.leader.params)
+    offs = FormationOffsets(sc.formation, sc.n_vehicles)
+    dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
+    offs.eval_into(t_s, index, dp, dpd, dpdd)
+    r = np.asarray(pos_m, dtype=float) - dp
+    best = math.inf
+    for th in np.linspace(theta_guess - 0.2, theta_guess + 0.2, 40_001):  # 1e-5 rad: ≤ 3 cm
+        best = min(best, float(np.linalg.norm(r - path.position(th))))
+    return best
+
+
 @pytest.mark.timeout(300)
 @pytest.mark.slow
 def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, tmp_path):
+    from firmware_py.scenario import load_scenario
+
     _need_stack()
-    sc = _scenario({"scenario.duration_s": 30.0, "sitl.vehicle_timeout_ms": 300,
-                    "sitl.on_timeout": "hold"})
+    sc = load_scenario(REJOIN_SCENARIO, {"scenario.duration_s": 60.0,
+                                         "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
+    ticks_per_s = 1_000_000 // sc.scenario.tick_us
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
     victim = flight.sysids[-1]
     others = flight.sysids[:-1]
     try:
-        _wait_flying(flight, min_ticks=300)
+        _wait_flying(flight, timeout_s=120, min_ticks=int(KILL_AFTER_S * ticks_per_s))
         flight.fw[victim].signal(signal.SIGKILL)
         flight.fw[victim].wait(5)
         t_kill_us = int(flight.nbr().t_us[victim][-1])
@@ -280,9 +320,11 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
                  60, what="the others flying 1 s on without it")
         mid = flight.nbr()
         flight.start_firmware(victim)
-        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + 1500, 90,
-                 what="the restarted firmware flying 3 s again")
+        n_back = int(REJOIN_FLY_S * ticks_per_s)
+        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + n_back, 120,
+                 what=f"the restarted firmware flying {REJOIN_FLY_S:g} s again")
         end = flight.nbr()
+        rejoin_text = _first_text(flight.fw_gcs[victim], "rejoined")
     finally:
         stopped = flight.stop_firmwares()
         flight.sim.stop()
@@ -295,21 +337,46 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     assert "answers again" in flight.sim.stderr(), "the simulator did not take the vehicle back"
     # The others kept formation while it was gone: their error after the kill stays within the
     # growth limit of their error before it.
+    before_kill = {}
     for s in others:
         t, e = mid.t_us[s], mid.e_m[s]
-        before = np.abs(e[(t > t_kill_us - 500_000) & (t <= t_kill_us)]).max()
+        before_kill[s] = np.abs(e[(t > t_kill_us - 2_000_000) & (t <= t_kill_us)]).max()
         during = np.abs(e[t > t_kill_us + 200_000]).max()
-        print(f"\nUAV {s}: max |e| {before:.3g} m before the kill, {during:.3g} m without UAV {victim}")
-        assert during <= LOSS_GROWTH_LIMIT * before + 1.0, (s, before, during)
-    # The restarted one says it is valid again and converges.
+        print(f"\nUAV {s}: max |e| {before_kill[s]:.3g} m in the 2 s before the kill, "
+              f"{during:.3g} m without UAV {victim}")
+        assert during <= LOSS_GROWTH_LIMIT * before_kill[s] + 1.0, (s, before_kill[s], during)
+    # The restarted one says it rejoined, is valid again, starts where it is and comes back.
+    assert rejoin_text is not None, "the restarted firmware did not report its rejoin"
     v = end.valid[victim][len(mid.t_us[victim]):]
     assert v[-100:].all(), "the restarted firmware does not publish valid neighbour states"
     assert np.isfinite(end.e_m[victim]).all()
+    from tools.fly import load_record
+
+    rec = load_record(flight.folder)
+    i = rec.sysids.index(victim)
+    t_back_us = int(end.t_us[victim][len(mid.t_us[victim])])
+    k = int(np.searchsorted(rec.time_usec, t_back_us))
+    assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
+    f = rec.fields
+    pos = [rec.truth[k, i, f.index(n)] for n in ("x_m", "y_m", "z_m")]
+    nearest = _nearest_path_distance_m(sc, i, t_back_us * 1e-6, pos, rec.theta_rad[k, i])
+    placed = float(np.linalg.norm(rec.e_fw_m[k, i]))
     e_new = np.abs(end.e_m[victim][len(mid.t_us[victim]):]).max(axis=1)
-    first, last = e_new[:250].max(), e_new[-250:].max()
-    print(f"UAV {victim} after restart: max |e| {first:.3g} m in its first 0.5 s, "
-          f"{last:.3g} m in its last 0.5 s")
-    assert last < first, "the restarted vehicle is not converging back into the formation"
+    per_s = [e_new[j:j + ticks_per_s].max() for j in range(0, len(e_new), ticks_per_s)]
+    last_2s = e_new[-2 * ticks_per_s:].max()
+    t_end = end.t_us[victim][-1]
+    others_2s = max(np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000) & (end.t_us[s] <= t_end)]).max()
+                    for s in others)
+    print(f"UAV {victim} back at t = {t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
+          f"tick, nearest point of its path {nearest:.2f} m; max |e| per second "
+          + ", ".join(f"{x:.3g}" for x in per_s) + f" m; over the last 2 s {last_2s:.3g} m, the "
+          f"others {others_2s:.3g} m")
+    assert abs(placed - nearest) <= PLACEMENT_TOL_M, (
+        f"the restarted firmware's first error {placed:.1f} m is not its distance to the path "
+        f"{nearest:.1f} m: its virtual target was not placed where it is")
+    assert last_2s <= REJOIN_LIMIT * others_2s, (
+        f"the restarted vehicle is {last_2s:.3g} m off over its last 2 s, more than "
+        f"{REJOIN_LIMIT:g} × the others' {others_2s:.3g} m")
     for s, (rc, how) in stopped.items():
         assert how in ("exited", "sigint"), f"firmware {s} needed {how}"
 

@@ -146,6 +146,35 @@ def test_a_silent_vehicle_is_reported_and_its_command_held(procs, tmp_path):
     assert "vehicle 3 did not answer within 300 ms" in sim.stderr()
 
 
+def test_a_silent_vehicle_holds_its_command_or_goes_to_trim(procs, tmp_path):
+    """Every vehicle is flown off trim (elevator −0.2 where the J3Cub trims near 0); vehicle 3
+    goes silent at 0.5 s. With "hold" it keeps flying the off-trim command like the others; with
+    "trim" its command goes to the trim at the timeout (0.8 s), and by the end its climb angle
+    has left theirs. Measured 2026-12-13: |γ3 − γ1| at 4 s 0.019 rad (hold, the vehicles'
+    different winds), 0.149 rad (trim)."""
+    gap_rad = {}
+    for action in ("hold", "trim"):
+        folder = tmp_path / action
+        folder.mkdir()
+        truth = folder / "truth.npz"
+        sim, ports, summary = _sim(procs, folder, "--duration-s", "4", "--truth", str(truth),
+                                   "--param", "sitl.vehicle_timeout_ms=300",
+                                   "--param", f"sitl.on_timeout={action}")
+        _responder(procs, ports, "--elevator", "-0.2", "--silent-sysid", "3",
+                   "--silent-from-s", "0.5")
+        assert _finish(sim) == 0, sim.describe()
+        v = json.loads(summary.read_text())["counters"]["vehicles"]
+        assert v["3"]["timeouts"] == 1 and v["1"]["timeouts"] == 0
+        said = {"hold": "holding its last command", "trim": "its command set to trim"}[action]
+        assert "vehicle 3 did not answer within 300 ms" in sim.stderr() and said in sim.stderr()
+        with np.load(truth) as z:
+            fields = [str(f) for f in z["fields"]]
+            gamma = z["state"][-1, :, fields.index("gamma_rad")]
+        gap_rad[action] = abs(float(gamma[2] - gamma[0]))
+        print(f"\n{action}: γ at 4 s UAV1 {gamma[0]:.3f}, UAV3 {gamma[2]:.3f} rad")
+    assert gap_rad["trim"] > 4.0 * gap_rad["hold"], gap_rad
+
+
 def test_a_silent_vehicle_stops_the_flight_when_asked(procs, tmp_path):
     sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "5",
                                "--param", "sitl.vehicle_timeout_ms=300",

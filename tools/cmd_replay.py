@@ -1,7 +1,7 @@
 """`formation replay LOG.tlog`: re-execute a logged flight through a fresh firmware, or play it back.
 
-    formation replay LOG.tlog [--sysid N] [--param NAME=VALUE …] [--scenario FILE]
-    formation replay LOG.tlog --to URL [--speed X] [--seconds S]
+    formation replay LOG.tlog [--sysid N] [--param NAME=VALUE …] [--scenario FILE] [--no-progress]
+    formation replay LOG.tlog --to URL [--speed X] [--seconds S] [--no-progress]
 
 Re-execution (default): the simulator-to-firmware messages of one vehicle are fed, in order and
 on the log's clock, to a fresh firmware with the logged parameters (the run folder's scenario and
@@ -15,10 +15,14 @@ what the firmware received, in the order and at the time it did.
 Playback (--to): the log's messages go to a ground station at X times real time, with their
 original spacing. A damaged log is replayed as far as it can be, then one line names the byte
 offset and the reason (exit 1).
+
+Both show a progress bar on stderr (log messages done of the log's; `--no-progress`: none); what
+goes to stdout is the same either way.
 """
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from tools.errors import UserError
 
@@ -40,7 +44,30 @@ def add_parser(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, metavar="S",
                    help="playback: only the first S seconds of the log")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+class _Bar:
+    """A tqdm bar on stderr fed with absolute counts (`progress(done, total)` of tools.replay);
+    it clears itself when closed, so stderr keeps only the result lines."""
+
+    def __init__(self, desc: str) -> None:
+        self.desc = desc
+        self.bar = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="msg", unit_scale=True, file=sys.stderr,
+                            dynamic_ncols=True, leave=False, desc=self.desc)
+        if done > self.bar.n:
+            self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run(args) -> int:
@@ -49,6 +76,11 @@ def run(args) -> int:
 
     if not (args.speed > 0 and args.speed < 1e6):
         raise UserError(f"--speed {args.speed}: expected a positive number")
+    if args.to is not None and args.scenario is not None:
+        raise UserError("--scenario is for re-execution; a playback sends the log as it is")
+    # A --scenario given is checked before the log is read (seconds for a long flight's log), so a
+    # bad file is refused at once and by its own name, whatever the log holds.
+    given_sc = find_scenario(Path(args.log), args.scenario) if args.scenario is not None else None
     log = read_log(args.log)
     doc: dict = {"log": str(log.path), "records": log.records, "decoded": log.decoded,
                  "undecoded": sum(log.undecoded.values()), "log_error": log.error_line()}
@@ -56,7 +88,12 @@ def run(args) -> int:
     if args.to is not None:
         if args.param:
             raise UserError("--param is for re-execution; it cannot change a playback")
-        res = playback(log, args.to, args.speed, max_s=args.seconds)
+        bar = None if args.no_progress else _Bar(f"playback {args.speed:g}x")
+        try:
+            res = playback(log, args.to, args.speed, max_s=args.seconds, progress=bar)
+        finally:
+            if bar is not None:
+                bar.close()
         print(f"formation replay: sent {res.sent} messages spanning {res.log_span_s:.3f} s of the "
               f"log in {res.wall_s:.3f} s ({args.speed:g}x); worst lateness "
               f"{res.worst_late_s * 1e3:.1f} ms"
@@ -68,9 +105,14 @@ def run(args) -> int:
             # Nothing replayable, and the log is damaged: the damage is the one-line reason.
             raise UserError(f"{log.error_line()}; nothing to re-execute")
         sysid = pick_vehicle(log, args.sysid)
-        sc = find_scenario(log.path, args.scenario)
+        sc = given_sc if given_sc is not None else find_scenario(log.path, None)
         overrides = param_overrides(args.param)
-        rep = reexecute(log, sysid, sc, overrides=overrides)
+        bar = None if args.no_progress else _Bar(f"replay vehicle {sysid}")
+        try:
+            rep = reexecute(log, sysid, sc, overrides=overrides, progress=bar)
+        finally:
+            if bar is not None:
+                bar.close()
         print(f"formation replay: {rep.states_fed} states of vehicle {sysid} fed "
               f"({rep.timer_ticks} timer ticks, {rep.reanswers} re-answers) in {rep.wall_s:.2f} s")
         if overrides:
@@ -87,7 +129,6 @@ def run(args) -> int:
                     "overrides": overrides})
     if args.json:
         import json
-        from pathlib import Path
 
         Path(args.json).write_text(json.dumps(doc, indent=1, default=str) + "\n")
     if log.error_line():

@@ -15,8 +15,11 @@ perf counters can be read tick by tick. After S seconds of flight it prints:
 - the jitter of each tick's start against its absolute deadline (how late the wake-up was);
 - the Pixhawk fit estimate (MAC per tick, time on a 216 MHz Cortex-M7, RAM) of the reservoir.
 
-`--json` writes the same figures (to stdout, or to PATH). Exit status 1 when a deadline was
-missed (so it can gate a change), 0 otherwise, 2 on bad input.
+`--json` writes the same figures (to stdout, or to PATH). Exit status 1 when any vehicle missed
+a deadline — vehicle 1 in this process, or vehicles 2..N in theirs (from their reports) — or
+when a vehicle's figures could not be read, so it can gate a change; 0 otherwise; 2 on bad input.
+The last line names the vehicles that missed (on stderr with `--json` to stdout, which then
+holds only the JSON).
 """
 from __future__ import annotations
 
@@ -257,11 +260,70 @@ def format_report(fig: dict) -> str:
                  + ", ".join(f"{k} {v}" for k, v in fig["budget_overruns"].items()))
     for sysid, o in fig["other_vehicles"].items():
         if o:
-            lines.append(f"vehicle {sysid} (own process): misses {o['misses']}, tick p99 "
+            lines.append(f"vehicle {sysid} (own process): deadline misses "
+                         f"{_vehicle_misses(o)} (misses in all {o['misses']}), tick p99 "
                          f"{o['tick_p99_us']:.1f} max {o['tick_max_us']:.1f} us")
+        else:
+            lines.append(f"vehicle {sysid} (own process): no report (its figures are unknown)")
     lines.append("")
     lines.extend(fig["pixhawk_fit"]["lines"])
+    lines.append(verdict_line(fig))
     return "\n".join(lines)
+
+
+def _vehicle_misses(o: dict | None) -> int | None:
+    """A firmware process's deadline misses from its report: the scheduler's count, the same
+    figure as the measured vehicle's (`misses` adds ticks whose compute exceeded the tick)."""
+    if not o:
+        return None
+    n = o.get("deadline_misses")
+    if n is None:
+        n = o.get("misses")  # a report without the split: its total is the upper bound
+    return n if isinstance(n, int) else None
+
+
+def deadline_gate(fig: dict) -> tuple[list[int], list[int]]:
+    """(vehicles that missed a deadline, vehicles whose figures are missing), each sorted.
+
+    Vehicle 1 is measured in this process (`deadline_misses`); vehicles 2..N in their own, whose
+    reports are in `other_vehicles` (None when a report could not be read)."""
+    missed, unknown = [], []
+    if fig["deadline_misses"] > 0:
+        missed.append(int(fig["measured_vehicle"]))
+    for sysid, o in fig["other_vehicles"].items():
+        n = _vehicle_misses(o)
+        if n is None:
+            unknown.append(int(sysid))
+        elif n > 0:
+            missed.append(int(sysid))
+    return sorted(missed), sorted(unknown)
+
+
+def exit_status(fig: dict) -> int:
+    """1 when any vehicle missed a deadline or its figures are missing (the gate cannot vouch
+    for a vehicle it did not hear from), else 0."""
+    missed, unknown = deadline_gate(fig)
+    return 1 if missed or unknown else 0
+
+
+def verdict_line(fig: dict) -> str:
+    missed, unknown = deadline_gate(fig)
+    n = 1 + len(fig["other_vehicles"])
+
+    def names(ids: list[int]) -> str:
+        return ("vehicle " if len(ids) == 1 else "vehicles ") + ", ".join(map(str, ids))
+
+    if not missed and not unknown:
+        return f"formation timing: no deadline missed by any of the {n} vehicles (exit 0)"
+    parts = []
+    if missed:
+        counts = {int(fig["measured_vehicle"]): fig["deadline_misses"],
+                  **{int(k): _vehicle_misses(o) for k, o in fig["other_vehicles"].items()}}
+        parts.append("deadline missed by "
+                     + ", ".join(f"vehicle {s} ({counts[s]} misses)" for s in missed))
+    if unknown:
+        parts.append(f"no figures from {names(unknown)} (report not read)")
+    return "formation timing: " + "; ".join(parts) + " (exit 1)"
 
 
 def run(args) -> int:
@@ -293,10 +355,13 @@ def run(args) -> int:
         with tempfile.TemporaryDirectory(prefix="formation-timing-") as tmp:
             fig = measure(sc, args.seconds, backend=args.backend,
                           progress=not args.no_progress, workdir=Path(tmp))
+    missed, unknown = deadline_gate(fig)
+    fig["deadline_missed_by"], fig["no_figures_from"] = missed, unknown
     if args.json == "-":
         print(json.dumps(fig, indent=1))
+        print(verdict_line(fig), file=sys.stderr)  # stdout holds only the JSON
     else:
         print(format_report(fig))
         if args.json:
             Path(args.json).write_text(json.dumps(fig, indent=1) + "\n", encoding="utf-8")
-    return 1 if fig["deadline_misses"] > 0 else 0
+    return exit_status(fig)

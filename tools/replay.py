@@ -349,8 +349,11 @@ class ReplayReport:
 
 
 def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None = None,
-              progress=None) -> ReplayReport:
-    """Feed vehicle `sysid`'s logged inputs to a fresh firmware and compare the outputs."""
+              progress=None, progress_every: int = 500) -> ReplayReport:
+    """Feed vehicle `sysid`'s logged inputs to a fresh firmware and compare the outputs.
+
+    `progress(done, total)`, if given, is called with the number of log entries processed so far
+    and the log's entry count, every `progress_every` entries and once at the end."""
     from firmware_py.runtime.clock import FakeClock
     from firmware_py.runtime.mav_port import MavPort
     from firmware_py.runtime.vehicle import VehicleLoop
@@ -389,8 +392,12 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
         answered_last = False
         loop.tick(loop.rx_state.time_usec)
 
+    n_entries = len(log.entries)
     try:
         for n_entry, (ts, msg) in enumerate(log.entries):
+            # At the top, so that outputs (which `continue` below) are counted as done too.
+            if progress is not None and n_entry % progress_every == 0:
+                progress(n_entry, n_entries)
             mid = msg.get_msgId()
             src, comp = msg.get_srcSystem(), msg.get_srcComponent()
             if src == sysid and comp != SIM_COMPID:  # an output of the logged firmware
@@ -427,10 +434,10 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
             loop.poll()
             if loop.have_new_state:
                 tick_due = True
-            if progress is not None and n_entry % 2000 == 0:
-                progress(n_entry)
         if tick_due:
             state_tick()  # the log ends after a state: its answer is the replay's extra one
+        if progress is not None:
+            progress(n_entries, n_entries)
     finally:
         link.close()
     rep.wall_s = time.perf_counter() - wall0
@@ -515,8 +522,13 @@ class PlaybackResult:
 
 
 def playback(log: LogContents, url: str, speed: float, *, sysid: int = 255,
-             max_s: float | None = None, sleep=time.sleep, clock=time.monotonic) -> PlaybackResult:
-    """Send the log's frames to `url` at `speed` times their logged spacing."""
+             max_s: float | None = None, sleep=time.sleep, clock=time.monotonic,
+             progress=None, progress_every_s: float = 0.1) -> PlaybackResult:
+    """Send the log's frames to `url` at `speed` times their logged spacing.
+
+    `progress(sent, total)`, if given, is called with the frames sent so far and the number that
+    will be sent (those within `max_s`), at most every `progress_every_s` of wall time (the clock
+    is read for each frame anyway) and once at the end: a sparse log at 1x still moves the bar."""
     from mavlink_bridge import open_link
 
     if not (speed > 0 and math.isfinite(speed)):
@@ -526,16 +538,26 @@ def playback(log: LogContents, url: str, speed: float, *, sysid: int = 255,
     if not frames:
         return res
     t0_log = frames[0][0]
+    if max_s is not None:
+        # The loop below stops at the first frame past max_s: the same cut, counted up front.
+        frames = frames[:next((k for k, (ts, _, _) in enumerate(frames)
+                               if max(0.0, (ts - t0_log) * 1e-6) > max_s), len(frames))]
+    total = len(frames)
     with open_link(url, sysid=sysid, compid=190) as link:
+        if progress is not None:
+            progress(0, total)  # before the clock starts: making the bar takes milliseconds
         t0 = clock()
+        last_progress = t0
         for ts, frame, msgid in frames:
             rel = (ts - t0_log) * 1e-6
             if rel < 0:
                 rel = 0.0  # a clock step backwards in the log: send at once, keep the order
-            if max_s is not None and rel > max_s:
-                break
             due = t0 + rel / speed
-            wait = due - clock()
+            now = clock()
+            wait = due - now
+            if progress is not None and now - last_progress >= progress_every_s:
+                progress(res.sent, total)  # before the sleep: the bar moves while waiting too
+                last_progress = now
             if wait > 0:
                 sleep(wait)
             else:
@@ -544,4 +566,6 @@ def playback(log: LogContents, url: str, speed: float, *, sysid: int = 255,
             res.sent += 1
             res.log_span_s = rel
         res.wall_s = clock() - t0
+        if progress is not None:
+            progress(res.sent, total)
     return res

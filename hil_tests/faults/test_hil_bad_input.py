@@ -8,7 +8,9 @@ Expectations:
 - a GCS's bad requests get the answer a GCS expects: PARAM_SET out of range or of the wrong type
   → PARAM_VALUE with the old value; COMMAND_LONG with an unknown id → COMMAND_ACK UNSUPPORTED;
   refused (e.g. a bad controller index) → COMMAND_ACK DENIED; each counted;
-- a bad file → one line on stderr naming it, a non-zero exit, no traceback.
+- a bad file → one line on stderr naming it, a non-zero exit, no traceback, nothing left
+  running; a malformed scenario, to every subcommand that takes one (by option or
+  positionally) → exit 2.
 """
 from __future__ import annotations
 
@@ -168,43 +170,92 @@ def _has_option(sub, option: str) -> bool:
     return any(option in a.option_strings for a in sub._actions)
 
 
-def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str]]]:
-    """(label, argv) pairs that feed `command` each malformed file it reads."""
-    scen = _bad_scenarios(tmp)
+def _scenario_action(sub):
+    """The argparse action through which a subcommand takes a scenario (`--scenario FILE` or a
+    positional SCENARIO), or None when it takes none."""
+    return next((a for a in sub._actions if a.dest == "scenario"), None)
+
+
+# What each subcommand that takes a scenario is given besides it: what it needs to get as far as
+# loading the scenario ("{log}": a well-formed .tlog). A new subcommand that takes a scenario and
+# is not here fails the test, so none escapes the malformed files.
+_SCENARIO_ARGS: dict[str, list[str]] = {
+    "fly": ["--no-progress"],
+    "sim": ["--base-port", "0"],
+    "firmware": ["--sysid", "1", "--sim", "udpout:127.0.0.1:9"],
+    "replay": ["{log}", "--no-progress"],
+    "timing": ["--seconds", "1", "--no-progress"],
+    "reproduce": ["--no-plots", "--no-progress", "--out", "{tmp}/o"],
+}
+
+
+def _scenario_argvs(command: str, tmp: Path) -> list[tuple[str, list[str], Path]]:
+    """(label, argv, bad file) for every malformed scenario file, given the way `command` takes
+    a scenario (by option or positionally); [] when it takes none."""
     sub = _subparser(command)
-    if command == "fly":
-        return [(k, ["fly", str(p)]) for k, p in scen.items()]
-    if command == "sim":
-        return [(k, ["sim", "--scenario", str(p), "--base-port", "0"]) for k, p in scen.items()]
-    if command == "firmware":
-        return [(k, ["firmware", "--sysid", "1", "--scenario", str(p),
-                     "--sim", "udpout:127.0.0.1:9"]) for k, p in scen.items()]
-    if command == "reproduce":
-        return [(k, ["reproduce", str(p), "--no-plots", "--no-progress", "--out", str(tmp / "o")])
-                for k, p in scen.items()]
+    action = _scenario_action(sub)
+    if action is None:
+        return []
+    assert command in _SCENARIO_ARGS, (
+        f"`formation {command}` takes a scenario: add its arguments to _SCENARIO_ARGS")
+    log = tmp / "good.tlog"
+    log.write_bytes(_tlog_bytes())
+    extra = [a.format(log=log, tmp=tmp) for a in _SCENARIO_ARGS[command]]
+    out = []
+    for label, path in _bad_scenarios(tmp).items():
+        if action.option_strings:
+            argv = [command, *extra, action.option_strings[-1], str(path)]
+        else:
+            argv = [command, str(path), *extra]
+        out.append((f"scenario {label}", argv, path))
+    return out
+
+
+def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str], Path | None]]:
+    """(label, argv, bad scenario file or None) for each malformed file `command` reads: every
+    malformed scenario (if it takes one) first, then its other inputs."""
+    cases = _scenario_argvs(command, tmp)
+    if command in ("fly", "sim", "firmware", "reproduce"):
+        return cases  # a scenario is the only file they read
     if command == "timing":
-        cases = []
-        if _has_option(sub, "--scenario"):
-            cases += [(k, ["timing", "--scenario", str(p), "--seconds", "1"])
-                      for k, p in scen.items()]
-        cases += [("zero_vehicles", ["timing", "--vehicles", "0", "--seconds", "1"]),
-                  ("negative_seconds", ["timing", "--seconds", "-1"]),
-                  ("zero_reservoir", ["timing", "--reservoir", "0", "--seconds", "1"])]
-        return cases
+        return cases + [
+            ("zero_vehicles", ["timing", "--vehicles", "0", "--seconds", "1"], None),
+            ("negative_seconds", ["timing", "--seconds", "-1"], None),
+            ("zero_reservoir", ["timing", "--reservoir", "0", "--seconds", "1"], None)]
     if command == "replay":
-        return [(k, ["replay", str(p)]) for k, p in _bad_logs(tmp).items()]
+        return cases + [(k, ["replay", str(p), "--no-progress"], None)
+                        for k, p in _bad_logs(tmp).items()]
     if command == "report":
-        return [(k, ["report", str(p)]) for k, p in _bad_run_folders(tmp).items()]
+        return [(k, ["report", str(p)], None) for k, p in _bad_run_folders(tmp).items()]
     if command == "compare":
         runs = _bad_run_folders(tmp)
-        return [(k, ["compare", str(p), str(p)]) for k, p in runs.items()]
+        return [(k, ["compare", str(p), str(p)], None) for k, p in runs.items()]
     if command == "campaign":
-        return [(k, ["campaign", str(p), "--dry-run", "--no-progress", "--out", str(tmp / "c")])
-                for k, p in _bad_campaign_specs(tmp, scen["out_of_range"]).items()]
+        return [(k, ["campaign", str(p), "--dry-run", "--no-progress", "--out", str(tmp / "c")],
+                 None)
+                for k, p in _bad_campaign_specs(tmp, _bad_scenarios(tmp)["out_of_range"]).items()]
     if command == "campaign-report":
-        return [(k, ["campaign-report", str(p), "--no-plots"])
+        return [(k, ["campaign-report", str(p), "--no-plots"], None)
                 for k, p in _bad_campaign_dirs(tmp).items()]
     raise AssertionError(f"no bad-input cases for `formation {command}`: add them here")
+
+
+def _running_with(marker: str) -> list[str]:
+    """Processes (other than this one) whose environment holds `marker`: what a command started
+    and left running (a child inherits the environment, whatever its own argv)."""
+    needle = f"FORMATION_BAD_INPUT_RUN={marker}".encode()
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            if needle in env.split(b"\0"):
+                argv = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+                found.append(f"{d.name}: {argv!r}")
+        except OSError:
+            continue  # gone meanwhile, or not ours to read
+    return found
 
 
 def _all_commands() -> list[str]:
@@ -220,7 +271,8 @@ def _need_command(command: str) -> None:
         pytest.xfail(f"dependency not there yet: {SUBCOMMANDS[command]} (`formation {command}`)")
 
 
-def _check_one_line(command: str, label: str, rc: int, out: str, err: str) -> None:
+def _check_one_line(command: str, label: str, rc: int, out: str, err: str,
+                    scenario: Path | None = None) -> None:
     where = f"`formation {command}` with {label}"
     assert rc != 0, f"{where}: exit status 0 (stderr: {err!r})"
     assert "Traceback" not in err and "Traceback" not in out, f"{where}: traceback\n{err}"
@@ -228,16 +280,25 @@ def _check_one_line(command: str, label: str, rc: int, out: str, err: str) -> No
     ours = [ln for ln in lines if ln.startswith(f"formation {command}:")]
     assert len(ours) == 1, f"{where}: expected one error line, got stderr {lines!r}"
     assert len(ours[0]) < 400, f"{where}: the error line is not short: {ours[0]!r}"
+    if scenario is not None:
+        # A malformed scenario is bad input (exit 2), refused by its own name: not some other
+        # error met before the scenario was read.
+        assert rc == 2, f"{where}: exit status {rc}, expected 2 ({ours[0]!r})"
+        assert len(lines) == 1, f"{where}: more than the error line on stderr: {lines!r}"
+        assert scenario.name in ours[0], f"{where}: the line does not name the file: {ours[0]!r}"
 
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("command", _all_commands())
-def test_every_subcommand_refuses_malformed_files_with_one_line(command, tmp_path):
-    """In process (fast): every malformed file gives exit 2 and one `formation CMD: …` line."""
+def test_every_subcommand_refuses_malformed_files_with_one_line(command, tmp_path, monkeypatch):
+    """In process (fast): every malformed file gives one `formation CMD: …` line (a malformed
+    scenario: exit 2, naming it), no traceback, and nothing left running."""
     _need_command(command)
     from tools import cli
 
-    for label, argv in _bad_argvs(command, tmp_path):
+    marker = f"{os.getpid()}-{command}-{time.monotonic_ns()}"
+    monkeypatch.setenv("FORMATION_BAD_INPUT_RUN", marker)  # inherited by anything it starts
+    for label, argv, scenario in _bad_argvs(command, tmp_path):
         out, err = io.StringIO(), io.StringIO()
         cwd = os.getcwd()
         os.chdir(tmp_path)  # whatever it writes lands in the test's folder
@@ -251,22 +312,45 @@ def test_every_subcommand_refuses_malformed_files_with_one_line(command, tmp_pat
                         err.write(f"formation {command}: (argparse) {err.getvalue()[-200:]}\n")
         finally:
             os.chdir(cwd)
+        assert not _running_with(marker), f"{label}: left running: {_running_with(marker)}"
         text = err.getvalue()
-        if "(argparse)" in text:
+        if "(argparse)" in text and scenario is None:
             # argparse's own refusal (usage + error) is the standard answer to a bad argument.
             assert rc == 2 and "Traceback" not in text, (label, text)
             continue
-        _check_one_line(command, label, rc, out.getvalue(), text)
+        _check_one_line(command, label, rc, out.getvalue(), text, scenario)
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("command", _all_commands())
-def test_every_subcommand_as_a_process_fails_cleanly_on_a_bad_file(command, tmp_path):
-    """As a real process: the first two malformed inputs of each command, exit code and stderr."""
+def test_every_subcommand_as_a_process_fails_cleanly_on_a_bad_file(command, tmp_path, monkeypatch):
+    """As a real process: every malformed scenario (they are refused before anything starts,
+    ~0.2 s each) and the first two other malformed inputs of each command; exit code, stderr, and
+    no process of it left running."""
     _need_command(command)
-    for label, argv in _bad_argvs(command, tmp_path)[:2]:
+    cases = _bad_argvs(command, tmp_path)
+    picked = [c for c in cases if c[2] is not None] + [c for c in cases if c[2] is None][:2]
+    for label, argv, scenario in picked:
+        marker = f"{os.getpid()}-{command}-{label}-{time.monotonic_ns()}"
+        monkeypatch.setenv("FORMATION_BAD_INPUT_RUN", marker)
         proc = run_formation(argv, timeout_s=120, cwd=tmp_path)
-        _check_one_line(command, label, proc.returncode, proc.stdout, proc.stderr)
+        _check_one_line(command, label, proc.returncode, proc.stdout, proc.stderr, scenario)
+        assert not _running_with(marker), f"{label}: left running: {_running_with(marker)}"
+
+
+def test_every_subcommand_that_takes_a_scenario_gets_every_malformed_one(tmp_path) -> None:
+    """The cases above cover, for each subcommand with a scenario (option or positional), every
+    malformed scenario file: `timing` (positional) and `replay --scenario` included."""
+    takes = [c for c in _all_commands() if _subparser(c) is not None
+             and _scenario_action(_subparser(c)) is not None]
+    assert {"fly", "sim", "firmware", "replay", "timing", "reproduce"} <= set(takes), takes
+    n_bad = len(_bad_scenarios(tmp_path))
+    for command in takes:
+        (tmp_path / command).mkdir()
+        cases = [c for c in _bad_argvs(command, tmp_path / command) if c[2] is not None]
+        assert len(cases) == n_bad, (command, [c[0] for c in cases])
+        for _, argv, path in cases:
+            assert str(path) in argv
 
 
 # ------------------------------------------------------------------------------------------

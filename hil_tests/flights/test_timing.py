@@ -43,9 +43,70 @@ def test_every_figure_is_there(timing) -> None:
     assert fig["vehicles"] == 3 and set(fig["other_vehicles"]) == {"2", "3"}
 
 
-def test_exit_status_gates_on_deadline_misses(timing) -> None:
+def test_exit_status_gates_on_every_vehicles_deadline_misses(timing) -> None:
+    """Every vehicle's misses count: vehicle 1's (in process) and those in 2..N's own reports."""
     cp, fig = timing
-    assert cp.returncode == (1 if fig["deadline_misses"] > 0 else 0)
+    per_vehicle = {fig["measured_vehicle"]: fig["deadline_misses"]}
+    for sysid, o in fig["other_vehicles"].items():
+        assert o is not None, f"no report from vehicle {sysid}'s process"
+        per_vehicle[int(sysid)] = o["deadline_misses"]
+    missed = sorted(s for s, n in per_vehicle.items() if n > 0)
+    assert fig["deadline_missed_by"] == missed and fig["no_figures_from"] == []
+    assert cp.returncode == (1 if missed else 0), (per_vehicle, cp.stderr)
+    last = cp.stderr.strip().splitlines()[-1]  # with --json to stdout the verdict is on stderr
+    if missed:
+        assert "deadline missed by" in last and "(exit 1)" in last, last
+        for s in missed:
+            assert f"vehicle {s} ({per_vehicle[s]} misses)" in last, last
+    else:
+        assert last == f"formation timing: no deadline missed by any of the {len(per_vehicle)} " \
+                       "vehicles (exit 0)", last
+
+
+def _figures(v1: int, others: dict) -> dict:
+    """The part of `formation timing`'s figures the exit status is decided from."""
+    return {"deadline_misses": v1, "measured_vehicle": 1,
+            "other_vehicles": {k: (None if n is None else {"misses": n + 7, "deadline_misses": n})
+                               for k, n in others.items()}}
+
+
+@pytest.mark.parametrize("v1, others, status, says", [
+    # Only vehicle 2 (its own process) missed: the run must fail, and say which vehicle.
+    (0, {"2": 4, "3": 0}, 1, "deadline missed by vehicle 2 (4 misses) (exit 1)"),
+    (0, {"2": 0, "3": 1}, 1, "deadline missed by vehicle 3 (1 misses) (exit 1)"),
+    (2, {"2": 0, "3": 0}, 1, "deadline missed by vehicle 1 (2 misses) (exit 1)"),
+    (1, {"2": 3, "3": 0}, 1, "deadline missed by vehicle 1 (1 misses), vehicle 2 (3 misses)"),
+    # A vehicle whose report could not be read: the gate cannot vouch for it.
+    (0, {"2": None, "3": 0}, 1, "no figures from vehicle 2 (report not read) (exit 1)"),
+    # `misses` (deadline + compute) is not the deadline count: 0 deadline misses passes.
+    (0, {"2": 0, "3": 0}, 0, "no deadline missed by any of the 3 vehicles (exit 0)"),
+])
+def test_exit_status_counts_every_vehicle(v1, others, status, says) -> None:
+    from tools.cmd_timing import deadline_gate, exit_status, verdict_line
+
+    fig = _figures(v1, others)
+    assert exit_status(fig) == status
+    assert says in verdict_line(fig)
+    missed, unknown = deadline_gate(fig)
+    assert missed == sorted([1] * (v1 > 0) + [int(k) for k, n in others.items() if n])
+    assert unknown == [int(k) for k, n in others.items() if n is None]
+
+
+def test_report_ends_with_the_vehicles_that_missed(timing) -> None:
+    """The text report of real figures, with vehicle 2's report saying it missed: last line."""
+    from tools.cmd_timing import exit_status, format_report
+
+    _, fig = timing
+    fig = json.loads(json.dumps(fig))
+    fig["deadline_misses"] = 0
+    for o in fig["other_vehicles"].values():
+        o["deadline_misses"] = 0
+    fig["other_vehicles"]["2"]["deadline_misses"] = 5
+    text = format_report(fig)
+    assert text.splitlines()[-1] == ("formation timing: deadline missed by vehicle 2 (5 misses) "
+                                     "(exit 1)")
+    assert "vehicle 2 (own process): deadline misses 5" in text
+    assert exit_status(fig) == 1
 
 
 def test_bad_arguments_are_one_line() -> None:

@@ -119,8 +119,8 @@ def test_truncated_log_replays_its_part_then_names_the_offset(flown, tmp_path) -
     cut_record = offs[len(offs) * 2 // 3]
     bad = tmp_path / "truncated.tlog"
     bad.write_bytes(src[:cut_record + 11])  # the timestamp and 3 bytes of the frame
-    cp = run_formation(["replay", str(bad), "--scenario", str(flown / "scenario.toml")],
-                       timeout_s=120)
+    cp = run_formation(["replay", str(bad), "--scenario", str(flown / "scenario.toml"),
+                        "--no-progress"], timeout_s=120)
     assert cp.returncode == 1
     line = one_line_error(cp)
     assert f"truncated record at byte {cut_record}" in line
@@ -138,8 +138,8 @@ def test_log_corrupt_in_the_middle_is_replayed_around_the_damage(flown, tmp_path
     src[start:start + 200] = b"\x55" * 200  # one stretch of garbage over a few records
     bad = tmp_path / "corrupt.tlog"
     bad.write_bytes(bytes(src))
-    cp = run_formation(["replay", str(bad), "--scenario", str(flown / "scenario.toml")],
-                       timeout_s=120)
+    cp = run_formation(["replay", str(bad), "--scenario", str(flown / "scenario.toml"),
+                        "--no-progress"], timeout_s=120)
     assert cp.returncode == 1
     line = one_line_error(cp)
     assert f"at byte {start}: corrupt" in line
@@ -242,3 +242,79 @@ def test_replay_reproduces_a_retransmitted_state_and_its_re_answer(flown, tmp_pa
     assert cp.returncode == 0, cp.stdout + cp.stderr
     assert "reproduced exactly" in cp.stdout
     assert "1 re-answers" in cp.stdout
+
+
+# ----------------------------------------------------------------------------------------------
+# the progress bar (stderr only) and --no-progress
+# ----------------------------------------------------------------------------------------------
+
+def _without_wall_times(stdout: str) -> str:
+    """stdout with the wall-clock figures (which differ between any two runs) masked."""
+    import re
+
+    out = re.sub(r"in \d+\.\d+ s", "in _ s", stdout)
+    return re.sub(r"worst lateness \d+\.\d+ ms", "worst lateness _ ms", out)
+
+
+def test_replay_has_a_no_progress_option() -> None:
+    from hil_tests.faults.test_hil_bad_input import _has_option, _subparser
+
+    assert _has_option(_subparser("replay"), "--no-progress")
+
+
+def test_reexecution_progress_bar_is_on_stderr_only(flown) -> None:
+    log = str(flown / "firmware1_sim.tlog")
+    with_bar = run_formation(["replay", log], timeout_s=120)
+    without = run_formation(["replay", log, "--no-progress"], timeout_s=120)
+    assert with_bar.returncode == 0 and without.returncode == 0, with_bar.stderr + without.stderr
+    assert "Traceback" not in with_bar.stderr
+    assert "replay vehicle 1:" in with_bar.stderr and "%|" in with_bar.stderr, with_bar.stderr
+    assert without.stderr == ""  # no bar, nothing else either
+    assert "reproduced exactly" in without.stdout
+    assert _without_wall_times(with_bar.stdout) == _without_wall_times(without.stdout)
+
+
+def test_playback_progress_bar_is_on_stderr_only(flown) -> None:
+    log = str(flown / "firmware1_sim.tlog")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:  # bound, so sends are accepted
+        rx.bind(("127.0.0.1", 0))
+        url = f"udpout:127.0.0.1:{rx.getsockname()[1]}"
+        runs = [run_formation(["replay", log, "--to", url, "--speed", "8", *extra], timeout_s=60)
+                for extra in ([], ["--no-progress"])]
+    with_bar, without = runs
+    assert with_bar.returncode == 0 and without.returncode == 0, with_bar.stderr + without.stderr
+    assert "playback 8x:" in with_bar.stderr and "%|" in with_bar.stderr, with_bar.stderr
+    assert without.stderr == ""
+    assert "formation replay: sent" in without.stdout
+    assert _without_wall_times(with_bar.stdout) == _without_wall_times(without.stdout)
+
+
+def test_progress_callbacks_count_the_whole_log(flown) -> None:
+    from tools.replay import find_scenario, playback, read_log, reexecute
+
+    log = read_log(flown / "firmware1_sim.tlog")
+    calls: list[tuple[int, int]] = []
+    rep = reexecute(log, 1, find_scenario(log.path, None),
+                    progress=lambda d, t: calls.append((d, t)), progress_every=100)
+    assert rep.exact
+    assert calls[-1] == (len(log.entries), len(log.entries))
+    assert len(calls) >= len(log.entries) // 100  # called along the way, not only at the end
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+    # Playback of the first half second at 4x: the total is what --seconds lets through.
+    t0 = log.entries[0][0]
+    n_half = sum(1 for ts, _, _ in log.all_frames() if (ts - t0) * 1e-6 <= 0.5)
+    seen: list[tuple[int, int]] = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        res = playback(log, f"udpout:127.0.0.1:{rx.getsockname()[1]}", 4.0, max_s=0.5,
+                       progress=lambda d, t: seen.append((d, t)), progress_every_s=0.02)
+    assert res.sent == n_half < len(list(log.all_frames()))
+    assert seen[0] == (0, n_half) and seen[-1] == (n_half, n_half)
+    assert len(seen) > 2  # moved while it played (0.125 s of wall time, every 20 ms)
+
+
+def test_scenario_is_refused_for_a_playback(flown) -> None:
+    cp = run_formation(["replay", str(flown / "firmware1_sim.tlog"), "--to", "udpout:127.0.0.1:9",
+                        "--scenario", str(flown / "scenario.toml")], timeout_s=60)
+    assert cp.returncode == 2
+    assert "--scenario is for re-execution" in one_line_error(cp)

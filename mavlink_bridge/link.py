@@ -715,7 +715,7 @@ class Link:
                     c.seq_gaps_forwarded += gap
         self._last_seq[key] = seq
         if msgid in FAST_UNPACK and self.fast_rx and self._key is None:
-            self._fast_frame(buf, i, nxt, hdr, plen, msgid, seq, sysid, compid, incompat)
+            self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
             return nxt
         try:
             msg = decode_frame(frame, hdr, plen, msgid, seq, sysid, compid,
@@ -734,7 +734,7 @@ class Link:
         self._typed(msg, msgid, sysid)
         return nxt
 
-    def _fast_frame(self, buf, i, nxt, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
+    def _fast_frame(self, buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
         """The per-tick messages (FAST_UNPACK): one precompiled unpack of the payload (its trimmed
         zeros put back) into the sender's struct, with codec's tuple checks, and a FastMessage
         for the handler instead of a pymavlink object. Same counters and results as `_typed`."""
@@ -742,9 +742,10 @@ class Link:
         p0 = i + hdr
         if plen >= size:
             t = unpack_from(buf, p0)
-        else:  # MAVLink 2 trims trailing zero bytes: pad them back
-            t = unpack(bytes(buf[p0:p0 + plen]) + ZERO_PAD[size - plen])
-        frame = buf[i:nxt]
+        else:  # MAVLink 2 trims trailing zero bytes: pad them back (bytearray + bytes: one copy
+            # fewer per message than through bytes(); unpack reads either)
+            t = unpack(buf[p0:p0 + plen] + ZERO_PAD[size - plen])
+        # `frame` is the copy _one_frame already made (the handler's FastMessage keeps it)
         c = self.counters
         c.msgs_in += 1
         name = NAMES[msgid]
@@ -778,16 +779,18 @@ class Link:
                 a = self.actuators[sysid] = ActuatorCommand(sysid)
             reason = codec.decode_servo_t(t, a)
         else:  # DEBUG_FLOAT_ARRAY: pymavlink's name is the bytes before the first NUL, as ASCII
-            raw = t[2].split(b"\x00", 1)[0]
+            # t[2] is the 10-byte name field: "the bytes before the first NUL are NBR" is a
+            # startswith, which builds no list and no bytes per message
+            name10 = t[2]
             reason = None
-            if raw == b"NBR":
+            if name10.startswith(b"NBR\x00"):
                 mname = "NBR"
                 nb = self.neighbours.get(sysid)
                 if nb is None:
                     nb = self.neighbours[sysid] = NeighbourState(sysid)
                 reason = codec.decode_neighbour_t(t, sysid, nb)
                 obj = nb
-            elif raw == b"FORM":
+            elif name10.startswith(b"FORM\x00"):
                 mname = "FORM"
                 tl = self.telemetry.get(sysid)
                 if tl is None:
@@ -795,7 +798,7 @@ class Link:
                 reason = codec.decode_telemetry_t(t, sysid, tl)
                 obj = tl
             else:
-                mname = raw.decode("ascii", errors="replace")
+                mname = name10.split(b"\x00", 1)[0].decode("ascii", errors="replace")
         if reason is not None:
             c.dropped[reason] += 1
             return

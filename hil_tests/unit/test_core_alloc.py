@@ -1,4 +1,6 @@
-"""update() allocates no numpy array memory: 10,000 ticks at reservoir 100, a shorter run at 1000.
+"""update() allocates no numpy array memory: 10,000 ticks at reservoir 100 for each controller kind
+(proposed, backstepping, dob; the baselines' long runs are slow-marked, 1,000 ticks by default),
+a shorter run at reservoir 1000.
 
 Three detectors, each shown to catch a deliberately allocating variant:
 * live: after warm-up, no numpy data block (tracemalloc domain np.lib.tracemalloc_domain) that is
@@ -124,10 +126,34 @@ class _Grows(FormationController):
         return rc
 
 
-def test_no_numpy_allocation_10000_ticks_reservoir_100():
-    live, growth = live_and_growth(_Rig(reservoir=100), 10_000)
+def _holds_all_three(kind, n_ticks):
+    """The full criterion on one rig: no live block and zero growth over `n_ticks`, then no
+    transient block in 3 opcode-traced ticks from the state the long run reached (a branch that
+    only opens late, e.g. once the integrators or the reservoir have moved, is covered too)."""
+    rig = _Rig(reservoir=100, kind=kind)
+    live, growth = live_and_growth(rig, n_ticks)
     assert live == [], [str(b.traceback) for b in live[:3]]
     assert growth == 0
+    assert transient_sites(rig) == set()
+    assert rig.k == 20 + n_ticks + 20 + 3  # every tick ran (warm-ups, the run, the traced ticks)
+
+
+# Measured on the shared 2-core VM: 10,000 ticks take 13-16 s for "proposed" (the ESN) and
+# 1.6-3.4 s each for "backstepping" and "dob"; the three together exceed the default set's
+# budget (~15 s), so the baselines' 10,000-tick runs are slow-marked (`-m slow`) and the default
+# set runs them for 1,000 ticks (~0.35 s each) under the same three detectors.
+@pytest.mark.parametrize("kind", [
+    "proposed",
+    pytest.param("backstepping", marks=pytest.mark.slow),
+    pytest.param("dob", marks=pytest.mark.slow),
+])
+def test_no_numpy_allocation_10000_ticks_reservoir_100(kind):
+    _holds_all_three(kind, 10_000)
+
+
+@pytest.mark.parametrize("kind", ["backstepping", "dob"])
+def test_no_numpy_allocation_baselines_1000_ticks(kind):
+    _holds_all_three(kind, 1_000)
 
 
 def test_no_numpy_allocation_reservoir_1000():

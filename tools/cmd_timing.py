@@ -1,7 +1,7 @@
 """`formation timing`: run the firmware loop for real, in real time, against the simulator.
 
     formation timing [SCENARIO] [--vehicles N] [--reservoir R] [--seconds S] [--backend B]
-                     [--json [PATH]] [--no-progress]
+                     [--json [PATH]] [--out DIR | --run-dir DIR] [--no-progress]
 
 The simulator (`formation sim --realtime`) and the firmwares of vehicles 2..N run as processes;
 vehicle 1's firmware loop runs in this process, on the real monotonic clock and a real MAVLink
@@ -20,6 +20,15 @@ a deadline — vehicle 1 in this process, or vehicles 2..N in theirs (from their
 when a vehicle's figures could not be read, so it can gate a change; 0 otherwise; 2 on bad input.
 The last line names the vehicles that missed (on stderr with `--json` to stdout, which then
 holds only the JSON).
+
+It leaves a run folder `runs/<time>-timing/` (`--out DIR`: its parent; `--run-dir DIR`: exactly
+this folder), made once the arguments and the scenario are checked: timing.json (the --json
+figures), perf.txt (the printed report), status.json (`complete`, or `incomplete` with the reason
+when a process failed or the run was interrupted), and what the measurement ran on: the flown
+scenario.toml, the processes' reports (sim-summary.json, firmware-N.json) and logs/. `run
+folder: PATH` is the last line on stdout (on stderr, before the verdict, with `--json` to
+stdout). `--keep DIR` is the older name of `--run-dir DIR`: the folder it kept the logs in is now
+the run folder, which holds the logs anyway.
 """
 from __future__ import annotations
 
@@ -52,8 +61,13 @@ def add_parser(sub) -> None:
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                    help="write the figures as JSON (to stdout, or to PATH)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", default="runs", metavar="DIR",
+                   help="where run folders are created (default: runs)")
+    p.add_argument("--run-dir", default=None, metavar="DIR",
+                   help="use exactly this folder instead of a new one under --out")
     p.add_argument("--keep", metavar="DIR", default=None,
-                   help="keep the processes' logs and the scenario in DIR")
+                   help="the same as --run-dir DIR (the run folder keeps the processes' logs "
+                        "and the scenario)")
     p.set_defaults(func=run)
 
 
@@ -327,14 +341,15 @@ def verdict_line(fig: dict) -> str:
 
 
 def run(args) -> int:
-    import tempfile
-
     from firmware_py.scenario import load_scenario
+    from tools.runfolder import RunFolder, RunStatus
 
     if not (args.seconds > 0 and args.seconds <= 3600):
         raise UserError(f"--seconds {args.seconds}: expected a number of seconds in (0, 3600]")
     if args.vehicles is not None and not 1 <= args.vehicles <= 64:
         raise UserError(f"--vehicles {args.vehicles}: expected 1..64")
+    if args.keep is not None and args.run_dir is not None:
+        raise UserError("--keep DIR is another name for --run-dir DIR: give one of them")
     ov = {}
     if args.reservoir is not None:
         ov["esn.reservoir"] = args.reservoir
@@ -346,22 +361,31 @@ def run(args) -> int:
     from tools.scenario_toml import rebuild
 
     sc = rebuild(sc, {"scenario.duration_s": args.seconds + 120.0})
-    if args.keep:
-        workdir = Path(args.keep)
-        workdir.mkdir(parents=True, exist_ok=True)
+    # The run folder is the measurement's working folder: the scenario the processes flew, their
+    # reports and logs stay next to the figures (what `--keep` used to be for).
+    folder = RunFolder.open(args.run_dir if args.run_dir is not None else args.keep, "timing",
+                            args.out)
+    with RunStatus(folder, command="timing", scenario=sc.scenario.name,
+                   backend=args.backend or sc.scenario.backend, vehicles=sc.n_vehicles,
+                   reservoir=int(sc.esn.reservoir), seconds=args.seconds) as st:
         fig = measure(sc, args.seconds, backend=args.backend, progress=not args.no_progress,
-                      workdir=workdir)
-    else:
-        with tempfile.TemporaryDirectory(prefix="formation-timing-") as tmp:
-            fig = measure(sc, args.seconds, backend=args.backend,
-                          progress=not args.no_progress, workdir=Path(tmp))
-    missed, unknown = deadline_gate(fig)
-    fig["deadline_missed_by"], fig["no_figures_from"] = missed, unknown
+                      workdir=folder.path)
+        missed, unknown = deadline_gate(fig)
+        fig["deadline_missed_by"], fig["no_figures_from"] = missed, unknown
+        text = json.dumps(fig, indent=1)
+        report = format_report(fig)
+        folder.write_text("timing.json", text + "\n")
+        folder.write_text("perf.txt", report + "\n")
+        # Complete: the measurement ran its S seconds. A missed deadline is its result (the
+        # exit status), not a reason the folder lacks anything.
+        st.finish("complete", None, verdict=verdict_line(fig), exit_status=exit_status(fig))
     if args.json == "-":
-        print(json.dumps(fig, indent=1))
-        print(verdict_line(fig), file=sys.stderr)  # stdout holds only the JSON
+        print(text)
+        print(f"run folder: {folder}", file=sys.stderr)  # stdout holds only the JSON
+        print(verdict_line(fig), file=sys.stderr)
     else:
-        print(format_report(fig))
+        print(report)
         if args.json:
-            Path(args.json).write_text(json.dumps(fig, indent=1) + "\n", encoding="utf-8")
+            Path(args.json).write_text(text + "\n", encoding="utf-8")
+        print(f"run folder: {folder}")
     return exit_status(fig)

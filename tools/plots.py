@@ -7,7 +7,9 @@ folder and returns the paths it wrote:
 - `tracking_errors` (Fig. 9): e_x, e_y, e_z per UAV;
 - `control_signals` (Fig. 10): u1, u2, µ with the learned feedforward part, for one UAV;
 - `learning` (Fig. 11 and more): Γ over time, ‖Ŵ3‖, e_H and the feedforward share per UAV;
-- `comparison` (Fig. 12): one UAV's errors under the three controllers, side by side.
+- `comparison` (Fig. 12): one UAV's errors under the three controllers, side by side;
+- `replay_outputs` (not a paper figure): a re-execution's actuator outputs, logged vs new, per
+  channel (`formation replay`'s outputs.png, from the arrays of its outputs.npz).
 """
 from __future__ import annotations
 
@@ -166,3 +168,24 @@ def all_plots(results: dict, leader_path, folder: Path) -> list[Path]:
     if nonempty:
         out.append(comparison(nonempty, folder))
     return out
+
+
+def replay_outputs(series: dict, folder: Path, title: str) -> Path:
+    """Logged vs re-executed actuator outputs, one panel per channel, against the tick's time.
+
+    `series` is `tools.replay.output_series` (the arrays of outputs.npz)."""
+    names = [str(n) for n in series["channels"]]
+    fig, axs = plt.subplots(len(names), 1, figsize=(10, 1.8 * len(names)), sharex=True,
+                            squeeze=False)
+    t_lg = series["time_usec"] * 1e-6
+    t_nw = series["replayed_time_usec"] * 1e-6
+    for k, (ax, name) in enumerate(zip(axs[:, 0], names)):
+        ax.plot(t_lg, series["logged"][:, k], lw=1.6, color="0.6", label="logged")
+        # Dashed on top: where the replay reproduces the log the two lines coincide.
+        ax.plot(t_nw, series["replayed"][:, k], lw=0.9, ls="--", color="C0", label="replayed")
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=8, loc="upper right")
+    axs[-1, 0].set_xlabel("t (s, the tick each output answers)")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, folder / "outputs.png")

@@ -348,6 +348,18 @@ class ReplayReport:
                 f"{note}")
 
 
+def reexecution_scenario(scenario, sysid: int, overrides: dict | None):
+    """The scenario with the overrides applied, checked (a bad value is a one-line
+    ScenarioError), and holding vehicle `sysid`."""
+    if overrides:
+        from tools.scenario_toml import rebuild
+
+        scenario = rebuild(scenario, overrides)
+    if sysid not in [v.sysid for v in scenario.vehicles]:
+        raise UserError(f"vehicle {sysid} is not in the scenario {scenario.path}")
+    return scenario
+
+
 def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None = None,
               progress=None, progress_every: int = 500) -> ReplayReport:
     """Feed vehicle `sysid`'s logged inputs to a fresh firmware and compare the outputs.
@@ -360,12 +372,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     from mavlink_bridge import codec
     from mavlink_bridge.structs import NeighbourState
 
-    if overrides:
-        from tools.scenario_toml import rebuild
-
-        scenario = rebuild(scenario, overrides)
-    if sysid not in [v.sysid for v in scenario.vehicles]:
-        raise UserError(f"vehicle {sysid} is not in the scenario {scenario.path}")
+    scenario = reexecution_scenario(scenario, sysid, overrides)
     rep = ReplayReport(log, sysid, dict(overrides or {}), tick_us=scenario.scenario.tick_us,
                        transient_s=scenario.scenario.transient_s)
     first_ts = next((ts for ts, _ in log.entries), 0)
@@ -476,23 +483,64 @@ def nbr_metrics(samples: list, tick_us: int, transient_s: float) -> dict | None:
 
 
 def output_differences(rep: ReplayReport) -> dict:
-    """Per actuator channel: max and RMS of (new − logged) over the compared messages."""
+    """Per actuator channel, over the compared messages that answer the same tick: the logged and
+    the new outputs' mean and max |·| side by side, and max and RMS of (new − logged)."""
     out = {}
-    n = rep.compared
+    pairs = [(rep.logged[i][3], rep.replayed[i][3]) for i in range(rep.compared)
+             if rep.replayed[i][0] == rep.logged[i][0]]
+    if not pairs:
+        return out
     for k, name in enumerate(ACT_FIELDS):
-        diffs = [rep.replayed[i][3][k] - rep.logged[i][3][k] for i in range(n)
-                 if rep.replayed[i][0] == rep.logged[i][0]]
-        if diffs:
-            out[name] = {"max_abs": max(abs(d) for d in diffs),
-                         "rms": math.sqrt(sum(d * d for d in diffs) / len(diffs))}
+        old = [a[k] for a, _ in pairs]
+        new = [b[k] for _, b in pairs]
+        diffs = [b - a for a, b in zip(old, new)]
+        out[name] = {"n": len(pairs),
+                     "logged_mean": sum(old) / len(old), "new_mean": sum(new) / len(new),
+                     "logged_max_abs": max(abs(v) for v in old),
+                     "new_max_abs": max(abs(v) for v in new),
+                     "max_abs": max(abs(d) for d in diffs),
+                     "rms": math.sqrt(sum(d * d for d in diffs) / len(diffs))}
     return out
+
+
+def tracking_metrics(rep: ReplayReport) -> dict:
+    """The firmware's tracking-error metrics (Table III, from its NBR e_m), logged and replayed."""
+    return {"logged": nbr_metrics(rep.logged_nbr, rep.tick_us, rep.transient_s),
+            "replayed": nbr_metrics(rep.replayed_nbr, rep.tick_us, rep.transient_s)}
+
+
+def output_series(rep: ReplayReport) -> dict:
+    """The logged and the re-executed actuator messages as arrays (a run folder's outputs.npz).
+
+    `time_usec` / `replayed_time_usec`: the tick each message answers (its state's time; ticks
+    of `tick_us`); `logged` / `replayed` [N, 6]: the channels named in `channels`, the float32
+    values of the wire held exactly in float64; `*_pwm` [N, 8] (-1: no SERVO_OUTPUT_RAW before
+    it); `*_flags`, `*_mode`. The two series are in message order; where both answer the same
+    tick they are side by side at the same index."""
+    import numpy as np
+
+    def arrays(keys: list, prefix: str) -> dict:
+        n = len(keys)
+        out = {f"{prefix}time_usec": np.array([k[0] for k in keys], dtype=np.int64),
+               f"{prefix}flags": np.array([k[1] for k in keys], dtype=np.int64),
+               f"{prefix}mode": np.array([k[2] for k in keys], dtype=np.int64)}
+        ctl = np.array([k[3] for k in keys], dtype=np.float64).reshape(n, len(ACT_FIELDS))
+        pwm = np.array([k[4] if k[4] is not None else (-1,) * 8 for k in keys],
+                       dtype=np.int32).reshape(n, 8)
+        return out, ctl, pwm
+
+    lg, lg_ctl, lg_pwm = arrays(rep.logged, "")
+    nw, nw_ctl, nw_pwm = arrays(rep.replayed, "replayed_")
+    return {**lg, **nw, "logged": lg_ctl, "replayed": nw_ctl, "logged_pwm": lg_pwm,
+            "replayed_pwm": nw_pwm, "channels": np.array(ACT_FIELDS),
+            "tick_us": np.int64(rep.tick_us), "sysid": np.int64(rep.sysid)}
 
 
 def comparison_table(rep: ReplayReport) -> str:
     from tools.metrics import AXES
 
-    logged = nbr_metrics(rep.logged_nbr, rep.tick_us, rep.transient_s)
-    new = nbr_metrics(rep.replayed_nbr, rep.tick_us, rep.transient_s)
+    tm = tracking_metrics(rep)
+    logged, new = tm["logged"], tm["replayed"]
     lines = [f"tracking error of vehicle {rep.sysid} (its firmware's e, valid ticks; "
              f"transient {rep.transient_s:g} s)",
              f"{'axis':>4} {'metric':>16} {'logged':>12} {'replayed':>12}"]
@@ -503,9 +551,15 @@ def comparison_table(rep: ReplayReport) -> str:
             b = new[axis][name] if new else float("nan")
             lines.append(f"{axis:>4} {label:>16} {a:>12.5g} {b:>12.5g}")
     lines.append("")
-    lines.append(f"{'output':>12} {'max |new − logged|':>20} {'RMS':>12}")
-    for name, d in output_differences(rep).items():
-        lines.append(f"{name:>12} {d['max_abs']:>20.5g} {d['rms']:>12.5g}")
+    diffs = output_differences(rep)
+    n = next(iter(diffs.values()))["n"] if diffs else 0
+    lines.append(f"actuator outputs, logged vs replayed ({n} messages answering the same tick)")
+    lines.append(f"{'output':>12} {'logged mean':>12} {'new mean':>12} {'logged max|·|':>14} "
+                 f"{'new max|·|':>12} {'max |new − logged|':>19} {'RMS Δ':>11}")
+    for name, d in diffs.items():
+        lines.append(f"{name:>12} {d['logged_mean']:>12.5g} {d['new_mean']:>12.5g} "
+                     f"{d['logged_max_abs']:>14.5g} {d['new_max_abs']:>12.5g} "
+                     f"{d['max_abs']:>19.5g} {d['rms']:>11.5g}")
     return "\n".join(lines)
 
 

@@ -1,13 +1,18 @@
-"""Run folders: every flight or reproduction leaves `runs/<YYYYmmdd-HHMMSS>-<scenario>/`.
+"""Run folders: a flight, reproduction, replay or timing leaves `runs/<YYYYmmdd-HHMMSS>-<name>/`.
 
-Generic on purpose (`formation reproduce` and `formation fly` both use it): create the folder,
-write the checked scenario (`scenario.json`, the loader's `sc.raw` with defaults filled in) and
-JSON documents such as `metrics.json`; other files (plots, .tlog, ACMI) go in by `path(name)`.
+Generic on purpose (`formation reproduce`, `fly`, `replay` and `timing` use it): create the folder
+(`RunFolder.create` under a parent, `RunFolder.exact` for `--run-dir`, `RunFolder.open` for
+either), write the checked scenario (`scenario.json`, the loader's `sc.raw` with defaults filled
+in), JSON documents such as `metrics.json`, arrays (`write_npz`) and `status.json` (`RunStatus`:
+`running`, then `complete` or `incomplete` with the reason); other files (plots, .tlog, ACMI) go
+in by `file(name)`.
 """
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import math
+import os
 import re
 import time
 from pathlib import Path
@@ -16,6 +21,7 @@ from typing import Any
 from tools.errors import UserError
 
 DEFAULT_ROOT = Path("runs")
+STATUS_FILE = "status.json"
 
 
 def _slug(name: str) -> str:
@@ -68,6 +74,23 @@ class RunFolder:
             raise UserError(f"cannot create a run folder under {root}: {exc.strerror or exc}") from None
         raise UserError(f"cannot create a run folder under {root}: too many runs named {base}")
 
+    @classmethod
+    def exact(cls, path: str | Path) -> "RunFolder":
+        """Exactly this folder (`--run-dir`), made with its parents if missing; files in it that
+        the run writes are replaced."""
+        path = Path(path)
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"cannot create the run folder {path}: {exc.strerror or exc}") from None
+        return cls(path)
+
+    @classmethod
+    def open(cls, run_dir: str | Path | None, name: str,
+             root: str | Path | None = None) -> "RunFolder":
+        """`--run-dir` if given, else a new folder `<time>-<name>` under `root` (`--out`)."""
+        return cls.exact(run_dir) if run_dir is not None else cls.create(name, root)
+
     def file(self, name: str) -> Path:
         return self.path / name
 
@@ -94,5 +117,67 @@ class RunFolder:
             raise UserError(f"cannot write {p}: {exc.strerror or exc}") from None
         return p
 
+    def write_npz(self, name: str, **arrays) -> Path:
+        p = self.file(name)
+        try:
+            import numpy as np
+
+            with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to the name
+                np.savez_compressed(f, **arrays)
+        except OSError as exc:
+            raise UserError(f"cannot write {p}: {exc.strerror or exc}") from None
+        return p
+
+    def write_status(self, doc: dict) -> Path:
+        """status.json, replaced atomically: a reader (or a crash) never sees half of it."""
+        p = self.file(STATUS_FILE)
+        tmp = self.file(STATUS_FILE + ".tmp")
+        try:
+            tmp.write_text(json.dumps(_jsonable(doc), indent=2) + "\n", encoding="utf-8")
+            os.replace(tmp, p)
+        except OSError as exc:
+            raise UserError(f"cannot write {p}: {exc.strerror or exc}") from None
+        return p
+
     def __str__(self) -> str:
         return str(self.path)
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+class RunStatus:
+    """A run's status.json, as `formation fly` keeps it: `running` from the start, then
+    `complete` or `incomplete` with the reason.
+
+    Used as a context manager: if the body raises before `finish`, the folder is marked
+    `incomplete` with the error's first line (Ctrl-C: "interrupted") and the error goes on, so
+    whatever the run wrote before stays, and says it is partial."""
+
+    def __init__(self, folder: RunFolder, **info: Any) -> None:
+        self.folder = folder
+        self.doc: dict = {"status": "running", "reason": None, **info, "started_utc": utc_now()}
+        self._t0 = time.perf_counter()
+        folder.write_status(self.doc)
+
+    def finish(self, status: str, reason: str | None = None, **more: Any) -> None:
+        self.doc.update(more)
+        self.doc.update({"status": status, "reason": reason, "ended_utc": utc_now(),
+                         "wall_s": round(time.perf_counter() - self._t0, 3)})
+        self.folder.write_status(self.doc)
+
+    def __enter__(self) -> "RunStatus":
+        return self
+
+    def __exit__(self, typ, exc, tb) -> bool:
+        if exc is not None and self.doc["status"] == "running":
+            if isinstance(exc, KeyboardInterrupt):
+                reason = "interrupted"
+            else:
+                reason = (str(exc).strip().splitlines() or [typ.__name__])[0]
+            try:
+                self.finish("incomplete", reason)
+            except UserError:
+                pass  # the folder is gone or unwritable: the original error is the one to show
+        return False

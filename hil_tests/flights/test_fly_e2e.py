@@ -102,23 +102,34 @@ def test_acmi_parses_and_matches_the_ground_truth(flight) -> None:
 
 
 @pytest.mark.parametrize("sysid", [1, 2, 3])
-def test_replay_of_the_flight_reproduces_it_exactly(flight, sysid: int) -> None:
+def test_replay_of_the_flight_reproduces_it_exactly(flight, sysid: int, tmp_path) -> None:
     run, _ = flight
-    cp = run_formation(["replay", str(run / f"firmware{sysid}_sim.tlog")], timeout_s=120)
+    cp = run_formation(["replay", str(run / f"firmware{sysid}_sim.tlog"), "--run-dir",
+                        str(tmp_path / "r")], timeout_s=120)
     assert cp.returncode == 0, cp.stdout + cp.stderr
     assert f"vehicle {sysid}: all " in cp.stdout and "reproduced exactly" in cp.stdout
     n_logged = int(cp.stdout.split("all ", 1)[1].split()[0])
     assert n_logged >= int(FLY_S * 1e6) // 2000
+    assert cp.stdout.strip().splitlines()[-1] == f"run folder: {tmp_path / 'r'}"
+    assert json.loads((tmp_path / "r" / "status.json").read_text())["status"] == "complete"
+    with np.load(tmp_path / "r" / "outputs.npz") as z:
+        assert len(z["logged"]) == n_logged
+        assert np.array_equal(z["replayed"][:n_logged], z["logged"])
 
 
-def test_replay_with_a_changed_parameter_shows_both(flight) -> None:
+def test_replay_with_a_changed_parameter_shows_both(flight, tmp_path) -> None:
     run, _ = flight
-    cp = run_formation(["replay", str(run / "firmware1_sim.tlog"), "--param", "FORM_K2=0.5"],
-                       timeout_s=120)
+    cp = run_formation(["replay", str(run / "firmware1_sim.tlog"), "--param", "FORM_K2=0.5",
+                        "--run-dir", str(tmp_path / "r")], timeout_s=120)
     assert cp.returncode == 0, cp.stderr
     assert "controller.k2=0.5" in cp.stdout
     assert "logged" in cp.stdout and "replayed" in cp.stdout and "IAE" in cp.stdout
     assert "differs from actuator message" in cp.stdout  # the change changed the outputs
+    assert "new mean" in cp.stdout  # the new outputs beside the logged ones
+    with np.load(tmp_path / "r" / "outputs.npz") as z:
+        n = min(len(z["logged"]), len(z["replayed"]))
+        assert not np.array_equal(z["replayed"][:n], z["logged"][:n])
+    assert (tmp_path / "r" / "outputs.png").stat().st_size > 0
 
 
 def test_report_remakes_the_folder(flight, tmp_path) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -13,11 +14,57 @@ SECONDS = 5.0
 
 
 @pytest.fixture(scope="module")
-def timing():
-    cp = run_formation(["timing", "--seconds", str(SECONDS), "--json", "--no-progress"],
-                       timeout_s=240)
+def timing_run(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("timing") / "runs"
+    cp = run_formation(["timing", "--seconds", str(SECONDS), "--json", "--no-progress",
+                        "--out", str(runs)], timeout_s=240)
     assert "Traceback" not in cp.stderr, cp.stderr
-    return cp, json.loads(cp.stdout)
+    return cp, json.loads(cp.stdout), runs
+
+
+@pytest.fixture(scope="module")
+def timing(timing_run):
+    cp, fig, _ = timing_run
+    return cp, fig
+
+
+def test_run_folder_holds_the_figures_the_report_and_the_logs(timing_run) -> None:
+    import re
+
+    from tools.cmd_timing import exit_status, format_report
+
+    cp, fig, runs = timing_run
+    err = cp.stderr.strip().splitlines()
+    assert err[-2].startswith("run folder: "), cp.stderr  # stdout is only the JSON
+    folder = Path(err[-2][len("run folder: "):])
+    assert folder.parent == runs and re.fullmatch(r"\d{8}-\d{6}-timing", folder.name)
+    assert (folder / "timing.json").read_text() == cp.stdout  # the --json figures, as printed
+    perf = (folder / "perf.txt").read_text()
+    assert perf == format_report(fig) + "\n"
+    assert perf.splitlines()[-1] == err[-1]  # the verdict
+    status = json.loads((folder / "status.json").read_text())
+    assert status["status"] == "complete" and status["reason"] is None
+    assert status["exit_status"] == exit_status(fig) == cp.returncode
+    assert status["seconds"] == SECONDS and status["vehicles"] == fig["vehicles"]
+    # What the measurement ran on is kept beside it (what --keep was for).
+    assert (folder / "scenario.toml").stat().st_size > 0
+    assert (folder / "logs" / "sim.log").exists()
+    for sysid in fig["other_vehicles"]:
+        assert (folder / f"firmware-{sysid}.json").stat().st_size > 0
+
+
+def test_bad_run_folder_is_one_line(tmp_path) -> None:
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a folder\n")
+    for args, says in ((["--out", str(a_file)], "cannot create a run folder under"),
+                       (["--run-dir", str(a_file / "x")], "cannot create the run folder"),
+                       (["--keep", str(a_file)], "cannot create the run folder"),
+                       (["--keep", str(tmp_path / "k"), "--run-dir", str(tmp_path / "r")],
+                        "--keep DIR is another name for --run-dir DIR")):
+        cp = run_formation(["timing", "--seconds", "1", "--no-progress", *args], timeout_s=60)
+        assert cp.returncode == 2, cp.stdout + cp.stderr
+        assert says in cp.stderr and len(cp.stderr.strip().splitlines()) == 1, cp.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing made, nothing run
 
 
 def test_every_figure_is_there(timing) -> None:
@@ -109,9 +156,11 @@ def test_report_ends_with_the_vehicles_that_missed(timing) -> None:
     assert exit_status(fig) == 1
 
 
-def test_bad_arguments_are_one_line() -> None:
+def test_bad_arguments_are_one_line(tmp_path) -> None:
     for args, says in ((["--seconds", "0"], "--seconds 0"), (["--vehicles", "0"], "--vehicles 0"),
                        (["--reservoir", "0"], "esn.reservoir")):
-        cp = run_formation(["timing", *args, "--no-progress"], timeout_s=60)
+        cp = run_formation(["timing", *args, "--no-progress", "--out", str(tmp_path)],
+                           timeout_s=60)
         assert cp.returncode == 2
         assert says in cp.stderr and len(cp.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []  # refused before a run folder is made

@@ -363,7 +363,7 @@ def test_killed_campaign_resumes_to_the_same_table(tmp_path):
     deadline = time.monotonic() + 60.0
     try:
         while time.monotonic() < deadline:
-            if results.exists() and results.read_bytes().count(b"\n") >= 6:
+            if results.exists() and results.read_bytes().count(b"\n") >= 10:  # half-way
                 break
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.02)
@@ -375,7 +375,7 @@ def test_killed_campaign_resumes_to_the_same_table(tmp_path):
         proc.wait(timeout=30)
         proc.stderr.close()
     n_before = len(campaign.read_rows(results))
-    assert 6 <= n_before < 20, n_before
+    assert 10 <= n_before < 20, n_before
 
     plan = campaign.load_campaign_dir(out)
     res = campaign.run_campaign(plan, out, workers=2, runner=stand_in, progress=False,

@@ -82,6 +82,22 @@ def wall_minus_monotonic_s(samples: int = 50) -> float:
     return best
 
 
+def pids_mentioning(text: str) -> list[int]:
+    """Live processes whose command line mentions `text` (a run folder: ours only), not zombies."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
 def module_missing(name: str) -> bool:
     """True when module `name` (dotted) cannot be found: a dependency not written yet."""
     try:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil_tests.conftest import formation_cmd, run_formation, wait_for
+from hil_tests.conftest import formation_cmd, pids_mentioning, run_formation, wait_for
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -152,22 +152,6 @@ def test_report_remakes_the_folder(flight, tmp_path) -> None:
     assert "run:proposed" in (tmp_path / "cmp" / "compare.txt").read_text()
 
 
-def _pids_mentioning(text: str) -> list[int]:
-    """Live processes whose command line mentions `text` (the run folder: ours only)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if text in cmd and state != "Z":
-            out.append(int(d.name))
-    return out
-
-
 def _start_flight(procs, run: Path, watch_sysid: int):
     """A 120 s `formation fly` into `run`, once it is under way: the firmware of `watch_sysid` is
     answering the simulator (its simulator-side tlog has grown past 50 kB)."""
@@ -182,15 +166,15 @@ def _start_flight(procs, run: Path, watch_sysid: int):
 def _assert_nothing_left_running(run: Path) -> None:
     """Within 10 s of the fly process's exit, no live process mentions the run folder."""
     deadline = time.monotonic() + 10
-    while _pids_mentioning(str(run)) and time.monotonic() < deadline:
+    while pids_mentioning(str(run)) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert _pids_mentioning(str(run)) == []
+    assert pids_mentioning(str(run)) == []
 
 
 def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path) -> None:
     run = tmp_path / "interrupted"
     fly = _start_flight(procs, run, watch_sysid=1)
-    children = [p for p in _pids_mentioning(str(run)) if p != fly.pid]
+    children = [p for p in pids_mentioning(str(run)) if p != fly.pid]
     assert len(children) >= 4  # the simulator and three firmwares
     fly.popen.send_signal(signal.SIGINT)  # to the fly process alone, as a terminal's Ctrl-C
     rc = fly.wait(60)
@@ -215,7 +199,7 @@ def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) ->
 
     def firmware2() -> list[int]:
         out = []
-        for pid in _pids_mentioning(str(run)):
+        for pid in pids_mentioning(str(run)):
             try:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
             except OSError:

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from firmware_py.scenario import load_scenario
-from hil_tests.conftest import run_formation
+from hil_tests.conftest import pids_mentioning, run_formation
 from tools import campaign
 from tools.cli import main as cli_main
 from tools.closed_loop import DEADLINE_CHECK_TICKS, RunTimedOut, run_closed_loop
@@ -210,24 +210,8 @@ def test_bad_fly_timeout_is_one_line_and_starts_nothing(tmp_path, capsys, value)
     assert not run.exists()
 
 
-def _pids_mentioning(text: str) -> list[int]:
-    """Live processes whose command line mentions `text` (a run folder: ours only)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if text in cmd and state != "Z":
-            out.append(int(d.name))
-    return out
-
-
 def _assert_timed_out_flight(run: Path, limit_s: float) -> None:
-    assert _pids_mentioning(str(run)) == []  # the simulator and every firmware were stopped
+    assert pids_mentioning(str(run)) == []  # the simulator and every firmware were stopped
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "incomplete" and status["timed_out"] is True, status
     assert status["reason"] == f"timed out after {limit_s:g} s (wall)", status
@@ -271,4 +255,4 @@ def test_sitl_campaign_run_timeout_is_a_timeout_row(tmp_path):
     # fly got what was left of the run's limit, a little less than the whole
     assert 0 < status["timeout_s"] <= limit_s
     assert status["status"] == "incomplete" and status["timed_out"] is True
-    assert _pids_mentioning(str(run)) == []
+    assert pids_mentioning(str(run)) == []

@@ -569,11 +569,11 @@ class VehicleLoop:
                                            self.adj_row, self.cout)
             for j in range(1, steps):
                 ctrl.update(last + gap * j // steps, own, nbr, valid, adj, cout)
-        first = getattr(self.controller, "last_time_usec", 0) is None
         rc = self.controller.update(time_usec, own, self.nbr, self.nbr_valid, self.adj_row,
                                     self.cout)
-        if first and getattr(self.controller, "rejoined_at_usec", -1) == time_usec:
-            # started in flight: the law placed θ on the path where the vehicle is (core)
+        if getattr(self.controller, "rejoined_at_usec", -1) == time_usec:
+            # started in flight: on its first tick (only), the law placed θ on the path where the
+            # vehicle is (core)
             self._statustext(P.MAV_SEVERITY_NOTICE,
                              f"rejoined at t={time_usec / 1e6:.1f}s theta={self.cout.theta_rad:.4g}")
         if rc != 0:

@@ -25,7 +25,7 @@ import time
 import numpy as np
 import pytest
 
-from hil_tests.conftest import need, wait_for, wall_minus_monotonic_s
+from hil_tests.conftest import need, nearest_on_path, wait_for, wall_minus_monotonic_s
 from hil_tests.lossy_proxy import LossyProxy
 from hil_tests.stack import ManualFlight, read_tlog_messages, worst
 
@@ -280,8 +280,7 @@ REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max 
 
 
 def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: float) -> float:
-    """min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near theta_guess: a check of
-    the firmware's Newton placement that shares none of its code but the path and offsets."""
+    """min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near theta_guess."""
     from firmware_py.core.offsets import FormationOffsets
     from firmware_py.core.paths import make_path
 
@@ -290,10 +289,7 @@ def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: flo
     dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
     offs.eval_into(t_s, index, dp, dpd, dpdd)
     r = np.asarray(pos_m, dtype=float) - dp
-    best = math.inf
-    for th in np.linspace(theta_guess - 0.2, theta_guess + 0.2, 40_001):  # 1e-5 rad: ≤ 3 cm
-        best = min(best, float(np.linalg.norm(r - path.position(th))))
-    return best
+    return nearest_on_path(path, r, theta_guess, 0.2, 40_001)[1]  # 1e-5 rad: ≤ 3 cm
 
 
 @pytest.mark.timeout(300)

@@ -7,6 +7,7 @@ import pytest
 
 from firmware_py.core.formation import ControlOutput, FormationController
 from firmware_py.scenario import load_scenario
+from hil_tests.conftest import nearest_on_path
 
 
 def _vehicle_near_path(sc, c, index, t_s, theta_true, off_m):
@@ -19,13 +20,6 @@ def _vehicle_near_path(sc, c, index, t_s, theta_true, off_m):
     gamma = math.atan2(d1[2], math.hypot(d1[0], d1[1]))
     pos = p + dp + np.asarray(off_m)
     return np.array([pos[0], pos[1], pos[2], psi, gamma, 30.0])
-
-
-def _nearest(c, r, theta_guess, half_width=0.5, n=200_001):
-    th = np.linspace(theta_guess - half_width, theta_guess + half_width, n)
-    d = [np.linalg.norm(r - c.path.position(t)) for t in th]
-    k = int(np.argmin(d))
-    return th[k], d[k]
 
 
 @pytest.mark.parametrize("name,t_s,lag", [("jsbsim-b", 50.0, 0.93), ("paper-b", 30.0, 1.1),
@@ -48,7 +42,7 @@ def test_first_tick_in_flight_places_the_target_at_the_nearest_point(name, t_s, 
     assert rc == 0 and c.rejoined_at_usec == int(t_s * 1e6)
     dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
     c.offsets.eval_into(t_s, index, dp, dpd, dpdd)
-    th_grid, d_grid = _nearest(c, own[:3] - dp, theta_true)
+    th_grid, d_grid = nearest_on_path(c.path, own[:3] - dp, theta_true, 0.5, 200_001)
     assert float(np.linalg.norm(out.e_m)) == pytest.approx(d_grid, abs=0.05)
     assert float(np.linalg.norm(out.e_m)) == pytest.approx(4.0, abs=0.2)
     speed = float(np.linalg.norm(d1))

@@ -36,6 +36,7 @@ from typing import Any, Callable, Iterable, Mapping
 from firmware_py.scenario import (CONTROLLERS, ScenarioError, resolve_scenario_path,
                                   scenario_from_dict)
 from tools.errors import UserError
+from tools.fly import is_timeout_s  # the run time limit is fly_scenario's timeout_s
 
 RESULTS_NAME = "results.jsonl"
 PLAN_NAME = "campaign.json"
@@ -128,11 +129,6 @@ def _err(where: str, key: str, expected: str, got: Any) -> UserError:
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def is_timeout_s(v: Any) -> bool:
-    """A usable run time limit: a finite number of seconds above zero."""
-    return _is_number(v) and math.isfinite(v) and v > 0
 
 
 def _expand_range(where: str, key: str, spec: Mapping[str, Any]) -> tuple[Any, ...]:

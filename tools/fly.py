@@ -108,6 +108,12 @@ def _python() -> list[str]:
     return [sys.executable, "-m", "tools"]
 
 
+def is_timeout_s(v: Any) -> bool:
+    """A usable wall-time limit: a finite number of seconds above zero (fly's and a campaign's)."""
+    return (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            and v > 0)
+
+
 def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                  lockstep: bool = True, gcs: str | list[str] | None = None,
                  progress: bool = True, overrides: dict | None = None,
@@ -124,9 +130,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     from tools.runfolder import RunFolder
     from tools.scenario_toml import write_scenario_toml
 
-    if timeout_s is not None and (isinstance(timeout_s, bool) or
-                                  not isinstance(timeout_s, (int, float)) or
-                                  not math.isfinite(timeout_s) or timeout_s <= 0):
+    if timeout_s is not None and not is_timeout_s(timeout_s):
         raise UserError(f"--timeout: expected a positive number of seconds, got {timeout_s!r}")
     sc = load_for_flight(scenario, controller, overrides)
     kind = sc.controller.kind

@@ -5,6 +5,7 @@ status.json): consistent with the log, complete or marked incomplete; none for r
 from __future__ import annotations
 
 import json
+import re
 import socket
 import struct
 import time
@@ -138,6 +139,13 @@ def test_playback_of_the_foreign_log_keeps_its_spacing(procs, tmp_path) -> None:
 
 
 def test_truncated_log_replays_its_part_then_names_the_offset(flown, tmp_path) -> None:
+    # The flown log may hold retransmits of its own (the simulator re-sends after 15 ms, which a
+    # loaded machine reaches): count them first, so the splice is judged as exactly one more.
+    cp = run_formation(["replay", str(flown / "firmware1_sim.tlog"), "--scenario",
+                        str(flown / "scenario.toml"), "--out", str(tmp_path / "as_flown")],
+                       timeout_s=120)
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    re_answers_as_flown = _re_answers(cp.stdout)
     src = (flown / "firmware1_sim.tlog").read_bytes()
     offs = record_offsets(src)
     cut_record = offs[len(offs) * 2 // 3]
@@ -251,11 +259,25 @@ def _msgid(data: bytes, off: int) -> int | None:
     return int.from_bytes(data[off + 15:off + 18], "little")
 
 
+def _re_answers(stdout: str) -> int:
+    """The re-answer count of replay's summary line ("... (0 timer ticks, 2 re-answers) ...")."""
+    m = re.search(r"(\d+) re-answers", stdout)
+    assert m, stdout
+    return int(m.group(1))
+
+
 def test_replay_reproduces_a_retransmitted_state_and_its_re_answer(flown, tmp_path) -> None:
     """A lockstep flight under load has the simulator re-send a state whose answer was late; the
     firmware then re-sends its cached answer (NBR, SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS).
     Splice exactly that into a real firmware-side log, after the answer of a mid-flight tick:
     re-execution must reproduce every actuator message, the re-answer included."""
+    # The flown log may hold retransmits of its own (the simulator re-sends after 15 ms, which a
+    # loaded machine reaches): count them first, so the splice is judged as exactly one more.
+    cp = run_formation(["replay", str(flown / "firmware1_sim.tlog"), "--scenario",
+                        str(flown / "scenario.toml"), "--out", str(tmp_path / "as_flown")],
+                       timeout_s=120)
+    assert cp.returncode == 0, cp.stdout + cp.stderr
+    re_answers_as_flown = _re_answers(cp.stdout)
     src = (flown / "firmware1_sim.tlog").read_bytes()
     offs = record_offsets(src)
     ends = offs[1:] + [len(src)]
@@ -281,7 +303,7 @@ def test_replay_reproduces_a_retransmitted_state_and_its_re_answer(flown, tmp_pa
     assert "Traceback" not in cp.stderr, cp.stderr
     assert cp.returncode == 0, cp.stdout + cp.stderr
     assert "reproduced exactly" in cp.stdout
-    assert "1 re-answers" in cp.stdout
+    assert _re_answers(cp.stdout) == re_answers_as_flown + 1
 
 
 # ----------------------------------------------------------------------------------------------

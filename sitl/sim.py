@@ -616,6 +616,13 @@ class Simulator:
                 return (*self._stop_status(), tick)
             late = gate.overdue()
             if late:
+                # Drain the sockets before blaming anyone: when the simulator itself stalled
+                # (descheduled under load, SIGSTOP) the answers are waiting in the buffers, and
+                # the wall clock has run past the timeout without any vehicle being late.
+                self.poll_ready(0.0)
+                if gate.complete:
+                    continue
+                late = gate.overdue()
                 for i in late:
                     if self._timeout(i, self.timeout_ms):
                         return (EXIT_FAULT, f"vehicle {self.sysids[i]} did not answer within "

@@ -304,6 +304,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
     victim = flight.sysids[-1]
     others = flight.sysids[:-1]
+    sim_stopped = False
     try:
         _wait_flying(flight, timeout_s=120, min_ticks=int(KILL_AFTER_S * ticks_per_s))
         flight.fw[victim].signal(signal.SIGKILL)
@@ -314,14 +315,30 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
                  what="the simulator reporting the killed vehicle")
         wait_for(lambda: all(flight.nbr().t_us[s][-1] > t_kill_us + 1_000_000 for s in others),
                  60, what="the others flying 1 s on without it")
+        # The simulator is stopped while the firmware restarts: in lockstep the others would fly
+        # on for as long as the process takes to start, which under load was 7 s of flight on
+        # trim instead of 3 (and 37 m off its path instead of 9, from where the proposed law
+        # did not come back within the test's 15 s: the failed loaded run of 2026-12-13). So
+        # the time it is gone is flight time, not the machine's load. The others sit in their
+        # wall-clock failsafe meanwhile, which in lockstep sends nothing and changes nothing.
+        flight.sim.signal(signal.SIGSTOP)
+        sim_stopped = True
         mid = flight.nbr()
+        t_restart = time.monotonic()
         flight.start_firmware(victim)
+        wait_for(lambda: any(t > t_restart for t, _ in flight.fw_gcs[victim].of("HEARTBEAT",
+                                                                             victim)),
+                 60, what="the restarted firmware's first heartbeat")
+        flight.sim.signal(signal.SIGCONT)
+        sim_stopped = False
         n_back = int(REJOIN_FLY_S * ticks_per_s)
         wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + n_back, 120,
                  what=f"the restarted firmware flying {REJOIN_FLY_S:g} s again")
         end = flight.nbr()
         rejoin_text = _first_text(flight.fw_gcs[victim], "rejoined")
     finally:
+        if sim_stopped:
+            flight.sim.signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
         stopped = flight.stop_firmwares()
         flight.sim.stop()
         flight.close()
@@ -363,7 +380,8 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     t_end = end.t_us[victim][-1]
     others_2s = max(np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000) & (end.t_us[s] <= t_end)]).max()
                     for s in others)
-    print(f"UAV {victim} back at t = {t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
+    print(f"UAV {victim} killed at t = {t_kill_us / 1e6:.2f} s, back at t = "
+          f"{t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
           f"tick, nearest point of its path {nearest:.2f} m; max |e| per second "
           + ", ".join(f"{x:.3g}" for x in per_s) + f" m; over the last 2 s {last_2s:.3g} m, the "
           f"others {others_2s:.3g} m")

@@ -398,3 +398,55 @@ def test_a_tcpin_gcs_output_wakes_the_simulator_and_serves_client_after_client()
         sim.close()
         for ln in fws + clients:
             ln.close()
+
+
+def test_a_stalled_simulator_reads_the_answers_waiting_before_timing_anyone_out(procs, tmp_path):
+    """In-process lockstep loop, answered by the real responder process over loopback: at one
+    tick the simulator "stalls" right after sending its states (its clock jumps past the vehicle
+    timeout while the answers arrive, as when it is descheduled under load or SIGSTOPped). The
+    answers are then in the socket buffers, so no vehicle is late and none may be timed out (before
+    the fix every vehicle was marked lost and held for that tick)."""
+    import time
+
+    from firmware_py.scenario import load_scenario
+    from sitl.sim import EXIT_DONE, Simulator, make_backend, open_links, write_ports_file
+
+    sc = load_scenario("paper-b", {"scenario.duration_s": 0.2})
+    backend = make_backend(sc, "kinematic")
+    backend.reset()
+    links, gcs = open_links(sc, base_port=0)
+    jump_ns = [0]
+    sim = Simulator(sc, backend, links, gcs_links=gcs,
+                    clock_ns=lambda: time.monotonic_ns() + jump_ns[0])
+    opened = [0]
+    begin = sim.gate.begin
+
+    def begin_then_stall(time_usec: int) -> None:
+        begin(time_usec)
+        opened[0] += 1
+        if opened[0] == 50:
+            jump_ns[0] += 2 * sim.timeout_ms * 1_000_000  # the clock runs on while stalled
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and not all(
+                    select_ready(ln) for ln in links):
+                time.sleep(0.01)  # until every vehicle's answer is waiting in its buffer
+
+    sim.gate.begin = begin_then_stall
+    ports = tmp_path / "ports.json"
+    try:
+        write_ports_file(ports, sim.sysids, links)
+        _responder(procs, ports)
+        sim.wait_heartbeats(30.0)
+        result = sim.run()
+    finally:
+        sim.close()
+    assert opened[0] > 50 and result.status == EXIT_DONE, result
+    assert sim.timeouts == [0] * sim.n, sim.timeouts
+    assert sim.answers == [result.ticks] * sim.n, (sim.answers, result.ticks)
+
+
+def select_ready(link) -> bool:
+    """Whether a datagram is waiting on the link's socket (not read)."""
+    import select
+
+    return bool(select.select([link.fileno()], [], [], 0)[0])

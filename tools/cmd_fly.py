@@ -75,6 +75,10 @@ def run(args) -> int:
             print(f"  UAV{sysid}: IAE x/y/z " + " / ".join(_fmt(axes[a]["iae"]) for a in "xyz")
                   + " m·s, max |e| " + " / ".join(_fmt(axes[a]["max_fluctuation"]) for a in "xyz")
                   + " m")
+    if res.shape:
+        print(f"  formation shape error max {_fmt(res.shape['max_m'])} m after the transient, "
+              f"{_fmt(res.shape['final_m'])} m at the end (positions against one common "
+              "formation; Table III's e_i is against each UAV's own θ_i)")
     fly = res.summary or {}
     if fly:
         print(f"  deadline misses {fly.get('deadline_misses_total')}; "

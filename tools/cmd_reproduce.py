@@ -60,6 +60,7 @@ def run(args) -> int:
     from tools.closed_loop import run_closed_loop
     from tools.metrics import format_table
     from tools.runfolder import RunFolder
+    from tools.shape import format_shape, shape_summary
 
     folder = RunFolder.create(sc.scenario.name, args.out)
     folder.write_scenario(sc)
@@ -95,6 +96,9 @@ def run(args) -> int:
             doc[kind] = res.metrics
         runs[kind] = info
     doc["_runs"] = runs
+    doc["_shape"] = {kind: shape_summary(sc, res.sysids, res.t_s, res.state[:, :, :3],
+                                         res.theta_rad)
+                     for kind, res in results.items()}
     doc["_scenario"] = {"name": sc.scenario.name, "path": sc.path,
                         "duration_s": sc.scenario.duration_s,
                         "transient_s": sc.scenario.transient_s,
@@ -115,6 +119,7 @@ def run(args) -> int:
         if any(res.rejected_inputs):
             line += f"; rejected inputs per UAV {res.rejected_inputs}"
         notes.append(line)
+    notes += [format_shape(kind, doc["_shape"][kind], sc.scenario.transient_s) for kind in kinds]
     text = table + "\n\n" + "\n".join(notes) + "\n"
     folder.write_text("table.txt", text)
     print(text, end="")

@@ -55,6 +55,7 @@ class FlyResult:
     controller: str
     metrics: dict | None = None  # Table III of the flight ({sysid: {axis: {...}}})
     summary: dict = field(default_factory=dict)  # deadline misses, counters, wall time
+    shape: dict | None = None  # the formation's shape error (tools/shape.py), beside Table III
     interrupted: bool = False
     timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
 
@@ -241,6 +242,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                 doc = analyse_run(folder, status_hint=result.status)
             result.metrics = doc.get(kind)
             result.summary = doc.get("_fly", {})
+            result.shape = doc.get("_shape", {}).get(kind)
         except Exception as exc:  # the recordings are kept whatever the analysis thinks of them
             note = f"analysis failed: {type(exc).__name__}: {exc}"
             result.reason = f"{result.reason}; {note}" if result.reason else note
@@ -529,6 +531,7 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     """Metrics, table, plots and ACMI of a fly run folder, from its recordings; returns metrics.json."""
     from tools.metrics import format_table
     from tools.runfolder import RunFolder
+    from tools.shape import format_shape, shape_summary
 
     folder = Path(folder)
     rec = load_record(folder)
@@ -551,6 +554,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
                          "backend": sc.scenario.backend, "duration_s": sc.scenario.duration_s,
                          "transient_s": sc.scenario.transient_s, "tick_us": sc.scenario.tick_us},
            "_fly": procs}
+    pos = rec.truth[:, :, [rec.fields.index(f) for f in ("x_m", "y_m", "z_m")]]
+    doc["_shape"] = {kind: shape_summary(sc, rec.sysids, rec.t_s, pos, rec.theta_rad)}
     out = RunFolder(folder)
     out.write_metrics(doc)
     title = (f"Table III, {sc.scenario.name} flown in SITL ({sc.scenario.backend}, "
@@ -558,7 +563,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
              f"{'' if status == 'complete' else ', ' + status})")
     table = format_table({kind: doc[kind]}, title=title)
     tick_us = sc.scenario.tick_us
-    lines = [table, "", f"deadline misses (all firmwares): {procs['deadline_misses_total']}"]
+    lines = [table, "", format_shape(kind, doc["_shape"][kind], sc.scenario.transient_s), "",
+             f"deadline misses (all firmwares): {procs['deadline_misses_total']}"]
     for sysid, v in procs["vehicles"].items():
         link = v.get("simulator_link") or {}
         lines.append(f"UAV{sysid}: answers {link.get('answers')}, rejected "

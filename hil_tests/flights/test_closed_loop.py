@@ -9,6 +9,7 @@ written next to each bound (BOUNDS below); re-measure with
 of the controller and update them in the same commit, with the reason.
 """
 import json
+import math
 import subprocess
 import sys
 
@@ -124,6 +125,8 @@ def test_reproduce_writes_the_run_folder_and_reports_a_divergence(tmp_path):
         assert set(doc[kind]["1"]) == {"x", "y", "z"}
         assert set(doc[kind]["1"]["x"]) == {"iae", "max_fluctuation", "offset"}
         assert not doc["_runs"][kind]["diverged"]
+        assert math.isfinite(doc["_shape"][kind]["final_m"])  # beside Table III (tools/shape.py)
+        assert f"{kind}: formation shape error" in proc.stdout
     if doc["_runs"]["proposed"]["diverged"]:
         assert doc["proposed"] is None
         assert doc["_runs"]["proposed"]["diverged_at_s"] < 0.5

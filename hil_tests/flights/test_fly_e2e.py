@@ -71,6 +71,27 @@ def test_metrics_per_uav_and_axis_with_counters(flight) -> None:
     assert gap is not None and gap < 1e-3
 
 
+def test_shape_error_is_reported_beside_table_iii(flight) -> None:
+    """metrics.json's "_shape" and its table.txt line, against a direct computation from the
+    ground truth (jsbsim-b's offsets are constant)."""
+    import tomllib
+
+    run, cp = flight
+    doc = json.loads((run / "metrics.json").read_text())
+    shape = doc["_shape"]["proposed"]
+    assert f"formation shape error max {shape['max_m']:.3g} m after the transient" in cp.stdout
+    offsets = np.array(tomllib.loads((run / "scenario.toml").read_text())["formation"]["offsets_m"])
+    with np.load(run / "truth.npz") as z:
+        fields = list(z["fields"])
+        pos = z["state"][-1][:, [fields.index(f) for f in ("x_m", "y_m", "z_m")]]
+    origin = pos - offsets
+    final = np.linalg.norm(origin - origin.mean(axis=0), axis=1).max()
+    assert shape["final_m"] == pytest.approx(final, rel=1e-9)
+    assert shape["max_m"] >= shape["final_m"] and set(shape["per_uav_max_m"]) == {"1", "2", "3"}
+    assert 0.0 <= shape["theta_spread_final_rad"] < 0.1
+    assert "proposed: formation shape error" in (run / "table.txt").read_text()
+
+
 def test_acmi_parses_and_matches_the_ground_truth(flight) -> None:
     from sitl.geo import LocalFrame
     from tools.acmi import parse_acmi

@@ -1,0 +1,83 @@
+"""The formation's shape error: how far the UAVs are from the offsets of one common formation.
+
+The paper's tracking error e_i = p_i − Δp_i − p0(θ_i) is measured against each UAV's own copy θ_i
+of the path parameter (docs/equations: every UAV carries θ_i and µ_i is its third input). No term
+of (9), (13) or the game ties the θ_i together. The consensus term Σ a_ij (e_i − e_j) equalises
+errors, not path parameters. So a fleet can have every e_i near zero and still not be in
+formation: its UAVs are on the path, but at different θ. Table III, built from e_i, cannot see
+that. The shape error measures the formation from positions alone:
+
+    s_i(t) = | (p_i − Δp_i(t)) − mean_j (p_j − Δp_j(t)) |
+
+This is the distance of UAV i's formation origin (its position minus its offset) from the fleet's
+mean one. It is 0 for a fleet exactly in formation, wherever that formation is, on the path or
+not. It is a diagnostic beside Table III, not part of it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def shape_error_m(scenario, t_s: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
+    """s[T, N] (m) for positions pos_m[T, N, 3] (paper frame, z up) at times t_s[T] (s).
+
+    A sample where any UAV's position is not finite gives NaN for every UAV (the fleet's mean
+    origin is unknown there)."""
+    from firmware_py.core.offsets import FormationOffsets
+
+    t_s = np.asarray(t_s, dtype=float)
+    pos_m = np.asarray(pos_m, dtype=float)
+    if pos_m.ndim != 3 or pos_m.shape[0] != t_s.shape[0] or pos_m.shape[2] != 3:
+        raise ValueError(f"positions: expected [T, N, 3] with T = {t_s.shape[0]}, "
+                         f"got {list(pos_m.shape)}")
+    n = pos_m.shape[1]
+    offs = FormationOffsets(scenario.formation, n)
+    dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
+    origin = np.empty_like(pos_m)
+    for k, t in enumerate(t_s):
+        for i in range(n):
+            offs.eval_into(float(t), i, dp, dpd, dpdd)
+            origin[k, i] = pos_m[k, i] - dp
+    mean = origin.mean(axis=1, keepdims=True)  # NaN where any UAV's position is NaN
+    return np.linalg.norm(origin - mean, axis=2)
+
+
+def shape_summary(scenario, sysids, t_s: np.ndarray, pos_m: np.ndarray,
+                  theta_rad: np.ndarray | None = None) -> dict:
+    """The shape error's figures for metrics.json ("_shape") and table.txt:
+
+    max_m          max over UAVs and over the samples with t ≥ transient_s (NaN if none)
+    final_m        max over UAVs at the last sample where every position is known
+    per_uav_max_m  {sysid: its max over t ≥ transient_s}
+    theta_spread_final_rad  max − min of the UAVs' θ_i at the last sample where all are known
+                   (given theta_rad[T, N]): how far apart their virtual targets are on the path
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    s = shape_error_m(scenario, t_s, pos_m)
+    known = np.isfinite(s).all(axis=1)
+    steady = known & (t_s >= scenario.scenario.transient_s)
+
+    def fmax(a) -> float:
+        return float(np.max(a)) if np.size(a) else math.nan
+
+    out = {"max_m": fmax(s[steady]),
+           "final_m": fmax(s[np.flatnonzero(known)[-1]]) if known.any() else math.nan,
+           "per_uav_max_m": {str(sid): fmax(s[steady, i]) for i, sid in enumerate(sysids)}}
+    if theta_rad is not None:
+        th = np.asarray(theta_rad, dtype=float)
+        all_th = np.isfinite(th).all(axis=1)
+        out["theta_spread_final_rad"] = (float(np.ptp(th[np.flatnonzero(all_th)[-1]]))
+                                         if all_th.any() else math.nan)
+    return out
+
+
+def format_shape(kind: str, summary: dict, transient_s: float) -> str:
+    """One line for table.txt."""
+    line = (f"{kind}: formation shape error |(p_i − Δp_i) − mean_j(p_j − Δp_j)| max "
+            f"{summary['max_m']:.3g} m for t ≥ {transient_s:g} s, {summary['final_m']:.3g} m "
+            f"at the end")
+    if "theta_spread_final_rad" in summary:
+        line += f"; θ_i spread at the end {summary['theta_spread_final_rad']:.3g} rad"
+    return line + " (not in Table III: e_i is per UAV's own θ_i, docs/reproduction.md)"

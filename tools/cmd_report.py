@@ -56,17 +56,28 @@ def _check_metrics_shape(path: Path, doc) -> None:
     if not isinstance(doc, dict):
         raise UserError(f"{path}: expected a JSON object keyed by controller, "
                         f"got {type(doc).__name__}")
+    from tools.metrics import AXES, METRIC_NAMES
+
+    uavs = None  # Table III's rows: every controller must have the same UAVs
     for ctrl, per_uav in doc.items():
         if ctrl.startswith("_") or per_uav is None:
             continue
         if not isinstance(per_uav, dict):
             raise UserError(f"{path}: '{ctrl}': expected an object keyed by UAV")
+        if uavs is None:
+            uavs = set(per_uav)
+        elif set(per_uav) != uavs:
+            raise UserError(f"{path}: '{ctrl}': UAVs {sorted(per_uav)}, the other controllers "
+                            f"have {sorted(uavs)}")
         for uav, per_axis in per_uav.items():
-            if not isinstance(per_axis, dict) or not all(
-                    isinstance(m, dict) and all(v is None or isinstance(v, (int, float))
-                                                for v in m.values())
+            if not isinstance(per_axis, dict) or set(per_axis) != set(AXES) or not all(
+                    isinstance(m, dict) and set(METRIC_NAMES) <= set(m)
+                    and all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+                            for v in m.values())
                     for m in per_axis.values()):
-                raise UserError(f"{path}: '{ctrl}.{uav}': expected {{axis: {{metric: number}}}}")
+                raise UserError(f"{path}: '{ctrl}.{uav}': expected {{axis: {{metric: number}}}} "
+                                f"with axes {', '.join(AXES)} and metrics "
+                                f"{', '.join(METRIC_NAMES)}")
 
 
 def controllers_of(doc: dict) -> dict:
@@ -114,6 +125,29 @@ def run(args) -> int:
     ctrls = controllers_of(doc)
     sc_info = doc.get("_scenario", {})
     table = format_table(ctrls, title=f"Table III, {sc_info.get('name', folder.name)}")
+    shape = doc.get("_shape")  # folders written before the shape error was reported lack it
+    if isinstance(shape, dict):
+        from tools.shape import format_shape
+
+        def num(v, where: str) -> float:
+            if v is None:
+                return float("nan")  # JSON null stands for NaN
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise UserError(f"{folder / 'metrics.json'}: '{where}': expected a number, "
+                                f"got {v!r}")
+            return float(v)
+
+        lines = []
+        for k, entry in shape.items():
+            if not isinstance(entry, dict):
+                raise UserError(f"{folder / 'metrics.json'}: '_shape.{k}': expected an object")
+            figures = {f: num(entry.get(f), f"_shape.{k}.{f}") for f in ("max_m", "final_m")}
+            if "theta_spread_final_rad" in entry:
+                figures["theta_spread_final_rad"] = num(entry["theta_spread_final_rad"],
+                                                        f"_shape.{k}.theta_spread_final_rad")
+            lines.append(format_shape(k, figures, num(sc_info.get("transient_s"),
+                                                      "_scenario.transient_s")))
+        table += "\n\n" + "\n".join(lines)
     (folder / "table.txt").write_text(table + "\n", encoding="utf-8")
     print(table)
     if args.rerun and not args.no_plots:

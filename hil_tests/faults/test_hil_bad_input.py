@@ -226,7 +226,20 @@ def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str], Path | Non
         return cases + [(k, ["replay", str(p), "--no-progress"], None)
                         for k, p in _bad_logs(tmp).items()]
     if command == "report":
-        return [(k, ["report", str(p)], None) for k, p in _bad_run_folders(tmp).items()]
+        shape = tmp / "run-bad-shape-error"  # a reproduce folder whose "_shape" is not numbers
+        shape.mkdir()
+        (shape / "metrics.json").write_text(json.dumps(
+            {"proposed": {"1": {a: {"iae": 1.0, "max_fluctuation": 1.0, "offset": 0.5}
+                                for a in "xyz"}},
+             "_shape": {"proposed": {"max_m": "lots", "final_m": 1.0}}}))
+        (shape / "scenario.json").write_text("{}")
+        axes = tmp / "run-missing-axes"  # Table III needs x, y and z of every UAV
+        axes.mkdir()
+        (axes / "metrics.json").write_text(json.dumps({"proposed": {"1": {"x": {"iae": 1.0}}}}))
+        (axes / "scenario.json").write_text("{}")
+        return ([(k, ["report", str(p)], None) for k, p in _bad_run_folders(tmp).items()]
+                + [("missing_axes", ["report", str(axes), "--no-plots"], None)]
+                + [("bad_shape_error", ["report", str(shape), "--no-plots"], None)])
     if command == "compare":
         runs = _bad_run_folders(tmp)
         return [(k, ["compare", str(p), str(p)], None) for k, p in runs.items()]

@@ -468,8 +468,14 @@ def kinematic_runner() -> Callable:
     except ImportError as exc:
         raise UserError(f"stack=kinematic needs tools.closed_loop.run_closed_loop ({exc})") from None
 
+    from tools.shape import shape_summary
+
     def run(scenario, controller, run_dir, deadline_s=None):
-        return run_closed_loop(scenario, controller, deadline_s=deadline_s)
+        res = run_closed_loop(scenario, controller, deadline_s=deadline_s)
+        if not res.diverged:  # the formation's shape error, beside Table III (tools/shape.py)
+            res.shape = shape_summary(scenario, res.sysids, res.t_s, res.state[:, :, :3],
+                                      res.theta_rad)
+        return res
 
     return run
 
@@ -547,7 +553,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     row: dict[str, Any] = {
         "run_id": run.run_id, "index": run.index, "controller": run.controller,
         "point": _jsonable(run.point), "status": "failed", "reason": None,
-        "diverged_at_s": None, "first_nonfinite": None, "metrics": None,
+        "diverged_at_s": None, "first_nonfinite": None, "metrics": None, "shape": None,
     }
     t0 = time.perf_counter()
     c0 = time.process_time()
@@ -565,6 +571,7 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         else:
             result = runner(scenario, run.controller, task.run_dir, deadline_s=deadline_s)
         row["metrics"] = _jsonable(_get(result, "metrics", None))
+        row["shape"] = _jsonable(_get(result, "shape", None))
         if _get(result, "diverged", False):
             row["status"] = "diverged"
             at = _get(result, "diverged_at_s")
@@ -592,7 +599,7 @@ def failed_row(task: RunTask, reason: str) -> dict[str, Any]:
     run = task.run
     return {"run_id": run.run_id, "index": run.index, "controller": run.controller,
             "point": _jsonable(run.point), "status": "failed", "reason": reason,
-            "diverged_at_s": None, "first_nonfinite": None, "metrics": None,
+            "diverged_at_s": None, "first_nonfinite": None, "metrics": None, "shape": None,
             "wall_s": None, "cpu_s": None, "worker": None}
 
 

@@ -52,6 +52,13 @@ def run_values(row: dict[str, Any], uav: int | None = None) -> dict[str, float] 
             vals = [_num(v.get(a, {}).get(m)) for v in per_vehicle]
             out[f"{m}_{a}"] = float(np.mean(vals)) if vals else math.nan
     out["iae"] = sum(out[f"iae_{a}"] for a in AXES)
+    # The formation's shape error (tools/shape.py): the fleet's worst, or vehicle `uav`'s.
+    shape = row.get("shape") if isinstance(row.get("shape"), dict) else {}
+    if uav is None:
+        out["shape_max"] = _num(shape.get("max_m"))
+    else:
+        per = shape.get("per_uav_max_m")
+        out["shape_max"] = _num(per.get(str(uav))) if isinstance(per, dict) else math.nan
     return out
 
 
@@ -80,6 +87,7 @@ def summarise(rows: list[dict], uav: int | None = None) -> dict[str, Any]:
     n_fail = sum(r.get("status") not in ("ok", "diverged") for r in rows)
     cells = {f"{m}_{a}": _cell([v[f"{m}_{a}"] for v in vals]) for m in METRICS for a in AXES}
     cells["iae"] = _cell([v["iae"] for v in vals])
+    cells["shape_max"] = _cell([v["shape_max"] for v in vals])
     return {"n": n, "n_ok": len(vals), "n_diverged": n_div, "n_failed": n_fail, "cells": cells,
             "iae": [v["iae"] for v in vals]}
 
@@ -90,10 +98,11 @@ def _pct(k: int, n: int) -> str:
 
 def _table(header_cols: list[str], rows: list[tuple[list[str], dict]]) -> list[str]:
     cols = header_cols + ["runs", "diverged", "failed", "IAE Σxyz"] + [
-        f"{METRIC_TITLES[m]} {a}" for m in METRICS for a in AXES]
+        f"{METRIC_TITLES[m]} {a}" for m in METRICS for a in AXES] + ["shape error max (m)"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for keys, s in rows:
-        cells = [s["cells"]["iae"]] + [s["cells"][f"{m}_{a}"] for m in METRICS for a in AXES]
+        cells = ([s["cells"]["iae"]] + [s["cells"][f"{m}_{a}"] for m in METRICS for a in AXES]
+                 + [s["cells"]["shape_max"]])
         lines.append("| " + " | ".join(keys + [str(s["n"]), _pct(s["n_diverged"], s["n"]),
                                               _pct(s["n_failed"], s["n"])] + cells) + " |")
     return lines

@@ -60,6 +60,25 @@ def test_tiny_campaign_runs_and_seeds_matter(local_run):
         assert len(set(iae.values())) == 10, "the seed axis did not change the flights"
 
 
+def test_each_row_carries_the_shape_error_and_the_report_its_median(local_run):
+    """The formation's shape error (tools/shape.py) of each kinematic run is in its row, and
+    campaign-report's last column is its median [p5, p95] over the controller's ok runs."""
+    import numpy as np
+
+    rows = rows_by_id(local_run)
+    for r in rows.values():
+        shape = r["shape"]
+        assert shape["max_m"] >= 0.0 and set(shape["per_uav_max_m"]) == {"1", "2", "3"}
+        assert shape["max_m"] == max(shape["per_uav_max_m"].values())
+    text, data = build_report(local_run)
+    assert text.splitlines()[[i for i, ln in enumerate(text.splitlines())
+                              if ln.startswith("| controller")][0]].endswith(
+        "| shape error max (m) |")
+    vals = [r["shape"]["max_m"] for r in rows.values() if r["controller"] == "proposed"]
+    med, lo, hi = np.percentile(vals, [50, 5, 95])
+    assert data["overall"]["proposed"]["cells"]["shape_max"] == f"{med:.4g} [{lo:.4g}, {hi:.4g}]"
+
+
 def test_dask_local_cluster_gives_identical_metrics(local_run, tmp_path):
     distributed = pytest.importorskip("distributed")
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,

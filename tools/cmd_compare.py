@@ -32,13 +32,14 @@ def run(args) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from tools.cmd_report import controllers_of, read_metrics, run_kind
+    from tools.cmd_report import controllers_of, read_metrics, run_kind, shape_lines
     from tools.metrics import AXES, format_table
 
     if len(args.runs) < 2:
         raise UserError("give two or more run folders to compare")
     columns: dict = {}
     series: dict = {}
+    shapes: list[str] = []  # the formation's shape error of each run, beside Table III
     for r in args.runs:
         folder = Path(r)
         kind = run_kind(folder)
@@ -56,11 +57,14 @@ def run(args) -> int:
             if label in columns:
                 raise UserError(f"{folder}: given twice")
             columns[label] = m
+        shapes += shape_lines(doc, folder / "metrics.json", f"{folder.name}:")
     uavs = [set(m) for m in columns.values() if m]
     if len(uavs) > 1 and any(u != uavs[0] for u in uavs):
         raise UserError("the runs fly different vehicles (system ids "
                         + " vs ".join(",".join(sorted(u)) for u in uavs) + "): not comparable")
     table = format_table(columns, title="Table III, side by side")
+    if shapes:
+        table += "\n\n" + "\n".join(shapes)
     out = Path(args.out) if args.out else Path(args.runs[0])
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.txt").write_text(table + "\n", encoding="utf-8")

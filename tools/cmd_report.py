@@ -80,6 +80,38 @@ def _check_metrics_shape(path: Path, doc) -> None:
                                 f"{', '.join(METRIC_NAMES)}")
 
 
+def shape_lines(doc: dict, path: Path, label_prefix: str = "") -> list[str]:
+    """The table.txt lines of a metrics.json's "_shape" (tools/shape.py), one per controller;
+    [] for a folder written before the shape error was reported. A malformed entry is a
+    UserError naming it."""
+    shape = doc.get("_shape")
+    if shape is None:
+        return []
+    if not isinstance(shape, dict):
+        raise UserError(f"{path}: '_shape': expected an object keyed by controller")
+    from tools.shape import format_shape
+
+    def num(v, where: str) -> float:
+        if v is None:
+            return float("nan")  # JSON null stands for NaN
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise UserError(f"{path}: '{where}': expected a number, got {v!r}")
+        return float(v)
+
+    scenario = doc.get("_scenario") if isinstance(doc.get("_scenario"), dict) else {}
+    transient_s = num(scenario.get("transient_s"), "_scenario.transient_s")
+    lines = []
+    for k, entry in shape.items():
+        if not isinstance(entry, dict):
+            raise UserError(f"{path}: '_shape.{k}': expected an object")
+        figures = {f: num(entry.get(f), f"_shape.{k}.{f}") for f in ("max_m", "final_m")}
+        if "theta_spread_final_rad" in entry:
+            figures["theta_spread_final_rad"] = num(entry["theta_spread_final_rad"],
+                                                    f"_shape.{k}.theta_spread_final_rad")
+        lines.append(format_shape(label_prefix + k, figures, transient_s))
+    return lines
+
+
 def controllers_of(doc: dict) -> dict:
     """{controller: metrics or None} of a metrics.json (keys not starting with '_'); the JSON
     nulls that stand for NaN (no steady-state samples) are NaN again."""
@@ -125,28 +157,8 @@ def run(args) -> int:
     ctrls = controllers_of(doc)
     sc_info = doc.get("_scenario", {})
     table = format_table(ctrls, title=f"Table III, {sc_info.get('name', folder.name)}")
-    shape = doc.get("_shape")  # folders written before the shape error was reported lack it
-    if isinstance(shape, dict):
-        from tools.shape import format_shape
-
-        def num(v, where: str) -> float:
-            if v is None:
-                return float("nan")  # JSON null stands for NaN
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise UserError(f"{folder / 'metrics.json'}: '{where}': expected a number, "
-                                f"got {v!r}")
-            return float(v)
-
-        lines = []
-        for k, entry in shape.items():
-            if not isinstance(entry, dict):
-                raise UserError(f"{folder / 'metrics.json'}: '_shape.{k}': expected an object")
-            figures = {f: num(entry.get(f), f"_shape.{k}.{f}") for f in ("max_m", "final_m")}
-            if "theta_spread_final_rad" in entry:
-                figures["theta_spread_final_rad"] = num(entry["theta_spread_final_rad"],
-                                                        f"_shape.{k}.theta_spread_final_rad")
-            lines.append(format_shape(k, figures, num(sc_info.get("transient_s"),
-                                                      "_scenario.transient_s")))
+    lines = shape_lines(doc, folder / "metrics.json")
+    if lines:
         table += "\n\n" + "\n".join(lines)
     (folder / "table.txt").write_text(table + "\n", encoding="utf-8")
     print(table)

@@ -125,6 +125,19 @@ def _bad_run_folders(folder: Path) -> dict[str, Path]:
     (wrong / "metrics.json").write_text(json.dumps([1, 2, 3]))
     (wrong / "scenario.json").write_text(json.dumps({"scenario": 5}))
     out["wrong_shape"] = wrong
+    axes = folder / "run-missing-axes"  # Table III needs x, y and z of every UAV
+    axes.mkdir()
+    (axes / "metrics.json").write_text(json.dumps({"proposed": {"1": {"x": {"iae": 1.0}}}}))
+    (axes / "scenario.json").write_text("{}")
+    out["missing_axes"] = axes
+    shape = folder / "run-bad-shape-error"  # the formation's shape error is not numbers
+    shape.mkdir()
+    (shape / "metrics.json").write_text(json.dumps(
+        {"proposed": {"1": {a: {"iae": 1.0, "max_fluctuation": 1.0, "offset": 0.5}
+                            for a in "xyz"}},
+         "_shape": {"proposed": {"max_m": "lots", "final_m": 1.0}}}))
+    (shape / "scenario.json").write_text("{}")
+    out["bad_shape_error"] = shape
     out["no_such_folder"] = folder / "no-such-run"
     return out
 
@@ -226,20 +239,7 @@ def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str], Path | Non
         return cases + [(k, ["replay", str(p), "--no-progress"], None)
                         for k, p in _bad_logs(tmp).items()]
     if command == "report":
-        shape = tmp / "run-bad-shape-error"  # a reproduce folder whose "_shape" is not numbers
-        shape.mkdir()
-        (shape / "metrics.json").write_text(json.dumps(
-            {"proposed": {"1": {a: {"iae": 1.0, "max_fluctuation": 1.0, "offset": 0.5}
-                                for a in "xyz"}},
-             "_shape": {"proposed": {"max_m": "lots", "final_m": 1.0}}}))
-        (shape / "scenario.json").write_text("{}")
-        axes = tmp / "run-missing-axes"  # Table III needs x, y and z of every UAV
-        axes.mkdir()
-        (axes / "metrics.json").write_text(json.dumps({"proposed": {"1": {"x": {"iae": 1.0}}}}))
-        (axes / "scenario.json").write_text("{}")
-        return ([(k, ["report", str(p)], None) for k, p in _bad_run_folders(tmp).items()]
-                + [("missing_axes", ["report", str(axes), "--no-plots"], None)]
-                + [("bad_shape_error", ["report", str(shape), "--no-plots"], None)])
+        return [(k, ["report", str(p)], None) for k, p in _bad_run_folders(tmp).items()]
     if command == "compare":
         runs = _bad_run_folders(tmp)
         return [(k, ["compare", str(p), str(p)], None) for k, p in runs.items()]

@@ -170,7 +170,13 @@ def test_report_remakes_the_folder(flight, tmp_path) -> None:
                        timeout_s=120)
     assert cp.returncode == 0, cp.stderr
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 0
-    assert "run:proposed" in (tmp_path / "cmp" / "compare.txt").read_text()
+    text = (tmp_path / "cmp" / "compare.txt").read_text()
+    assert "run:proposed" in text
+    # The shape error re-made by report equals the flight's, and compare lists both runs'.
+    assert json.loads((copy / "metrics.json").read_text())["_shape"] == \
+        json.loads((run / "metrics.json").read_text())["_shape"]
+    assert "run:proposed: formation shape error" in text
+    assert "copy:proposed: formation shape error" in text
 
 
 def _start_flight(procs, run: Path, watch_sysid: int):

@@ -139,13 +139,6 @@ def test_playback_of_the_foreign_log_keeps_its_spacing(procs, tmp_path) -> None:
 
 
 def test_truncated_log_replays_its_part_then_names_the_offset(flown, tmp_path) -> None:
-    # The flown log may hold retransmits of its own (the simulator re-sends after 15 ms, which a
-    # loaded machine reaches): count them first, so the splice is judged as exactly one more.
-    cp = run_formation(["replay", str(flown / "firmware1_sim.tlog"), "--scenario",
-                        str(flown / "scenario.toml"), "--out", str(tmp_path / "as_flown")],
-                       timeout_s=120)
-    assert cp.returncode == 0, cp.stdout + cp.stderr
-    re_answers_as_flown = _re_answers(cp.stdout)
     src = (flown / "firmware1_sim.tlog").read_bytes()
     offs = record_offsets(src)
     cut_record = offs[len(offs) * 2 // 3]

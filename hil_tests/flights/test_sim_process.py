@@ -428,7 +428,7 @@ def test_a_stalled_simulator_reads_the_answers_waiting_before_timing_anyone_out(
             jump_ns[0] += 2 * sim.timeout_ms * 1_000_000  # the clock runs on while stalled
             deadline = time.monotonic() + 5.0
             while time.monotonic() < deadline and not all(
-                    select_ready(ln) for ln in links):
+                    _datagram_waiting(ln) for ln in links):
                 time.sleep(0.01)  # until every vehicle's answer is waiting in its buffer
 
     sim.gate.begin = begin_then_stall
@@ -445,7 +445,7 @@ def test_a_stalled_simulator_reads_the_answers_waiting_before_timing_anyone_out(
     assert sim.answers == [result.ticks] * sim.n, (sim.answers, result.ticks)
 
 
-def select_ready(link) -> bool:
+def _datagram_waiting(link) -> bool:
     """Whether a datagram is waiting on the link's socket (not read)."""
     import select
 

@@ -169,7 +169,8 @@ def run(args) -> int:
 
         sc = load_scenario_json(folder)
         results = {k: run_closed_loop(sc, k) for k in ctrls}
-        written = all_plots(results, make_path(sc.leader.path, sc.leader.params), folder)
+        written = all_plots(results, make_path(sc.leader.path, sc.leader.params), folder,
+                            scenario=sc)
         print(f"re-made {len(written)} plots in {folder}")
     elif not args.no_plots:
         print("(a reproduce folder keeps no time series: --rerun flies it again for the plots)")

@@ -129,7 +129,7 @@ def run(args) -> int:
         from tools.plots import all_plots
 
         path = make_path(sc.leader.path, sc.leader.params)
-        written = all_plots(results, path, folder.path)
+        written = all_plots(results, path, folder.path, scenario=sc)
         print(f"{len(written)} plots")
     print(f"run folder: {folder}")
     return 1 if any(r.diverged for r in results.values()) else 0

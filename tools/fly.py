@@ -469,7 +469,7 @@ def write_plots(rec: FlightRecord, e: np.ndarray, kind: str, folder: Path) -> li
         return []
     path = make_path(rec.scenario.leader.path, rec.scenario.leader.params)
     return [plots.trajectories_3d(res, path, folder), plots.states(res, folder),
-            plots.tracking_errors(res, folder)]
+            plots.tracking_errors(res, folder), plots.shape_error(res, rec.scenario, folder)]
 
 
 def write_acmi(rec: FlightRecord, folder: Path, rate_hz: float = 20.0) -> int:

@@ -8,6 +8,8 @@ folder and returns the paths it wrote:
 - `control_signals` (Fig. 10): u1, u2, µ with the learned feedforward part, for one UAV;
 - `learning` (Fig. 11 and more): Γ over time, ‖Ŵ3‖, e_H and the feedforward share per UAV;
 - `comparison` (Fig. 12): one UAV's errors under the three controllers, side by side;
+- `shape_error` (not a paper figure): the formation's shape error s_i(t) (tools/shape.py) beside
+  each UAV's |e_i|, and θ_i − mean θ: what Table III's e_i does not show;
 - `replay_outputs` (not a paper figure): a re-execution's actuator outputs, logged vs new, per
   channel (`formation replay`'s outputs.png, from the arrays of its outputs.npz).
 """
@@ -152,7 +154,34 @@ def comparison(results: dict, folder: Path, vehicle: int = 0) -> Path:
     return _save(fig, folder / "fig12_comparison.png")
 
 
-def all_plots(results: dict, leader_path, folder: Path) -> list[Path]:
+def shape_error(res, scenario, folder: Path) -> Path:
+    from tools.shape import shape_error_m
+
+    t = res.t_s
+    s = shape_error_m(scenario, t, res.series["state"][:, :, :3])
+    e = np.linalg.norm(res.series["e_m"], axis=2)
+    th = res.series["theta_rad"]
+    th_mean = th.mean(axis=1)  # NaN where a UAV's θ is unknown (a firmware not yet ticking)
+    fig, axs = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    for i, sysid in enumerate(res.sysids):
+        line, = axs[0].plot(t, s[:, i], lw=1.2, label=f"UAV{sysid} shape error s_i")
+        axs[0].plot(t, e[:, i], lw=0.8, ls="--", color=line.get_color(),
+                    label=f"UAV{sysid} |e_i| (Table III's error)")
+        axs[1].plot(t, th[:, i] - th_mean, lw=1.2, label=f"UAV{sysid}")
+    axs[0].set_ylabel("m")
+    axs[0].legend(fontsize=7, ncol=2)
+    axs[1].set_ylabel("θ_i − mean θ (rad)")
+    axs[1].legend(fontsize=7)
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    axs[-1].set_xlabel("t (s)")
+    axs[0].set_title(_title(res, "formation shape error |(p_i − Δp_i) − mean_j(p_j − Δp_j)| "
+                                 "vs |e_i|"), fontsize=9)
+    return _save(fig, folder / f"shape_error_{res.kind}.png")
+
+
+def all_plots(results: dict, leader_path, folder: Path, scenario=None) -> list[Path]:
+    """Every figure of every result; with `scenario` (its formation offsets) the shape error too."""
     folder = Path(folder)
     out: list[Path] = []
     for res in results.values():
@@ -162,6 +191,8 @@ def all_plots(results: dict, leader_path, folder: Path) -> list[Path]:
         out.append(states(res, folder))
         out.append(tracking_errors(res, folder))
         out.append(control_signals(res, folder))
+        if scenario is not None:
+            out.append(shape_error(res, scenario, folder))
         if res.kind == "proposed":
             out.append(learning(res, folder))
     nonempty = {k: r for k, r in results.items() if len(r.t_s)}

@@ -134,6 +134,7 @@ def test_reproduce_writes_the_run_folder_and_reports_a_divergence(tmp_path):
         assert proc.returncode == 1
     pngs = sorted(p.name for p in run.glob("*.png"))
     assert "fig12_comparison.png" in pngs and "fig07_trajectories_backstepping.png" in pngs
+    assert "shape_error_backstepping.png" in pngs
     assert (run / "table.txt").read_text().startswith("Table III")
 
 

@@ -41,7 +41,8 @@ def test_short_flight_leaves_a_complete_run_folder(flight) -> None:
         assert (run / f"sim-vehicle{sysid}.tlog").stat().st_size > 0
         assert (run / f"firmware{sysid}_sim.tlog").stat().st_size > 0
     for name in ("truth.npz", "metrics.json", "table.txt", "flight.acmi", "scenario.toml",
-                 "fig07_trajectories_proposed.png", "fig09_errors_proposed.png"):
+                 "fig07_trajectories_proposed.png", "fig09_errors_proposed.png",
+                 "shape_error_proposed.png"):
         assert (run / name).stat().st_size > 0, name
     with np.load(run / "truth.npz") as z:
         assert z["time_usec"][-1] == int(FLY_S * 1e6)

@@ -371,17 +371,16 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
 
     sc = rec.scenario
     path = make_path(sc.leader.path, sc.leader.params)
-    offs = FormationOffsets(sc.formation, len(rec.sysids))
-    dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
+    offsets = FormationOffsets(sc.formation, len(rec.sysids)).positions_m(rec.t_s)
     p0, d1, d2 = np.zeros(3), np.zeros(3), np.zeros(3)
     ix, iy, iz = (rec.fields.index(f) for f in ("x_m", "y_m", "z_m"))
     e = np.full((len(rec.time_usec), len(rec.sysids), 3), np.nan)
-    for k, t in enumerate(rec.t_s):
+    for k in range(len(rec.t_s)):
         for i in range(len(rec.sysids)):
             th = rec.theta_rad[k, i]
             if not math.isfinite(th):
                 continue
-            offs.eval_into(float(t), i, dp, dpd, dpdd)
+            dp = offsets[k, i]
             path.eval_into(float(th), p0, d1, d2)
             st = rec.truth[k, i]
             e[k, i, 0] = st[ix] - dp[0] - p0[0]

@@ -32,14 +32,7 @@ def shape_error_m(scenario, t_s: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
     if pos_m.ndim != 3 or pos_m.shape[0] != t_s.shape[0] or pos_m.shape[2] != 3:
         raise ValueError(f"positions: expected [T, N, 3] with T = {t_s.shape[0]}, "
                          f"got {list(pos_m.shape)}")
-    n = pos_m.shape[1]
-    offs = FormationOffsets(scenario.formation, n)
-    dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
-    origin = np.empty_like(pos_m)
-    for k, t in enumerate(t_s):
-        for i in range(n):
-            offs.eval_into(float(t), i, dp, dpd, dpdd)
-            origin[k, i] = pos_m[k, i] - dp
+    origin = pos_m - FormationOffsets(scenario.formation, pos_m.shape[1]).positions_m(t_s)
     mean = origin.mean(axis=1, keepdims=True)  # NaN where any UAV's position is NaN
     return np.linalg.norm(origin - mean, axis=2)
 

@@ -57,3 +57,14 @@ class FormationOffsets:
         dp[0] = x0; dp[1] = x1; dp[2] = x2
         dp_dot[0] = v0; dp_dot[1] = v1; dp_dot[2] = v2
         dp_ddot[0] = a0; dp_ddot[1] = a1; dp_ddot[2] = a2
+
+    def positions_m(self, t_s) -> np.ndarray:
+        """Δp[T, N, 3] at the times t_s[T] (s), for offline analysis (allocates; not for a
+        tick)."""
+        t_s = np.asarray(t_s, dtype=np.float64)
+        out = np.empty((t_s.shape[0], self.n, 3))
+        d1, d2 = np.empty(3), np.empty(3)
+        for k, t in enumerate(t_s.tolist()):
+            for i in range(self.n):
+                self.eval_into(t, i, out[k, i], d1, d2)
+        return out

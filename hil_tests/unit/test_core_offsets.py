@@ -50,3 +50,16 @@ def test_c2_at_ramp_edges():
         hi = _eval(o, edge + 1e-9, 1)
         for x, y in zip(lo, hi):
             np.testing.assert_allclose(x, y, atol=1e-6)
+
+
+def test_positions_over_time_are_the_tick_evaluation_at_each_time():
+    o = _offsets()
+    t = np.array([0.0, 3.3, 4.5, 5.9, 10.0])  # before, inside both ramps, after
+    got = o.positions_m(t)
+    assert got.shape == (5, 3, 3)
+    dp, d1, d2 = np.zeros(3), np.zeros(3), np.zeros(3)
+    for k, tk in enumerate(t):
+        for i in range(3):
+            o.eval_into(float(tk), i, dp, d1, d2)
+            assert np.array_equal(got[k, i], dp)
+    np.testing.assert_array_equal(got[-1], [[0.0, 0.0, 5.0], [-10.0, -10.0, 5.0], [10.0, -10.0, -5.0]])

@@ -14,13 +14,7 @@ from tools.shape import format_shape, shape_error_m, shape_summary
 
 def _offsets(sc, t_s):
     """Δp[T, N, 3] of the scenario at the times t_s."""
-    offs = FormationOffsets(sc.formation, sc.n_vehicles)
-    out = np.zeros((len(t_s), sc.n_vehicles, 3))
-    d1, d2 = np.zeros(3), np.zeros(3)
-    for k, t in enumerate(t_s):
-        for i in range(sc.n_vehicles):
-            offs.eval_into(float(t), i, out[k, i], d1, d2)
-    return out
+    return FormationOffsets(sc.formation, sc.n_vehicles).positions_m(t_s)
 
 
 @pytest.fixture(scope="module")

@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 
 from tools.errors import UserError
+from tools.runfolder import STATUS_FILE, RunFolder, utc_now
 
 SIM_COMPID = 51  # sitl.sim.SIM_COMPID: the simulator's component id on each vehicle link
-STATUS_FILE = "status.json"
 TRUTH_FILE = "truth.npz"
 PORTS_FILE = "ports.json"
 SCENARIO_FILE = "scenario.toml"
@@ -85,9 +85,7 @@ def load_for_flight(scenario, controller: str | None, overrides: dict | None):
 
 
 def _write_status(folder: Path, doc: dict) -> None:
-    tmp = folder / (STATUS_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, folder / STATUS_FILE)
+    RunFolder(folder).write_status(doc)  # atomic replace, one-line error if unwritable
 
 
 def read_status(folder: Path | str) -> dict:
@@ -95,10 +93,6 @@ def read_status(folder: Path | str) -> dict:
         return json.loads((Path(folder) / STATUS_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-
-
-def _utc_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -128,7 +122,6 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     `timed_out`, with the reason "timed out after X s (wall)"; the analysis of what was recorded
     runs after, outside the limit."""
     from tools.procs import ChildFailed, Ready, Supervisor, signals_as_interrupt
-    from tools.runfolder import RunFolder
     from tools.scenario_toml import write_scenario_toml
 
     if timeout_s is not None and not is_timeout_s(timeout_s):
@@ -152,7 +145,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     pacing = "lockstep" if lockstep else "realtime"
     status = {"status": "running", "reason": None, "scenario": sc.scenario.name,
               "controller": kind, "pacing": pacing, "backend": sc.scenario.backend,
-              "duration_s": sc.scenario.duration_s, "started_utc": _utc_now(),
+              "duration_s": sc.scenario.duration_s, "started_utc": utc_now(),
               "pid": os.getpid()}
     _write_status(folder, status)
 
@@ -235,7 +228,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     result = FlyResult(folder, "incomplete" if reason else "complete", reason, sc.scenario.name,
                        kind, interrupted=interrupted, timed_out=timed_out)
-    status.update({"ended_utc": _utc_now(), "wall_s": round(wall, 3)})
+    status.update({"ended_utc": utc_now(), "wall_s": round(wall, 3)})
     if analyse:
         try:
             with _signals_deferred_if_main():
@@ -529,7 +522,6 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
                 plots: bool = True) -> dict:
     """Metrics, table, plots and ACMI of a fly run folder, from its recordings; returns metrics.json."""
     from tools.metrics import format_table
-    from tools.runfolder import RunFolder
     from tools.shape import format_shape, shape_summary
 
     folder = Path(folder)

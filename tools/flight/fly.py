@@ -428,13 +428,15 @@ def load_record(folder: Path | str) -> FlightRecord:
         if not path.exists():
             notes[str(sysid)] = {"error": f"{path.name}: missing"}
             continue
-        reader = read_tlog(path)
+        # Lazy: the per-tick messages stay frames, and only this vehicle's own NBR rows are
+        # unpacked (as replay reads them); the counts are those of a full decode.
+        reader = read_tlog(path, lazy=True)
         last_theta = None  # the θ of the last tick on which this vehicle's law stepped
         for _ts, msg in reader:
             if (msg.get_msgId() != codec.MSG_DEBUG_FLOAT_ARRAY or msg.get_srcSystem() != sysid
                     or msg.get_srcComponent() == SIM_COMPID or msg.name != "NBR"):
                 continue
-            if codec.decode_neighbour_into(msg, ns) is not None:
+            if codec.decode_neighbour_t(msg.unpacked(), sysid, ns) is not None:
                 continue
             k = row_of.get(int(ns.time_usec))
             if k is None:

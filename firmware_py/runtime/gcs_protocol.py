@@ -448,9 +448,13 @@ class GcsProtocol:
 
     def _send_home(self, port) -> None:
         n, e, d = self.home_ned_m
+        # time_usec on the flight's clock, the newest state's time (0 before the first), as the
+        # rest of the telemetry: the own process clock is seconds since the machine booted, which
+        # a tool reading time_usec as flight time took for the end of the flight.
         port.send_gcs("home_position", int(round(self.home_lat_deg * 1e7)),
                       int(round(self.home_lon_deg * 1e7)), int(round(self.home_alt_m * 1000.0)),
-                      n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.loop.now_us())
+                      n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                      int(self.loop.state.time_usec))
 
     # ----------------------------------------------------------------------------- helpers
     def _set_stream(self, name: str, iv: int) -> None:

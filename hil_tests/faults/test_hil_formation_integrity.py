@@ -1,6 +1,8 @@
 """Issue 12 through the full stack: one of the three UAVs leaves 40 s into the default jsbsim-b
 flight (lockstep, coordination on): disarmed from its GCS link (it says `valid = False` from that
-tick on) or its firmware killed (its neighbours drop it at their neighbour timeout). The other two
+tick on), its firmware killed, or put into its loss-of-state failsafe by cutting the simulator's
+datagrams to it (in the last two it falls silent, and its neighbours drop it at their neighbour
+timeout). The other two
 drop it from their consensus and coordination, and keep their no-fault max |e| (each axis) and
 the shape error between themselves within 10 % (the issue's target).
 
@@ -31,6 +33,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from hil_tests.support.geometry import truth_origins_m
+from hil_tests.support.lossy_proxy import DOWN, LossyProxy
 from hil_tests.support.processes import wait_for
 from hil_tests.support.stack import ManualFlight
 
@@ -55,33 +58,44 @@ def _pair_shape_m(sc, truth) -> float:
     return float(d[k])
 
 
-@pytest.mark.timeout(900)
-@pytest.mark.slow
-@pytest.mark.parametrize("fault", ["disarm", "kill"])
-def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_path):
-    """disarm: MAV_CMD_COMPONENT_ARM_DISARM from its GCS link, it says valid = False; kill: its
-    firmware is SIGKILLed, the others drop it at their neighbour timeout (the simulator flies it
-    on trim after 300 ms, `sitl.on_timeout = "trim"`; these two sitl fields do not change a
-    flight without a fault)."""
+def _start_fault(fault, flight, proxy) -> None:
+    """Put UAV VICTIM out of the formation, the `fault` way (the test's docstring)."""
     import signal
 
+    if fault == "disarm":
+        flight.fw_gcs[VICTIM].send(mavlink2.MAVLink_command_long_message(
+            VICTIM, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0), VICTIM)
+    elif fault == "kill":
+        flight.fw[VICTIM].signal(signal.SIGKILL)
+        flight.fw[VICTIM].wait(5)
+    else:  # failsafe: its states (and the neighbours' states forwarded with them) stop
+        route = [r.listen_port for r in proxy.routes].index(flight.fw_ports[VICTIM])
+        proxy.block(DOWN, route=route)
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["disarm", "kill", "failsafe"])
+def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_path):
+    """disarm: MAV_CMD_COMPONENT_ARM_DISARM from its GCS link, it says valid = False; kill: its
+    firmware is SIGKILLed; failsafe: the simulator's datagrams to it are cut in a LossyProxy
+    (no loss otherwise) and it enters its loss-of-state failsafe. After a kill or in the
+    failsafe it sends no NBR (in lockstep a firmware without states answers nothing), so the
+    others drop it at their neighbour timeout, and the simulator flies it on trim after 300 ms
+    (`sitl.on_timeout = "trim"`; these two sitl fields do not change a flight without a fault)."""
     from firmware_py.scenario import load_scenario
     overrides = {"controller.kind": CONTROLLER}
-    if fault == "kill":
+    if fault != "disarm":
         overrides.update({"sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     sc = load_scenario("jsbsim-b", overrides)
     assert sc.controller.path_sync == "consensus" and sc.controller.kind == CONTROLLER
-    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    proxy = LossyProxy().start() if fault == "failsafe" else None
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True, proxy=proxy)
     try:
-        gcs = flight.fw_gcs[VICTIM]
+        flight.start()
         wait_for(lambda: flight.form_time_s(VICTIM) >= DISARM_AT_S, 600, interval_s=0.01,
                  what=f"UAV {VICTIM} at t = {DISARM_AT_S:g} s")
-        if fault == "disarm":
-            gcs.send(mavlink2.MAVLink_command_long_message(
-                VICTIM, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0), VICTIM)
-        else:
-            flight.fw[VICTIM].signal(signal.SIGKILL)
-            flight.fw[VICTIM].wait(5)
+        _start_fault(fault, flight, proxy)
         rc = flight.wait_sim(600)
         assert rc == 0, flight.describe()
     finally:
@@ -89,6 +103,12 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_pat
         if flight.sim is not None:
             flight.sim.stop()
         flight.close()
+        if proxy is not None:
+            proxy.stop()
+    if fault == "failsafe":
+        said = [m.text for _, m in flight.fw_gcs[VICTIM].of("STATUSTEXT", src=VICTIM)]
+        assert any(t.startswith("failsafe: no state for") for t in said), said
+        assert flight.report(VICTIM)["failsafe_entries"] >= 1
     nbr = flight.nbr()
     t_v, valid_v = np.asarray(nbr.t_us[VICTIM]), np.asarray(nbr.valid[VICTIM])
     if fault == "disarm":
@@ -97,7 +117,7 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_pat
         assert not valid_v[t_v >= t_off].any(), "the disarmed UAV said valid again"
     else:
         t_off = int(t_v[-1])  # its last neighbour state
-        print(f"\nUAV {VICTIM} killed: last NBR at t = {t_off / 1e6:.3f} s")
+        print(f"\nUAV {VICTIM} {fault}: last NBR at t = {t_off / 1e6:.3f} s")
     assert DISARM_AT_S <= t_off / 1e6 < DISARM_AT_S + 2.0
     for s in OTHERS:
         r = flight.report(s)

@@ -209,6 +209,33 @@ def test_block_cuts_one_direction_until_restored():
         fw.close()
 
 
+@pytest.mark.timeout(60)
+def test_block_of_one_route_leaves_the_others_open():
+    sims, fws = zip(*(_pair() for _ in range(2)))
+    try:
+        with LossyProxy() as proxy:
+            ports = [proxy.add_route(_port(s)) for s in sims]
+            for fw, port, sim in zip(fws, ports, sims):
+                fw.sock.sendto(b"hello", ("127.0.0.1", port))
+                assert sim.take() == [b"hello"]
+            ups = [r.upstream.getsockname() for r in proxy.routes]
+            proxy.block(DOWN, route=1)
+            for sim, up in zip(sims, ups):
+                sim.sock.sendto(b"state", up)
+            assert fws[0].take() == [b"state"], "route 0 is not cut"
+            assert fws[1].take() == [], "route 1's DOWN is cut"
+            fws[1].sock.sendto(b"still-up", ("127.0.0.1", ports[1]))
+            assert sims[1].take() == [b"still-up"], "cutting DOWN leaves UP open"
+            proxy.block(DOWN, on=False, route=1)
+            sims[1].sock.sendto(b"back", ups[1])
+            assert fws[1].take() == [b"back"]
+            routes = proxy.counters()["routes"]
+            assert routes[1][DOWN]["dropped"] == 1 and routes[0][DOWN]["dropped"] == 0
+    finally:
+        for s in (*sims, *fws):
+            s.close()
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError):
         LossyProxy(loss=1.5)

@@ -65,6 +65,8 @@ class Route:
     client: tuple[str, int] | None = None  # the firmware's address, learned from its datagrams
     last_forwarded_at: dict[str, float] = field(default_factory=lambda: {UP: 0.0, DOWN: 0.0})
     last_due: dict[str, float] = field(default_factory=lambda: {UP: 0.0, DOWN: 0.0})
+    # this route's own cut per direction (LossyProxy.block with route=k), beside the proxy's
+    blocked: dict[str, bool] = field(default_factory=lambda: {UP: False, DOWN: False})
 
     @property
     def listen_port(self) -> int:
@@ -98,7 +100,8 @@ class LossyProxy:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         # A set event cuts that direction of every route: each datagram is dropped (counted),
-        # also those already waiting in the delay heap. Used to stop the simulator's state.
+        # also those already waiting in the delay heap. Used to stop the simulator's state
+        # (Route.blocked does the same for one route).
         self.blocked = {UP: threading.Event(), DOWN: threading.Event()}
 
     # -- set-up -----------------------------------------------------------------------------
@@ -148,15 +151,20 @@ class LossyProxy:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def block(self, direction: str, on: bool = True) -> float:
-        """Cut (or restore) one direction of every route; returns the monotonic time it took
-        effect."""
+    def block(self, direction: str, on: bool = True, route: int | None = None) -> float:
+        """Cut (or restore) one direction of every route, or of route number `route` only (in
+        add_route order: one vehicle's link); returns the monotonic time it took effect."""
         with self._lock:
-            if on:
+            if route is not None:
+                self.routes[route].blocked[direction] = bool(on)
+            elif on:
                 self.blocked[direction].set()
             else:
                 self.blocked[direction].clear()
             return time.monotonic()
+
+    def _cut(self, route: Route, direction: str) -> bool:
+        return route.blocked[direction] or self.blocked[direction].is_set()
 
     def last_forwarded_at(self, direction: str) -> list[float]:
         """Per route, the monotonic time of the last datagram forwarded in `direction` (0: none)."""
@@ -184,7 +192,7 @@ class LossyProxy:
         # Draw both numbers for every datagram so a drop does not shift the next delays.
         drop = rng.random() < self.loss
         delay = rng.uniform(self.delay_min_s, self.delay_max_s)
-        if drop or self.blocked[direction].is_set():
+        if drop or self._cut(route, direction):
             c.dropped += 1
             return
         due = now + delay
@@ -213,7 +221,7 @@ class LossyProxy:
         heap = self._heap
         while heap and heap[0][0] <= now:
             _, _, sock, data, addr, c, route, direction = heapq.heappop(heap)
-            if self.blocked[direction].is_set():
+            if self._cut(route, direction):
                 c.dropped += 1
                 continue
             try:

@@ -354,21 +354,24 @@ def _signals_deferred_if_main():
 
 
 class _ProgressWatcher:
-    """A udpin link the simulator forwards telemetry to: the newest `time_usec` seen is progress."""
+    """A udpin link the simulator forwards telemetry to: the newest tick time of the firmwares'
+    neighbour and FORM rows (DEBUG_FLOAT_ARRAY, the simulated time of the tick they answer) is
+    progress, at most the scenario's duration. Other messages are not read for it: a time field
+    there may be on another clock."""
 
     def __init__(self, sc) -> None:
         self.link = open_link("udpin:127.0.0.1:0", sysid=254, compid=190)
         self.url = f"udpout:127.0.0.1:{self.link.local_port}"
         self.t_s = 0.0
+        self.duration_s = float(sc.scenario.duration_s)
 
     def poll(self) -> float:
         def handler(msg, obj) -> None:
-            t = getattr(msg, "time_usec", None)
-            if t is None:
-                t = getattr(msg, "time_boot_ms", None)
-                t = None if t is None else t * 1000
-            if t is not None and t * 1e-6 > self.t_s:
-                self.t_s = t * 1e-6
+            if msg.get_msgId() != codec.MSG_DEBUG_FLOAT_ARRAY:
+                return
+            t_s = min(msg.time_usec * 1e-6, self.duration_s)
+            if t_s > self.t_s:
+                self.t_s = t_s
 
         self.link.poll(handler)
         return self.t_s

@@ -59,3 +59,34 @@ def test_an_incomplete_flight_keeps_its_own_reason(monkeypatch):
                         "proposed")
     fly._analyse_into(res, Path("run"), "proposed")
     assert res.reason == "timed out after 6 s (wall)"
+
+
+def test_progress_is_the_ticks_time_and_ignores_other_clocks():
+    """The progress watcher reads the tick time of the firmwares' DEBUG_FLOAT_ARRAY rows only,
+    capped at the flight's duration: a HOME_POSITION stamped with the machine's uptime once
+    moved the bar past its total, and tqdm's format then raised in the middle of the flight."""
+    import time
+    from types import SimpleNamespace
+
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    sc = SimpleNamespace(scenario=SimpleNamespace(duration_s=120.0))
+    w = fly._ProgressWatcher(sc)
+    out = mavutil.mavlink_connection(f"udpout:127.0.0.1:{w.link.local_port}", source_system=2,
+                                     source_component=1)
+    try:
+        out.mav.send(mavlink2.MAVLink_home_position_message(
+            0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 21_500_941_634))
+        out.mav.send(mavlink2.MAVLink_debug_float_array_message(5_000_000, b"FORM", 1, [0.0] * 58))
+        deadline = time.monotonic() + 10
+        while w.poll() < 5.0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert w.poll() == 5.0
+        out.mav.send(mavlink2.MAVLink_debug_float_array_message(10**12, b"NBR", 1, [0.0] * 58))
+        while w.poll() == 5.0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert w.poll() == 120.0
+    finally:
+        out.close()
+        w.close()

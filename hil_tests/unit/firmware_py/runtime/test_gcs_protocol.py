@@ -384,6 +384,17 @@ def test_home_is_the_start_point_and_is_sent_when_it_changes():
     assert (h[0], h[1], h[2]) == (475000000, 86000000, 600000)
 
 
+def test_home_time_is_the_flights_not_the_process_clocks():
+    """HOME_POSITION.time_usec is the newest state's time, as the rest of the telemetry: the
+    process clock (seconds since the machine booted) read as flight time crashed `formation
+    fly`'s progress bar."""
+    loop, clock, sim, law, gp = _loop()
+    clock.advance_us(21_500_000_000)
+    feed_tick(loop, sim, clock, 7)  # the first good state sets home and sends it
+    (h,) = _gcs(gp.sent, "home_position")
+    assert h[-1] == loop.state.time_usec == 7 * 2000
+
+
 def test_set_home_out_of_range_is_denied_counted_and_said():
     loop, clock, sim, law, gp = _loop()
     for lat, lon, alt in ((91.0, 8.0, 0.0), (47.0, 181.0, 0.0), (47.0, 8.0, float("nan"))):

@@ -22,9 +22,10 @@ Before issue 12 the disarmed UAV kept publishing valid neighbour states and drag
 a max |e| of 256 m, 15× their no-fault 17 m (the issue's lockstep measurement, proposed law).
 
 The no-fault figures are those of `formation fly jsbsim-b --controller backstepping` at this
-commit (lockstep, so deterministic; run 2026-12-16): Table III max fluctuation per axis of UAVs
-1 and 3, and the max over t ≥ transient of the distance between their formation origins
-|(p_1 − Δp_1) − (p_3 − Δp_3)|.
+commit (lockstep, so deterministic; run 2026-12-16, again 2026-12-17 with the same figures):
+Table III max fluctuation per axis of UAVs 1 and 3, and the max of the distance between their
+formation origins |(p_1 − Δp_1) − (p_3 − Δp_3)| over t ≥ transient and over t ≥ 40 s (the
+first is at t = 30 s, before any fault, so only the second can see what the fault does).
 """
 from __future__ import annotations
 
@@ -43,18 +44,21 @@ OTHERS = (1, 3)
 CONTROLLER = "backstepping"
 # no-fault, backstepping, jsbsim-b (x, y, z max fluctuation, m)
 NO_FAULT_MAX_E = {1: (3.995, 2.855, 2.689), 3: (3.955, 2.838, 2.641)}
-NO_FAULT_PAIR_SHAPE_M = 0.968
+NO_FAULT_PAIR_SHAPE_M = 0.968        # max for t >= transient (30 s): it is at 30.0 s
+NO_FAULT_PAIR_SHAPE_AFTER_M = 0.629  # max for t >= DISARM_AT_S, the window the fault can change
 WITHIN = 1.10
 
 
-def _pair_shape_m(sc, truth) -> float:
+def _pair_shape_m(sc, truth, from_s: float) -> float:
+    """max over t ≥ from_s of |(p_1 − Δp_1) − (p_3 − Δp_3)| (m), printed with a few samples."""
     t, sysids, o = truth_origins_m(sc, truth)
     a, b = sysids.index(OTHERS[0]), sysids.index(OTHERS[1])
     d = np.linalg.norm(o[:, a] - o[:, b], axis=1)
-    steady = t >= sc.scenario.transient_s
-    k = int(np.flatnonzero(steady)[np.argmax(d[steady])])
-    print(f"pair shape error max {d[k]:.3f} m at t = {t[k]:.2f} s; " + " ".join(
-        f"{tt:g}:{d[np.argmin(abs(t - tt))]:.2f}" for tt in range(30, 121, 5)))
+    after = t >= from_s
+    k = int(np.flatnonzero(after)[np.argmax(d[after])])
+    samples = " ".join(f"{tt:g}:{d[np.argmin(abs(t - tt))]:.2f}" for tt in range(30, 121, 5))
+    print(f"pair shape error max for t >= {from_s:g} s: {d[k]:.3f} m at t = {t[k]:.2f} s; "
+          f"{samples}")
     return float(d[k])
 
 
@@ -132,7 +136,10 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_pat
               + " / ".join(f"{r:.3f}" for r in NO_FAULT_MAX_E[s]) + ")")
         for g, r in zip(got, NO_FAULT_MAX_E[s]):
             assert g <= WITHIN * r, (s, got, NO_FAULT_MAX_E[s])
-    pair = _pair_shape_m(sc, flight.truth())
-    print(f"UAVs {OTHERS}: shape error between them {pair:.3f} m (no fault "
-          f"{NO_FAULT_PAIR_SHAPE_M:.3f})")
-    assert pair <= WITHIN * NO_FAULT_PAIR_SHAPE_M
+    truth = flight.truth()
+    for from_s, ref in ((sc.scenario.transient_s, NO_FAULT_PAIR_SHAPE_M),
+                        (DISARM_AT_S, NO_FAULT_PAIR_SHAPE_AFTER_M)):
+        pair = _pair_shape_m(sc, truth, from_s)
+        print(f"UAVs {OTHERS}: shape error between them for t >= {from_s:g} s {pair:.3f} m "
+              f"(no fault {ref:.3f})")
+        assert pair <= WITHIN * ref, (from_s, pair, ref)

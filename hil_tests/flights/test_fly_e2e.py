@@ -30,8 +30,9 @@ FLY_S = 3.0  # simulated seconds of the short flight
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     run = tmp_path_factory.mktemp("fly") / "run"
+    # With the progress bar, as a user runs it (it once crashed on a HOME_POSITION's time_usec).
     cp = run_formation(["fly", "--duration", str(FLY_S), "--set", "scenario.transient_s=1.0",
-                        "--run-dir", str(run), "--no-progress"], timeout_s=240)
+                        "--run-dir", str(run)], timeout_s=240)
     return run, cp
 
 

@@ -466,7 +466,7 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
     p0, d1, d2 = np.zeros(3), np.zeros(3), np.zeros(3)
     ix, iy, iz = (rec.fields.index(f) for f in ("x_m", "y_m", "z_m"))
     e = np.full((len(rec.time_usec), len(rec.sysids), 3), np.nan)
-    for k in range(len(rec.t_s)):
+    for k in range(len(rec.time_usec)):
         for i in range(len(rec.sysids)):
             th = rec.theta_rad[k, i]
             if not math.isfinite(th):
@@ -487,11 +487,11 @@ def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, int]:
     m = TrackingMetrics(len(rec.sysids), sc.scenario.transient_s)
     dt_s = sc.scenario.tick_us * 1e-6
     used = 0
-    for k in range(len(rec.time_usec)):
-        row = e[k]
-        if np.isfinite(row).all():
-            m.update(float(rec.t_s[k]), row, dt_s)
-            used += 1
+    t_s = rec.t_s  # once: the property builds the whole array on each access
+    known = np.isfinite(e).all(axis=(1, 2))
+    for k in np.flatnonzero(known):
+        m.update(float(t_s[k]), e[k], dt_s)
+        used += 1
     return m.as_dict(rec.sysids), used
 
 

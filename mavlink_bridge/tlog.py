@@ -235,17 +235,9 @@ class TlogReader:
                 continue
             frame = bytearray(data[p:p + flen])
             if lazy and msgid in FAST_UNPACK:
-                if hdr == HDR_V2:
-                    msg = FastMessage(frame, hdr, plen, msgid, frame[4], frame[5], frame[6],
-                                      frame[2])
-                else:
-                    msg = FastMessage(frame, hdr, plen, msgid, frame[2], frame[3], frame[4], 0)
-                if msgid == _DFA:  # the 10-byte name after time_usec and array_id (offset 10)
-                    nm = bytes(frame[hdr + 10:hdr + min(plen, 20)])
-                    msg.name = fast_name(nm + ZERO_PAD[10 - len(nm)])  # trimmed zeros back
                 o += 8 + flen
                 self.decoded += 1
-                yield ts, msg
+                yield ts, _fast_message(frame, hdr, plen, msgid)
                 continue
             try:
                 msg = decode_frame(frame, hdr, plen, msgid, frame[4] if hdr == HDR_V2 else frame[2],
@@ -260,6 +252,48 @@ class TlogReader:
             o += 8 + flen
             self.decoded += 1
             yield ts, msg
+
+
+    def iter_msgid(self, msgid: int, sysid: int | None = None):
+        """(timestamp_us, FastMessage) of the records of one per-tick message id
+        (`frames.FAST_MSGIDS`) only, from `sysid` only when given, in file order; afterwards the
+        counts are those a full
+        iteration leaves. A clean file is walked by the compiled scan (tlog_scan.py: every
+        record's frame and CRC checked, no message built for the others); any other is read by
+        the full lazy iteration, filtered, so its errors, resync and counts are the usual ones."""
+        if msgid not in FAST_UNPACK:
+            raise ValueError(f"iter_msgid: message id {msgid} is not one of the per-tick ones")
+        from . import tlog_scan  # compiled: imported where it is used
+
+        found = tlog_scan.scan(self._data, msgid, sysid)
+        if found is None:
+            self.lazy = True
+            for ts, msg in self:
+                if msg.get_msgId() == msgid and (sysid is None or msg.get_srcSystem() == sysid):
+                    yield ts, msg
+            return
+        records, ts_us, offsets = found
+        self.records += records
+        self.decoded += records
+        self.end_offset = self.size
+        data = self._data
+        for ts, p in zip(ts_us.tolist(), offsets.tolist()):
+            v2 = data[p] == MAGIC_V2
+            hdr, plen = (HDR_V2 if v2 else HDR_V1), data[p + 1]
+            flen = hdr + plen + 2 + (SIG_LEN if v2 and data[p + 2] & IFLAG_SIGNED else 0)
+            yield ts, _fast_message(bytearray(data[p:p + flen]), hdr, plen, msgid)
+
+
+def _fast_message(frame: bytearray, hdr: int, plen: int, msgid: int) -> FastMessage:
+    """The FastMessage of a CRC-checked frame of a per-tick message id."""
+    if hdr == HDR_V2:
+        msg = FastMessage(frame, hdr, plen, msgid, frame[4], frame[5], frame[6], frame[2])
+    else:
+        msg = FastMessage(frame, hdr, plen, msgid, frame[2], frame[3], frame[4], 0)
+    if msgid == _DFA:  # the 10-byte name after time_usec and array_id (offset 10)
+        nm = bytes(frame[hdr + 10:hdr + min(plen, 20)])
+        msg.name = fast_name(nm + ZERO_PAD[10 - len(nm)])  # trimmed zeros back
+    return msg
 
 
 def read_tlog(path, *, resync: bool = True, lazy: bool = False) -> TlogReader:

@@ -431,13 +431,12 @@ def load_record(folder: Path | str) -> FlightRecord:
         if not path.exists():
             notes[str(sysid)] = {"error": f"{path.name}: missing"}
             continue
-        # Lazy: the per-tick messages stay frames, and only this vehicle's own NBR rows are
+        # Only the DEBUG_FLOAT_ARRAY records, and of them only this vehicle's own NBR rows are
         # unpacked (as replay reads them); the counts are those of a full decode.
-        reader = read_tlog(path, lazy=True)
+        reader = read_tlog(path)
         last_theta = None  # the θ of the last tick on which this vehicle's law stepped
-        for _ts, msg in reader:
-            if (msg.get_msgId() != codec.MSG_DEBUG_FLOAT_ARRAY or msg.get_srcSystem() != sysid
-                    or msg.get_srcComponent() == SIM_COMPID or msg.name != "NBR"):
+        for _ts, msg in reader.iter_msgid(codec.MSG_DEBUG_FLOAT_ARRAY, sysid):
+            if msg.get_srcComponent() == SIM_COMPID or msg.name != "NBR":
                 continue
             if codec.decode_neighbour_t(msg.unpacked(), sysid, ns) is not None:
                 continue

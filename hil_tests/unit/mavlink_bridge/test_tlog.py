@@ -113,6 +113,60 @@ def test_lazy_reader_yields_the_same_messages_and_counts(tmp_path, written, dama
     assert n_fast >= 4 * 100
 
 
+def _damaged(tmp_path, path, damage):
+    if damage is None:
+        return path
+    data = bytearray(path.read_bytes())
+    if damage == "truncated":
+        data = data[:-5]
+    elif damage == "corrupt":
+        data[8 + 400] = 0x00  # into some record's bytes
+        data[8 * 40 + 1234] = 0xFD
+    else:
+        data[len(data) // 2] ^= 0xFF
+    out = tmp_path / f"damaged-{damage}.tlog"
+    out.write_bytes(bytes(data))
+    return out
+
+
+@pytest.mark.parametrize("damage", [None, "truncated", "corrupt", "crc"])
+@pytest.mark.parametrize("sysid", [None, 1, 250])
+def test_iter_msgid_yields_what_the_full_reader_filters(tmp_path, written, damage, sysid):
+    """`iter_msgid` (the compiled scan on a clean log, the full reader on any other): the same
+    records of the id, by sender when asked, with the same times, frames and counts."""
+    from mavlink_bridge import tlog_scan
+    from mavlink_bridge.frames import FastMessage
+
+    for path in written:
+        path = _damaged(tmp_path, path, damage)
+        for msgid in (350, 93, 115):
+            full, fast = read_tlog(path, lazy=True), read_tlog(path)
+            want = [(t, bytes(m.get_msgbuf()), m.unpacked()) for t, m in full
+                    if m.get_msgId() == msgid and sysid in (None, m.get_srcSystem())]
+            got = list(fast.iter_msgid(msgid, sysid))
+            assert [(t, bytes(m.get_msgbuf()), m.unpacked()) for t, m in got] == want
+            assert all(isinstance(m, FastMessage) for _, m in got)
+            assert _counts(fast) == _counts(full), (path.name, msgid)
+            # the compiled walk took the clean logs, and left every damaged one to the reader
+            clean = tlog_scan.scan(path.read_bytes(), msgid, sysid) is not None
+            assert clean == (damage is None), (path.name, damage)
+    assert any(len(list(read_tlog(p).iter_msgid(350, 1))) >= 200 for p in written)
+
+
+def test_iter_msgid_of_a_real_ardupilot_log_falls_back_to_the_full_reader():
+    """ArduPilot's log holds messages of its own dialect: the scan hands it to the full reader,
+    which counts them, and the records of the id are those the full reader finds."""
+    full, fast = read_tlog(REAL_LOG, lazy=True), read_tlog(REAL_LOG)
+    want = [t for t, m in full if m.get_msgId() == 36]  # SERVO_OUTPUT_RAW
+    assert [t for t, _ in fast.iter_msgid(36)] == want and want
+    assert _counts(fast) == _counts(full) and fast.undecoded
+
+
+def test_iter_msgid_refuses_a_message_that_is_not_per_tick(written):
+    with pytest.raises(ValueError, match="message id 0"):
+        list(read_tlog(written[0]).iter_msgid(0))
+
+
 def test_mavlogdump_reads_our_tlog(written):
     out = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", str(written[0])],
                          capture_output=True, text=True, timeout=120)

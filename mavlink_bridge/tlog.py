@@ -253,14 +253,13 @@ class TlogReader:
             self.decoded += 1
             yield ts, msg
 
-
     def iter_msgid(self, msgid: int, sysid: int | None = None):
         """(timestamp_us, FastMessage) of the records of one per-tick message id
-        (`frames.FAST_MSGIDS`) only, from `sysid` only when given, in file order; afterwards the
-        counts are those a full
-        iteration leaves. A clean file is walked by the compiled scan (tlog_scan.py: every
-        record's frame and CRC checked, no message built for the others); any other is read by
-        the full lazy iteration, filtered, so its errors, resync and counts are the usual ones."""
+        (`frames.FAST_MSGIDS`) only, from `sysid` only when given, in file order; afterwards
+        the counts are those a full iteration leaves. A clean file is walked by the compiled
+        scan (tlog_scan.py: every record's frame and CRC checked, no message built for the
+        others); any other is read by the full iteration, lazy (this reader becomes lazy), and
+        filtered, so its errors, resync and counts are the usual ones."""
         if msgid not in FAST_UNPACK:
             raise ValueError(f"iter_msgid: message id {msgid} is not one of the per-tick ones")
         from . import tlog_scan  # compiled: imported where it is used

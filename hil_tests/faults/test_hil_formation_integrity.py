@@ -2,9 +2,8 @@
 flight (lockstep, coordination on): disarmed from its GCS link (it says `valid = False` from that
 tick on), its firmware killed, or put into its loss-of-state failsafe by cutting the simulator's
 datagrams to it (in the last two it falls silent, and its neighbours drop it at their neighbour
-timeout). The other two
-drop it from their consensus and coordination, and keep their no-fault max |e| (each axis) and
-the shape error between themselves within 10 % (the issue's target).
+timeout). The other two drop it from their consensus and coordination, and keep their no-fault
+max |e| (each axis) and the shape error between themselves within 10 % (the issue's target).
 
 Flown with the backstepping law, not the scenario's proposed one: the mechanism under test (the
 NBR valid flag, the drop, the coordination over what is left) is the same for every law, and the

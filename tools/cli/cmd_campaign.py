@@ -74,11 +74,16 @@ def run(args: argparse.Namespace) -> int:
           f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}{limit}", file=sys.stderr)
     if args.dry_run:
         return 0
+    from tools.flight.procs import signals_as_interrupt
+
     try:
-        outcome = campaign.run_campaign(plan, out, workers=args.workers,
-                                        scheduler=args.scheduler, resume=bool(args.resume),
-                                        progress=not args.no_progress,
-                                        run_timeout_s=run_timeout_s)
+        # `kill PID` (SIGTERM, as a batch scheduler stops a job) and SIGHUP take the Ctrl-C path:
+        # the pool is shut down and the resume line printed.
+        with signals_as_interrupt():
+            outcome = campaign.run_campaign(plan, out, workers=args.workers,
+                                            scheduler=args.scheduler, resume=bool(args.resume),
+                                            progress=not args.no_progress,
+                                            run_timeout_s=run_timeout_s)
     except KeyboardInterrupt:
         print(f"campaign {plan.name}: stopped; every finished run is in {out}/"
               f"{campaign.RESULTS_NAME}; continue with: formation campaign --resume {out}",

@@ -494,3 +494,37 @@ seed = {start = 10, stop = 14, step = 1}
     assert run_values(r, uav=2)["offset_y"] == r["metrics"]["2"]["y"]["offset"]
     with pytest.raises(UserError, match="--uav 9"):
         run_values(r, uav=9)
+
+
+@pytest.mark.timeout(180)
+def test_sigterm_stops_the_campaign_as_ctrl_c_does(tmp_path, procs):
+    """`kill PID` of `formation campaign` (SIGTERM, how a batch scheduler stops a job): the pool
+    is shut down, the resume line is printed, exit 130, no traceback, nothing left running; the
+    rows written before it stay. Before, SIGTERM killed it on the spot (exit 143, the pool's
+    semaphores reported leaked, no resume line)."""
+    from hil_tests.support.processes import formation_cmd, pids_mentioning
+
+    spec = tmp_path / "slow-tiny.toml"
+    spec.write_text((REPO / "campaigns" / "tiny.toml").read_text().replace(
+        '"scenario.duration_s" = 1.0', '"scenario.duration_s" = 8.0'))
+    out = tmp_path / "camp"
+    p = procs.start(formation_cmd("campaign", str(spec), "--workers", "1", "--no-progress",
+                                  "--out", str(out)), name="campaign")
+    results = out / campaign.RESULTS_NAME
+    deadline = time.monotonic() + 120
+    while not (results.exists() and results.read_bytes().count(b"\n") >= 1):
+        assert p.alive(), p.describe()
+        assert time.monotonic() < deadline, "no campaign row in 120 s"
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGTERM)  # the campaign only, as `kill PID` does
+    rc = p.wait(60)
+    err = p.stderr()
+    assert rc == 130, err
+    assert "Traceback" not in err and "leaked" not in err, err
+    assert f"continue with: formation campaign --resume {out}" in err
+    n = len(campaign.read_rows(results))
+    assert 1 <= n < 20
+    deadline = time.monotonic() + 15
+    while pids_mentioning(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not pids_mentioning(str(out)), "processes of the campaign left running"

@@ -143,6 +143,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    doc="consensus gain k_θ (1/s) on Σ a_ij (θ_i − θ_j)"),
         "path_sync_max_frac": Field("float", 0.05, lo=0.0, hi=0.5, lo_open=True,
                                     doc="|θ̇ correction| ≤ this fraction of the own |θ̇| (and of V)"),
+        # 0: the proportional consensus above; > 0: it acts on D + τ_d·dD/dt (D = Σ a_ij(θ_i −
+        # θ_j), dD/dt filtered), damping the along-track loop through the airspeed hold
+        "path_sync_damping_s": Field("float", 0.0, lo=0.0, hi=100.0,
+                                     doc="damping time constant τ_d (s) of the consensus "
+                                         "(0: none)"),
     },
     "esn": {
         "reservoir": Field("int", 100, lo=1, hi=5000,

@@ -27,6 +27,21 @@ together, and e_i does not see the coordination beyond the speed loop's lag. Mod
 airspeed (V̇ = 0): there ΔV has nowhere to go, and the coordination cannot move the vehicles along
 the path (measured, docs/controller.md).
 
+Damping (`path_sync_damping_s` τ_d > 0; 0, the default, is the term above exactly). Through
+the airspeed hold (a lag of seconds) and the law's own along-track tracking, the proportional
+term alone makes an underdamped loop, and more k_θ makes the spacing swing (measured on
+jsbsim-b, docs/controller.md). With τ_d the consensus acts on D + τ_d·Ḋ,
+
+    c_i = −c_max,i · tanh( k_θ (D_i + τ_d Ḋ_i) / c_max,i ),   D_i = Σ_j a_ij (θ_i − θ_j)
+
+where Ḋ_i is the tick-to-tick difference of D_i through a first-order filter of DAMP_FILTER_S.
+The difference is taken only between two ticks with the same neighbours (the same count, weight
+sum and index-weighted sum of the weights) and dt > 0; otherwise (a neighbour lost or back, a
+topology switch, a rejoin's dt = 0, the first tick) the rate starts again from 0, so a changed
+graph gives no derivative kick. State, 4 floats (the block's SYNC_STATE): the last D, the
+filtered Ḋ, the last neighbour signature (count + weight sum + 10⁶ · index-weighted sum), and
+1.0 when the last D is valid for a difference.
+
 Pure: no clock, no I/O; `update` writes into `out`. `path_sync_s` is the compiled kernel (the
 one source of the term), which `formation_step` calls with the controller's blocks.
 """
@@ -40,6 +55,10 @@ from numba import njit
 from .blocks import guard_cache
 
 MODES = ("none", "consensus")
+# The filter on the rate of the disagreement: θ_j arrive once a tick (one tick old, and in real
+# time sometimes held), while the along-track swings to damp have periods of 10–30 s (jsbsim-b);
+# 1 s removes the tick-to-tick steps and costs 12–32° of phase at those periods.
+DAMP_FILTER_S = 1.0
 
 
 class SyncOutput:
@@ -69,15 +88,19 @@ class PathSync:
         self.gain = float(controller_section.path_sync_gain_1_s)
         self.frac = float(controller_section.path_sync_max_frac)
         self.theta_dot_max = float(limits_section.theta_dot_max_rad_s)
+        self.damping_s = float(controller_section.path_sync_damping_s)
+        self.state = np.zeros(4)  # the damping's (module docstring)
         self.n = int(n)
         self.index = int(index)
         self.rejected = 0  # neighbours dropped for a non-finite θ_j (counted, per tick)
 
     def update(self, theta: float, phi: float, path_speed_m_per_rad: float,
-               nbr_theta: np.ndarray, a_row: np.ndarray, out: SyncOutput) -> int:
+               nbr_theta: np.ndarray, a_row: np.ndarray, out: SyncOutput,
+               dt_s: float = 0.0) -> int:
         """c_i and ΔV_i from the own θ_i, ϕ_i, |p0'(θ_i)| and the neighbours' θ_j with weights
-        a_row[j] (0: not a neighbour this tick). Returns 1 if a neighbour's θ_j was rejected
-        (non-finite; it is left out), else 0. Mode none, or no neighbour: c = ΔV = 0.
+        a_row[j] (0: not a neighbour this tick), `dt_s` after the last call (the damping's
+        difference; 0: none). Returns 1 if a neighbour's θ_j was rejected (non-finite; it is
+        left out), else 0. Mode none, or no neighbour: c = ΔV = 0.
         The checked entry over `path_sync_s`, the kernel the compiled step calls."""
         out.theta_dot_corr_rad_s = 0.0
         out.airspeed_corr_m_s = 0.0
@@ -88,7 +111,8 @@ class PathSync:
         c, dv, disagreement, used, rejected = path_sync_s(
             float(theta), float(phi), float(path_speed_m_per_rad),
             np.asarray(nbr_theta, dtype=np.float64), np.asarray(a_row, dtype=np.float64),
-            self.n, self.index, self.gain, self.frac, self.theta_dot_max)
+            self.n, self.index, self.gain, self.frac, self.theta_dot_max, self.damping_s,
+            float(dt_s), self.state)
         self.rejected += rejected
         out.theta_dot_corr_rad_s = c
         out.airspeed_corr_m_s = dv
@@ -98,12 +122,15 @@ class PathSync:
 
 
 @njit(cache=True)
-def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, theta_dot_max):
+def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, theta_dot_max,
+                damping_s, dt, state):
     """The coordination term (module docstring): returns (c_i, ΔV_i, mean disagreement,
-    neighbours used, neighbours rejected for a non-finite θ_j or weight)."""
+    neighbours used, neighbours rejected for a non-finite θ_j or weight). `state` (float64[4])
+    is the damping's, read and written only when damping_s > 0."""
     rejected = 0
     s = 0.0
     deg = 0.0
+    sig_j = 0.0
     used = 0
     for j in range(n):
         w = a_row[j]
@@ -115,14 +142,27 @@ def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, the
             continue
         s += w * (theta - tj)
         deg += w
+        sig_j += w * (j + 1)
         used += 1
     if used == 0 or not (math.isfinite(theta) and math.isfinite(phi)):
+        state[3] = 0.0  # no D this tick: the next rate starts again
         return 0.0, 0.0, 0.0, used, rejected
     disagreement = s / deg if deg != 0.0 else 0.0
+    arg = gain * s
+    if damping_s > 0.0:
+        sig = used + deg + 1e6 * sig_j
+        if state[3] != 0.0 and state[2] == sig and dt > 0.0:
+            state[1] += dt / (DAMP_FILTER_S + dt) * ((s - state[0]) / dt - state[1])
+        else:
+            state[1] = 0.0
+        state[0] = s
+        state[2] = sig
+        state[3] = 1.0
+        arg = gain * (s + damping_s * state[1])
     cmax = frac * abs(phi)
     if cmax <= 0.0:
         return 0.0, 0.0, disagreement, used, rejected
-    c = -cmax * math.tanh(gain * s / cmax)
+    c = -cmax * math.tanh(arg / cmax)
     # keep the corrected path speed inside ±theta_dot_max
     hi = theta_dot_max - phi
     lo = -theta_dot_max - phi

@@ -389,7 +389,8 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
         speed = math.sqrt(p[3] * p[3] + p[4] * p[4] + p[5] * p[5])
         c_sync, dv_sync, _, _, rej = path_sync_s(th, ph, speed, nbr_theta, a, n, me,
                                                  F[B.SYNC_GAIN], F[B.SYNC_FRAC],
-                                                 F[B.TH_THETA_DOT_MAX])
+                                                 F[B.TH_THETA_DOT_MAX], F[B.SYNC_DAMP_S], dt,
+                                                 F[B.SYNC_STATE:B.SYNC_STATE + 4])
         if rej > 0:
             I[I_SYNC_REJ] += rej
             I[I_REJ_INPUTS] += 1
@@ -589,6 +590,7 @@ class FormationController:
         IB[I_SYNC_ON] = 1 if self.sync.enabled else 0
         F[B.SYNC_GAIN] = self.sync.gain
         F[B.SYNC_FRAC] = self.sync.frac
+        F[B.SYNC_DAMP_S] = self.sync.damping_s
         self._no_theta = np.zeros(n)  # the neighbour-θ argument of a tick given none
         F[FM_THETA_SCALE] = self.theta_scale
         F[FM_FILTER_W] = self.filter_w
@@ -642,6 +644,7 @@ class FormationController:
         F, IB = self.F, self.IB
         self.pub.fill(0.0); self.fid_star.fill(0.0); self.ff_filt.fill(0.0)
         F[FM_FF_PREV:FM_FF_PREV + 3] = 0.0
+        F[B.SYNC_STATE:B.SYNC_STATE + 4] = 0.0
         IB[I_FF_STARTED] = 0
         IB[I_HAS_LAST] = 0
         IB[I_LAST_T] = 0

@@ -179,3 +179,74 @@ def test_closed_loop_passes_the_neighbours_theta_one_tick_old():
     seen.clear()
     run_closed_loop(sc_none, "backstepping", controller_factory=_Rec)
     assert all(th_in is None for _, _, th_in, _ in seen)  # none: not even passed
+
+
+# --------------------------------------------------------------------------- damping (τ_d)
+def _damped(damping_s, gain=0.05, frac=0.5):
+    sc = paper_b(overrides={"controller.path_sync": "consensus",
+                            "controller.path_sync_gain_1_s": gain,
+                            "controller.path_sync_max_frac": frac,
+                            "controller.path_sync_damping_s": damping_s,
+                            "limits.theta_dot_max_rad_s": 1.0})
+    return PathSync(sc.controller, sc.limits, 3, 0)
+
+
+def _drift(s, rate_rad_s, ticks, dt=0.002, a_row=A_ROW):
+    """θ_i moving away from two fixed neighbours at `rate_rad_s`: the corrections c, per tick."""
+    out, cs = SyncOutput(), []
+    th = np.array([0.0, 0.1, 0.1])
+    for k in range(ticks):
+        s.update(0.1 + rate_rad_s * k * dt, 0.01, 3000.0, th, a_row, out, dt_s=dt)
+        cs.append(out.theta_dot_corr_rad_s)
+    return np.array(cs)
+
+
+def test_no_damping_is_the_proportional_term_exactly():
+    """τ_d = 0 (the schema default) is the term as it was: the same c, bit for bit, whatever
+    dt says, and its state is never touched."""
+    plain, zero = _sync(gain=0.05, frac=0.5, theta_dot_max=1.0), _damped(0.0)
+    a, b = _drift(plain, 1e-4, 500), _drift(zero, 1e-4, 500)
+    assert np.array_equal(a, b) and not zero.state.any()
+
+
+def test_damping_adds_tau_times_the_rate_of_the_disagreement():
+    """θ_i drifting away at r: D = 2 (θ_i − θ_j) grows at 2r, and after the 1 s filter the
+    correction is k_θ (D + τ_d · 2r), against k_θ D without damping."""
+    r, tau, dt, ticks = 1e-4, 5.0, 0.002, 5000  # 10 s: the filter has settled (e^-10)
+    c_p = _drift(_damped(0.0), r, ticks, dt)
+    c_d = _drift(_damped(tau), r, ticks, dt)
+    extra = c_d[-1] - c_p[-1]
+    assert extra == pytest.approx(-0.05 * tau * 2 * r, rel=1e-3)
+    assert abs(c_d[0] - c_p[0]) == 0.0  # the first tick has no rate yet
+
+
+def test_damping_gives_no_kick_when_the_neighbours_change():
+    """A neighbour lost (or a topology switch) changes D at once: the rate starts again from 0
+    instead of differentiating the step."""
+    s, out = _damped(5.0), SyncOutput()
+    th = np.array([0.0, 0.1, 0.3])
+    for _ in range(100):  # agreement held: rate 0
+        s.update(0.2, 0.01, 3000.0, th, A_ROW, out, dt_s=0.002)
+    s.update(0.2, 0.01, 3000.0, th, np.array([0.0, 1.0, 0.0]), out, dt_s=0.002)  # UAV 3 gone
+    plain = SyncOutput()
+    _damped(0.0).update(0.2, 0.01, 3000.0, th, np.array([0.0, 1.0, 0.0]), plain, dt_s=0.002)
+    assert out.theta_dot_corr_rad_s == plain.theta_dot_corr_rad_s  # D alone, no rate term
+    assert s.state[1] == 0.0
+
+
+def test_damping_restarts_after_dt_zero_and_after_no_neighbour():
+    s, out = _damped(5.0), SyncOutput()
+    _drift(s, 1e-4, 200)
+    assert s.state[1] != 0.0
+    s.update(0.5, 0.01, 3000.0, np.array([0.0, 0.1, 0.1]), A_ROW, out, dt_s=0.0)  # a rejoin
+    assert s.state[1] == 0.0
+    _drift(s, 1e-4, 200)
+    s.update(0.5, 0.01, 3000.0, np.array([0.0, 0.1, 0.1]), np.zeros(3), out, dt_s=0.002)
+    assert s.state[3] == 0.0 and out.theta_dot_corr_rad_s == 0.0  # nobody to agree with
+
+
+def test_damping_schema_range():
+    with pytest.raises(ScenarioError, match="path_sync_damping_s"):
+        paper_b(overrides={"controller.path_sync_damping_s": -1.0})
+    with pytest.raises(ScenarioError, match="path_sync_damping_s"):
+        paper_b(overrides={"controller.path_sync_damping_s": float("nan")})

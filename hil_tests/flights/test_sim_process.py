@@ -94,11 +94,13 @@ def test_router_forwards_neighbour_states_to_the_other_vehicles_and_to_the_gcs(p
                                    "0.5", "--gcs", f"udpout:127.0.0.1:{gcs.local_port}",
                                    scenario="paper-b")
         resp = _responder(procs, ports, "--nbr")
-        got = {}
+        got, ticks = {}, {}
 
         def on(msg, obj):
             if msg.get_msgId() == 350:
-                got[msg.get_srcSystem()] = got.get(msg.get_srcSystem(), 0) + 1
+                src = msg.get_srcSystem()
+                got[src] = got.get(src, 0) + 1
+                ticks.setdefault(src, set()).add(msg.time_usec)
 
         while sim.alive():
             if gcs.wait(0.05):
@@ -106,8 +108,14 @@ def test_router_forwards_neighbour_states_to_the_other_vehicles_and_to_the_gcs(p
         gcs.poll(on)
         assert _finish(sim) == 0, sim.describe()
     assert _finish(resp, 20) == 0
-    # 250 ticks, one neighbour state per vehicle per tick, every one forwarded to the GCS
-    assert got == {1: 250, 2: 250, 3: 250}
+    # 250 ticks, one neighbour state per vehicle per tick, every one forwarded to the GCS; a
+    # tick the simulator re-sent (its 15 ms retransmission, when the responder was late on a
+    # loaded machine) is answered again, and that stale answer's row is forwarded too: one
+    # more row per stale answer, the same tick (CI, 2026-12-17: vehicle 3, 251 rows, 1 stale)
+    assert {s: len(t) for s, t in ticks.items()} == {1: 250, 2: 250, 3: 250}
+    stale = {int(k): v["stale_answers"]
+             for k, v in json.loads(summary.read_text())["counters"]["vehicles"].items()}
+    assert got == {s: 250 + stale[s] for s in (1, 2, 3)}, (got, stale)
     # and each vehicle received the other two vehicles' states: 2 × 250 (the last tick's
     # states ride with a next state that is never sent)
     nbr_in = resp.stderr().split("nbr_in")[1]

@@ -91,7 +91,10 @@ def pids_mentioning(text: str) -> list[int]:
 
 def _die_with_parent() -> None:
     """In the child, before exec: SIGTERM it when the test process dies (Linux), so not even a
-    killed pytest leaves a simulator or firmware running."""
+    killed pytest leaves a simulator or firmware running; and SIGINT back to its default, which
+    the tests' Ctrl-C stands for (a pytest started in the background by a script inherits SIGINT
+    ignored, and so would every process it starts)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     try:
         import ctypes
 

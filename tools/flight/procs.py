@@ -23,7 +23,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,8 +33,13 @@ from firmware_py.base.errors import UserError
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _set_parent_death_signal() -> None:
-    """Runs in the child between fork and exec: die with SIGTERM when the supervisor dies."""
+def _child_preexec() -> None:
+    """Runs in the child between fork and exec: die with SIGTERM when the supervisor dies, and
+    take SIGINT again. A command started in the background by a shell script inherits SIGINT
+    ignored; its children would then ignore the SIGINT that `stop` begins with (their chance to
+    flush their logs) and each stop would wait out the deadline for SIGTERM. The child has its
+    own process group, so a terminal's Ctrl-C does not reach it either way."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
@@ -120,8 +124,7 @@ class Supervisor:
                 popen = subprocess.Popen(
                     list(argv), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     env=child_env, cwd=cwd, process_group=0,
-                    preexec_fn=(_set_parent_death_signal if sys.platform.startswith("linux")
-                                else None))
+                    preexec_fn=_child_preexec)
             except OSError as exc:
                 raise UserError(f"cannot start {name}: {exc}") from None
         child = Child(name, list(argv), popen, log_path, ready)

@@ -195,8 +195,10 @@ def supervising_script(tmp_path: Path, n: int) -> Path:
 
 def run_supervisor(tmp_path: Path, n: int) -> tuple[subprocess.Popen, list[int]]:
     script = supervising_script(tmp_path, n)
+    # SIGINT at its default, as in a terminal (a pytest started in the background has it ignored)
     proc = subprocess.Popen([PY, str(script)], stdout=subprocess.PIPE, text=True,
-                            cwd=REPO_ROOT)
+                            cwd=REPO_ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.stdout.readline().strip() == "ready"
     pids = json.loads((tmp_path / "pids.json").read_text())
     assert all(alive(p) for p in pids)

@@ -75,24 +75,29 @@ def _counts(r):
             r.end_offset, r.stop_reason)
 
 
+def _damaged(tmp_path, path, damage):
+    if damage is None:
+        return path
+    data = bytearray(path.read_bytes())
+    if damage == "truncated":
+        data = data[:-5]
+    elif damage == "corrupt":
+        data[8 + 400] = 0x00  # into some record's bytes
+        data[8 * 40 + 1234] = 0xFD
+    else:
+        data[len(data) // 2] ^= 0xFF
+    out = tmp_path / f"damaged-{damage}.tlog"
+    out.write_bytes(bytes(data))
+    return out
+
+
 @pytest.mark.parametrize("damage", [None, "truncated", "corrupt", "crc"])
 def test_lazy_reader_yields_the_same_messages_and_counts(tmp_path, written, damage):
     """`lazy`: the per-tick messages are FastMessages (nothing built until a field is read):
     the same types, fields, frames, times and counts as the eager reader, damaged logs too."""
     from mavlink_bridge.frames import FAST_MSGIDS, FastMessage
 
-    path = written[1]
-    if damage is not None:
-        data = bytearray(written[1].read_bytes())
-        if damage == "truncated":
-            data = data[:-5]
-        elif damage == "corrupt":
-            data[8 + 400] = 0x00  # into some record's bytes
-            data[8 * 40 + 1234] = 0xFD
-        else:
-            data[len(data) // 2] ^= 0xFF
-        path = tmp_path / "damaged.tlog"
-        path.write_bytes(bytes(data))
+    path = _damaged(tmp_path, written[1], damage)
     eager, lazy = read_tlog(path), read_tlog(path, lazy=True)
     a, b = list(eager), list(lazy)
     assert _counts(eager) == _counts(lazy) and len(a) == len(b) > 0
@@ -111,22 +116,6 @@ def test_lazy_reader_yields_the_same_messages_and_counts(tmp_path, written, dama
                 assert mb.name == ma.name
         assert mb.to_dict() == ma.to_dict() and mb == ma
     assert n_fast >= 4 * 100
-
-
-def _damaged(tmp_path, path, damage):
-    if damage is None:
-        return path
-    data = bytearray(path.read_bytes())
-    if damage == "truncated":
-        data = data[:-5]
-    elif damage == "corrupt":
-        data[8 + 400] = 0x00  # into some record's bytes
-        data[8 * 40 + 1234] = 0xFD
-    else:
-        data[len(data) // 2] ^= 0xFF
-    out = tmp_path / f"damaged-{damage}.tlog"
-    out.write_bytes(bytes(data))
-    return out
 
 
 @pytest.mark.parametrize("damage", [None, "truncated", "corrupt", "crc"])

@@ -282,10 +282,16 @@ class Section:
         object.__setattr__(self, "_values", values)
 
     def __getattr__(self, key: str) -> Any:
+        if key.startswith("_"):  # not a field; and while unpickling, `_values` is not there yet
+            raise AttributeError(key)
         try:
             return self._values[key]
         except KeyError:
             raise AttributeError(f"scenario section [{self._name}] has no field {key!r}") from None
+
+    def __reduce__(self):
+        # picklable (a scenario goes to the worker processes of `formation reproduce`)
+        return (Section, (self._name, self._values))
 
     def __setattr__(self, key: str, value: Any) -> None:
         raise AttributeError("scenario sections are read-only")

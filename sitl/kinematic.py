@@ -15,12 +15,19 @@ autopilot and a simulator frame hold them):
   h = 2 ms and ψ̇ ≤ 0.4 rad/s, below 1e-12 m).
 Commands that are not finite are rejected (counted in `rejected_commands`) and the previous
 command is held; |φ_c| is clipped below π/2 so tan φ_c stays finite.
+
+The step is one compiled kernel (`kinematic_step`, numba, cached; issue 11: it was 22 % of
+`formation reproduce paper-b` as numpy calls on [N] arrays). It does the same operations in the
+same order per vehicle as the numpy version did, with the same libm functions, so a flight is
+the same bit for bit (hil_tests/unit/sitl/test_kinematic_kernel.py checks it against a scalar
+rendering of the equations above).
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from numba import njit
 
 G_M_S2 = 9.80665
 PHI_ABS_MAX_RAD = 1.5  # ≈ 86°: keeps tan φ finite; the controller's own limit is much lower
@@ -43,18 +50,9 @@ class KinematicFleet:
             self._initial[i, 5] = v.airspeed_m_s
         self.time_usec = 0
         self.rejected_commands = 0
-        # Preallocated work buffers.
+        # the commands held since the last step (the last good one of each vehicle)
         self._phi = np.zeros(self.n)
         self._gamma_c = np.zeros(self.n)
-        self._rate = np.zeros(self.n)
-        self._dg = np.zeros(self.n)
-        self._psi_s = np.zeros(self.n)
-        self._gam_s = np.zeros(self.n)
-        self._vel = np.zeros((self.n, 3))
-        self._acc = np.zeros((self.n, 3))
-        self._tmp = np.zeros(self.n)
-        self._finite = np.zeros(self.n, dtype=bool)
-        self._finite2 = np.zeros(self.n, dtype=bool)
         self.reset()
 
     def reset(self) -> None:
@@ -64,65 +62,54 @@ class KinematicFleet:
         self.time_usec = 0
         self.rejected_commands = 0
 
-    def _velocity_at(self, s: float, weight: float) -> None:
-        """Add weight × air-relative velocity at s seconds into the step to self._acc."""
-        np.multiply(self._rate, s, out=self._psi_s)
-        self._psi_s += self.state[:, 3]
-        # γ(s) = γ_c + (γ − γ_c) e^{−κ s}
-        np.multiply(self._dg, math.exp(-self.kappa_1_s * s), out=self._gam_s)
-        self._gam_s += self._gamma_c
-        v = self.state[:, 5]
-        np.cos(self._gam_s, out=self._tmp)  # cos γ
-        self._tmp *= v                      # V cos γ
-        np.cos(self._psi_s, out=self._vel[:, 0])
-        self._vel[:, 0] *= self._tmp
-        np.sin(self._psi_s, out=self._vel[:, 1])
-        self._vel[:, 1] *= self._tmp
-        np.sin(self._gam_s, out=self._vel[:, 2])
-        self._vel[:, 2] *= v
-        self._vel *= weight
-        self._acc += self._vel
-
     def step(self, dt_us: int, phi_c: np.ndarray, gamma_c: np.ndarray, wind: np.ndarray) -> None:
         """Advance every vehicle by dt_us with φ_c[N], γ_c[N] (rad) and wind[N, 3] (m/s) held."""
         if dt_us <= 0:
             raise ValueError(f"dt_us must be > 0, got {dt_us}")
-        np.isfinite(phi_c, out=self._finite)
-        np.isfinite(gamma_c, out=self._finite2)
-        self._finite &= self._finite2
-        if self._finite.all():
-            np.minimum(phi_c, PHI_ABS_MAX_RAD, out=self._phi)
-            np.maximum(self._phi, -PHI_ABS_MAX_RAD, out=self._phi)
-            self._gamma_c[...] = gamma_c
-        else:
-            for i in range(self.n):  # rare path: keep the last good command of that vehicle
-                if self._finite[i]:
-                    self._phi[i] = min(max(phi_c[i], -PHI_ABS_MAX_RAD), PHI_ABS_MAX_RAD)
-                    self._gamma_c[i] = gamma_c[i]
-                else:
-                    self.rejected_commands += 1
-        h = dt_us * 1e-6
-        v = self.state[:, 5]
-        np.tan(self._phi, out=self._rate)
-        self._rate *= G_M_S2
-        self._rate /= v                                   # ψ̇ = g tanφ / V
-        np.subtract(self.state[:, 4], self._gamma_c, out=self._dg)  # γ − γ_c
-        # Simpson: Δp = h/6 (v0 + 4 v_mid + v1) + w h
-        self._acc[...] = 0.0
-        self._velocity_at(0.0, 1.0)
-        self._velocity_at(0.5 * h, 4.0)
-        self._velocity_at(h, 1.0)
-        self._acc *= h / 6.0
-        np.multiply(wind, h, out=self._vel)
-        self._acc += self._vel
-        # Column by column: an in-place ufunc on the strided (N, 3) view would allocate
-        # numpy's iteration buffer (~48 kB) every tick; 1-D strided columns do not.
-        for k in range(3):
-            col = self.state[:, k]
-            np.add(col, self._acc[:, k], out=col)
-        # Exact attitude updates.
-        np.multiply(self._rate, h, out=self._tmp)
-        self.state[:, 3] += self._tmp
-        np.multiply(self._dg, math.exp(-self.kappa_1_s * h), out=self._tmp)
-        np.add(self._gamma_c, self._tmp, out=self.state[:, 4])
+        self.rejected_commands += kinematic_step(self.state, self._phi, self._gamma_c, phi_c,
+                                                 gamma_c, wind, dt_us * 1e-6, self.kappa_1_s)
         self.time_usec += int(dt_us)
+
+
+@njit(cache=True)
+def kinematic_step(state, phi_held, gamma_c_held, phi_c, gamma_c, wind, h, kappa):
+    """Model (1) over h seconds for every vehicle, in place on state[N, 6] (module docstring):
+    the finite commands φ_c[i] (clipped to ±PHI_ABS_MAX_RAD) and γ_c[i] replace the held ones,
+    a non-finite pair keeps vehicle i's held pair. Returns how many vehicles' commands were
+    rejected. The order of every operation is the numpy version's (bit-for-bit the same flight)."""
+    n = state.shape[0]
+    bad = 0
+    for i in range(n):
+        if math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i]):
+            phi_held[i] = max(min(phi_c[i], PHI_ABS_MAX_RAD), -PHI_ABS_MAX_RAD)
+            gamma_c_held[i] = gamma_c[i]
+        else:
+            bad += 1
+    decay_mid = math.exp(-kappa * (0.5 * h))
+    decay_end = math.exp(-kappa * h)
+    for i in range(n):
+        v = state[i, 5]
+        psi = state[i, 3]
+        rate = math.tan(phi_held[i]) * G_M_S2 / v        # ψ̇ = g tanφ / V
+        gc = gamma_c_held[i]
+        dg = state[i, 4] - gc                           # γ − γ_c
+        # Simpson on the exact ψ(s), γ(s) at s = 0, h/2, h: Δp = h/6 (v0 + 4 v_mid + v1) + w h
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for s, decay, weight in ((0.0, 1.0, 1.0), (0.5 * h, decay_mid, 4.0),
+                                 (h, decay_end, 1.0)):
+            psi_s = rate * s + psi
+            gam_s = dg * decay + gc                     # γ(s) = γ_c + (γ − γ_c) e^{−κ s}
+            vcg = math.cos(gam_s) * v                   # V cos γ
+            ax += math.cos(psi_s) * vcg * weight
+            ay += math.sin(psi_s) * vcg * weight
+            az += math.sin(gam_s) * v * weight
+        sixth = h / 6.0
+        state[i, 0] += ax * sixth + wind[i, 0] * h
+        state[i, 1] += ay * sixth + wind[i, 1] * h
+        state[i, 2] += az * sixth + wind[i, 2] * h
+        # exact attitude updates
+        state[i, 3] = psi + rate * h
+        state[i, 4] = gc + dg * decay_end
+    return bad

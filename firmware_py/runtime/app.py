@@ -13,7 +13,8 @@ links and loop state; it only shares the process (no context switch between vehi
 lockstep tick). See docs/firmware.md for when it is faster.
 
 It stops on SIGINT/SIGTERM, on `duration_s` of simulated time, or when a simulator that was
-sending states has been silent for `idle_exit_s` (the flight ended); then it prints each loop's
+sending states has been silent for `idle_exit_s` (the flight ended; None: never, for a
+supervisor that stops it itself); then it prints each loop's
 perf report on stderr (and writes it as JSON with `report_path`).
 """
 from __future__ import annotations

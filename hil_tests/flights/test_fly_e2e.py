@@ -259,3 +259,44 @@ def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) ->
     assert status["status"] == "incomplete"
     assert "firmware-2" in status["reason"] and "signal 9" in status["reason"]
     assert (run / "truth.npz").exists()  # the simulator was stopped cleanly and kept its record
+
+
+def test_a_simulator_stalled_past_the_firmwares_idle_exit_loses_no_vehicle(procs, tmp_path):
+    """SIGSTOP the simulator for longer than a firmware's default idle exit (5 s), as a loaded
+    machine once starved it for 5.5 s: two firmwares quit ("no simulator state for 5 s") and
+    the flight went on with their commands held. Under `formation fly` a firmware waits for its
+    simulator as long as it runs (PX4's lockstep SITL does the same), so the flight completes
+    with every tick answered and no vehicle timed out."""
+    run = tmp_path / "stalled"
+    fly = procs.start(formation_cmd("fly", "--duration", "8", "--run-dir", str(run),
+                                    "--no-progress"), name="fly")
+    tlog = run / "sim-vehicle1.tlog"
+    wait_for(lambda: tlog.exists() and tlog.stat().st_size > 50_000, 120,
+             what="the flight to start")
+
+    def simulator() -> list[int]:
+        out = []
+        for pid in pids_mentioning(str(run)):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"sim" in cmd and b"--ports-file" in cmd:
+                out.append(pid)
+        return out
+
+    sim = wait_for(simulator, 10, what="the simulator's process")[0]
+    os.kill(sim, signal.SIGSTOP)
+    try:
+        time.sleep(6.5)
+    finally:
+        os.kill(sim, signal.SIGCONT)
+    rc = fly.wait(120)
+    assert rc == 0, fly.stderr()
+    status = json.loads((run / "status.json").read_text())
+    assert status["status"] == "complete", status
+    summary = json.loads((run / "sim-summary.json").read_text())
+    for sysid, v in summary["counters"]["vehicles"].items():
+        assert v["timeouts"] == 0, (sysid, v)
+        assert v["answers"] >= summary["ticks"], (sysid, v["answers"], summary["ticks"])
+    _assert_nothing_left_running(run)

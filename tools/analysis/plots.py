@@ -183,23 +183,31 @@ def shape_error(res, scenario, folder: Path) -> Path:
 
 def all_plots(results: dict, leader_path, folder: Path, scenario=None) -> list[Path]:
     """Every figure of every result; with `scenario` (its formation offsets) the shape error too."""
-    folder = Path(folder)
     out: list[Path] = []
     for res in results.values():
-        if len(res.t_s) == 0:
-            continue
-        out.append(trajectories_3d(res, leader_path, folder))
-        out.append(states(res, folder))
-        out.append(tracking_errors(res, folder))
-        out.append(control_signals(res, folder))
-        if scenario is not None:
-            out.append(shape_error(res, scenario, folder))
-        if res.kind == "proposed":
-            out.append(learning(res, folder))
-    nonempty = {k: r for k, r in results.items() if len(r.t_s)}
-    if nonempty:
-        out.append(comparison(nonempty, folder))
+        out += controller_plots(res, leader_path, folder, scenario)
+    out += comparison_plots(results, folder)
     return out
+
+
+def controller_plots(res, leader_path, folder: Path, scenario=None) -> list[Path]:
+    """The figures of one controller's result (none for a result without a sample)."""
+    folder = Path(folder)
+    if len(res.t_s) == 0:
+        return []
+    out = [trajectories_3d(res, leader_path, folder), states(res, folder),
+           tracking_errors(res, folder), control_signals(res, folder)]
+    if scenario is not None:
+        out.append(shape_error(res, scenario, folder))
+    if res.kind == "proposed":
+        out.append(learning(res, folder))
+    return out
+
+
+def comparison_plots(results: dict, folder: Path) -> list[Path]:
+    """The figure that sets the controllers side by side (none without a sample)."""
+    nonempty = {k: r for k, r in results.items() if len(r.t_s)}
+    return [comparison(nonempty, Path(folder))] if nonempty else []
 
 
 def replay_outputs(series: dict, folder: Path, title: str) -> Path:

@@ -54,7 +54,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--duration-s", type=float, default=None,
                    help="stop at this simulated time (default: run until the simulator stops)")
     p.add_argument("--idle-exit-s", type=float, default=5.0,
-                   help="exit when the simulator has been silent this long after a flight")
+                   help="exit when the simulator has been silent this long after a flight "
+                        "(0 = never: whoever started the firmware stops it, as `formation fly` "
+                        "does)")
     p.add_argument("--connect-timeout-s", type=float, default=0.0,
                    help="give up when no simulator state came in this long (0 = wait for ever)")
     p.add_argument("--tlog-dir", type=Path, default=None, help="one .tlog per link in this folder")
@@ -75,10 +77,10 @@ def run(args) -> int:
 
     if args.sim is not None and args.sim_ports_file is not None:
         raise UserError("give --sim or --sim-ports-file, not both")
-    for name in ("duration_s", "idle_exit_s"):
-        v = getattr(args, name)
-        if v is not None and not v > 0:
-            raise UserError(f"--{name.replace('_', '-')} {v}: expected a positive number")
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise UserError(f"--duration-s {args.duration_s}: expected a positive number")
+    if not args.idle_exit_s >= 0:
+        raise UserError(f"--idle-exit-s {args.idle_exit_s}: expected >= 0 (0 = never)")
     if args.connect_timeout_s < 0:
         raise UserError(f"--connect-timeout-s {args.connect_timeout_s}: expected >= 0")
     if not 0 <= args.rt_priority <= 99:
@@ -92,7 +94,7 @@ def run(args) -> int:
     return run_firmware(scenario, args.sysid, sim_url=args.sim,
                         sim_ports_file=args.sim_ports_file, gcs_urls=args.gcs,
                         pacing=args.pacing, gc_mode=args.gc_mode, tlog_dir=args.tlog_dir,
-                        duration_s=args.duration_s, idle_exit_s=args.idle_exit_s,
+                        duration_s=args.duration_s, idle_exit_s=args.idle_exit_s or None,
                         connect_timeout_s=args.connect_timeout_s or None,
                         report_path=args.report, quiet=args.quiet,
                         signing_key=args.signing_key, rt_priority=args.rt_priority,

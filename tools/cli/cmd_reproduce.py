@@ -5,10 +5,13 @@ a run folder `runs/<YYYYmmdd-HHMMSS>-<scenario>/` with `scenario.json`, `metrics
 keyed controller → UAV → axis → {iae, max_fluctuation, offset}; a diverged controller maps to
 null, its partial figures and the divergence facts are under `_runs`), `table.txt`, the
 decimated time series `series_<controller>.npz` and the PNG plots of Figs. 7–12, prints the table
-and shows a progress bar.
+and shows a progress bar. The controllers fly in parallel, one worker process each
+(`tools.flight.parallel`; `--workers`, default the number of cores), each drawing its own figures;
+the results are the same bit for bit as flown one after the other (`--workers 1`).
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -30,6 +33,9 @@ def add_parser(sub) -> None:
     p.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                    help="override a scenario field (checked like the file); repeatable")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--workers", metavar="N", type=int, default=None,
+                   help="fly the controllers in N worker processes at once (default: the number "
+                        "of cores; 1: one after the other in this process)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -59,7 +65,9 @@ def run(args) -> int:
     folder = RunFolder.create(sc.scenario.name, args.out)
     folder.write_scenario(sc)
     wall0 = time.perf_counter()
-    results = _fly_all(sc, kinds, progress=not args.no_progress)
+    plot_dir = None if args.no_plots else folder.path
+    results, written = _fly_all(sc, kinds, workers=_workers(args.workers),
+                                progress=not args.no_progress, plot_dir=plot_dir)
     doc = _metrics_doc(sc, results, time.perf_counter() - wall0)
     folder.write_metrics(doc)
     for kind, res in results.items():  # the decimated time series, for offline analysis
@@ -68,15 +76,21 @@ def run(args) -> int:
     folder.write_text("table.txt", text)
     print(text, end="")
 
-    if not args.no_plots:
-        from firmware_py.core.paths import make_path
-        from tools.analysis.plots import all_plots
+    if plot_dir is not None:
+        from tools.analysis.plots import comparison_plots
 
-        path = make_path(sc.leader.path, sc.leader.params)
-        written = all_plots(results, path, folder.path, scenario=sc)
+        written += comparison_plots(results, plot_dir)
         print(f"{len(written)} plots")
     print(f"run folder: {folder}")
     return 1 if any(r.diverged for r in results.values()) else 0
+
+
+def _workers(asked: int | None) -> int:
+    if asked is None:
+        return os.cpu_count() or 1
+    if asked < 1:
+        raise UserError(f"--workers: expected a whole number of processes >= 1, got {asked}")
+    return asked
 
 
 def _kinds(asked: list[str]) -> list[str]:
@@ -87,28 +101,26 @@ def _kinds(asked: list[str]) -> list[str]:
     return list(dict.fromkeys(asked))  # keep order, drop repeats
 
 
-def _fly_all(sc, kinds: list[str], *, progress: bool) -> dict:
-    """The closed loop once per controller, under one progress bar (ticks of all of them)."""
-    from tools.flight.closed_loop import run_closed_loop
+def _fly_all(sc, kinds: list[str], *, workers: int, progress: bool,
+             plot_dir=None) -> tuple[dict, list]:
+    """The closed loop once per controller (and, with `plot_dir`, its figures), under one
+    progress bar (ticks of all of them)."""
+    from tools.flight.parallel import fly_controllers
 
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=sc.n_ticks * len(kinds), unit="tick", unit_scale=True,
-                   file=sys.stderr, dynamic_ncols=True)
-    results = {}
+                   file=sys.stderr, dynamic_ncols=True, desc=" ".join(kinds))
     try:
-        for kind in kinds:
-            if bar is not None:
-                bar.set_description(kind)
-            res = run_closed_loop(sc, kind, progress=bar.update if bar is not None else None)
-            if bar is not None and res.diverged:
-                bar.update(res.n_ticks_planned - res.n_ticks_run)  # the bar still ends at 100 %
-            results[kind] = res
+        results, written = fly_controllers(sc, kinds, workers=workers, plot_dir=plot_dir,
+                                           on_ticks=bar.update if bar is not None else None)
+        if bar is not None:  # a diverged run stops early: the bar still ends at 100 %
+            bar.update(sum(r.n_ticks_planned - r.n_ticks_run for r in results.values()))
     finally:
         if bar is not None:
             bar.close()
-    return results
+    return results, written
 
 
 def _metrics_doc(sc, results: dict, wall_total_s: float) -> dict:

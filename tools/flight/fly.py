@@ -320,6 +320,11 @@ class _Flight:
             fw_argv = [*_python(), "firmware", "--sysid", str(v.sysid),
                        "--scenario", str(self.scen_path), "--sim", f"udpout:127.0.0.1:{port}",
                        f"--{self.pacing}",
+                       # Never give up on the simulator: this supervisor stops the firmwares
+                       # when it ends (and they die with the supervisor). A simulator starved of
+                       # the CPU for 5.5 s on a loaded machine made two firmwares quit on their
+                       # own 5 s idle exit, and the flight went on without them.
+                       "--idle-exit-s", "0",
                        "--report", str(self.folder / f"firmware-{v.sysid}.json"),
                        "--tlog-dir", str(self.folder)]
             firmwares.append(self.sup.start(f"firmware-{v.sysid}", fw_argv))

@@ -132,3 +132,54 @@ def test_step_allocates_no_array_memory():
         tracemalloc.stop()
     assert peak - start < 4000
     assert end - start < 1000
+
+
+def _reference_step(state, held, phi_c, gamma_c, wind, h, kappa):
+    """Model (1) over h for one fleet, in plain Python floats, in the operation order of the
+    numpy version the kernel replaced (issue 11): the kernel must give these very bits."""
+    from sitl.kinematic import PHI_ABS_MAX_RAD
+    bad = 0
+    for i in range(len(state)):
+        if math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i]):
+            held[i] = (max(min(phi_c[i], PHI_ABS_MAX_RAD), -PHI_ABS_MAX_RAD), gamma_c[i])
+        else:
+            bad += 1
+    for i, (x, y, z, psi, gam, v) in enumerate(state):
+        phi, gc = held[i]
+        rate = math.tan(phi) * G_M_S2 / v
+        dg = gam - gc
+        acc = [0.0, 0.0, 0.0]
+        for s, w in ((0.0, 1.0), (0.5 * h, 4.0), (h, 1.0)):
+            psi_s = rate * s + psi
+            gam_s = dg * math.exp(-kappa * s) + gc
+            vcg = math.cos(gam_s) * v
+            acc[0] += math.cos(psi_s) * vcg * w
+            acc[1] += math.sin(psi_s) * vcg * w
+            acc[2] += math.sin(gam_s) * v * w
+        state[i] = [x + (acc[0] * (h / 6.0) + wind[i][0] * h),
+                    y + (acc[1] * (h / 6.0) + wind[i][1] * h),
+                    z + (acc[2] * (h / 6.0) + wind[i][2] * h),
+                    psi + rate * h, gc + dg * math.exp(-kappa * h), v]
+    return bad
+
+
+def test_the_compiled_step_is_the_equations_bit_for_bit_with_bad_commands_and_odd_steps():
+    fleet = _make(4, psi=0.3, gamma=0.05, v=30.0, kappa=1.7)
+    state = fleet.state.tolist()
+    held = [(0.0, 0.05)] * 4
+    rng = np.random.default_rng(11)
+    rejected = 0
+    for k in range(3000):
+        phi = rng.uniform(-2.0, 2.0, 4)        # beyond ±PHI_ABS_MAX_RAD too
+        gam = rng.uniform(-0.4, 0.4, 4)
+        wind = rng.normal(0.0, 4.0, (4, 3))
+        if k % 7 == 0:
+            phi[k % 4] = np.nan
+        if k % 11 == 0:
+            gam[(k + 1) % 4] = -np.inf
+        dt_us = TICK_US if k % 3 else int(rng.integers(1, 50_000))
+        fleet.step(dt_us, phi, gam, wind)
+        rejected += _reference_step(state, held, phi.tolist(), gam.tolist(), wind.tolist(),
+                                    dt_us * 1e-6, 1.7)
+    assert fleet.rejected_commands == rejected > 0
+    assert np.array_equal(fleet.state, np.array(state))  # every bit

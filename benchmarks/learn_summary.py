@@ -13,10 +13,11 @@ fluctuation, the shape error after the transient, and from one UAV's firmware lo
     python3 benchmarks/learn_summary.py RUN_DIR [RUN_DIR …] [--uav 1]
     python3 benchmarks/learn_summary.py --campaign CAMPAIGN_DIR [--uav 1]
 
-`--campaign` reads a `formation campaign` folder (stack "sitl"): its results.jsonl rows that are
-"ok", and for each its run folder under runs/; it prints, per controller and value of every swept
-axis other than the seed, the median [5 %, 95 %] over the runs of each figure (the campaign
-report's convention), with the number of runs.
+`--campaign` reads a `formation campaign` folder: its results.jsonl rows that are "ok", and for
+each (stack "sitl") its run folder under runs/, or (stack "kinematic") the row's own `learning`
+figures (tools.campaign.run.learning_figures: every UAV, the recorded samples); it prints, per
+controller and value of every swept axis other than the seed, the median [5 %, 95 %] over the
+runs of each figure (the campaign report's convention), with the number of runs.
 """
 from __future__ import annotations
 
@@ -112,13 +113,17 @@ def _campaign(folder: Path, uav: int) -> None:
     rows = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines()
             if line.strip()]
     ok = [r for r in rows if r.get("status") == "ok" and r.get("metrics")]
-    run_dirs = {p.name.split("-")[-1]: p for p in (folder / "runs").iterdir() if p.is_dir()}
+    runs = folder / "runs"  # stack sitl only: a kinematic campaign keeps no run folders
+    run_dirs = ({p.name.split("-")[-1]: p for p in runs.iterdir() if p.is_dir()}
+                if runs.is_dir() else {})
     groups: dict[tuple, list[dict]] = {}
     for r in ok:
         point = {k: v for k, v in r["point"].items() if k != "seed"}
         key = (r["controller"], tuple(sorted(point.items())))
         fig = table_figures(r["metrics"], r.get("shape"))
-        if r["run_id"] in run_dirs:
+        if r.get("learning"):  # stack kinematic: the row has them (all UAVs, decimated)
+            fig.update(r["learning"])
+        elif r["run_id"] in run_dirs:
             d = run_dirs[r["run_id"]]
             fig.update(log_figures(d, uav, *_limits(d)))
         fig["seed"] = r["point"].get("seed")
@@ -142,11 +147,12 @@ def _campaign(folder: Path, uav: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("runs", nargs="*")
-    ap.add_argument("--campaign", help="a formation campaign folder (stack sitl)")
+    ap.add_argument("--campaign", action="append", default=[],
+                    help="a formation campaign folder; repeatable")
     ap.add_argument("--uav", type=int, default=1)
     a = ap.parse_args()
-    if a.campaign:
-        _campaign(Path(a.campaign), a.uav)
+    for folder in a.campaign:
+        _campaign(Path(folder), a.uav)
     if a.runs:
         _runs(a.runs, a.uav)
     if not (a.campaign or a.runs):

@@ -108,6 +108,9 @@ def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, di
                         except Exception as exc:
                             row = failed_row(task, _one_line(exc))
                         yield task, row
+            except KeyboardInterrupt as exc:
+                _stop_workers_on_signal(pool, exc)
+                raise
             finally:
                 pool.shutdown(wait=not broken, cancel_futures=True)
     finally:
@@ -116,6 +119,18 @@ def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, di
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _stop_workers_on_signal(pool: ProcessPoolExecutor, exc: KeyboardInterrupt) -> None:
+    """A terminal's Ctrl-C reaches the workers too (one process group): each stops its run the
+    Ctrl-C way. `kill PID` and SIGHUP (tools.flight.procs.signals_as_interrupt: "signal N")
+    reach only this process, and the shutdown would wait for every run in flight to fly to its
+    end, minutes for a SITL flight. So the workers are terminated: a run cut short has no row
+    and runs again on --resume; a SITL run's processes die with their worker (PDEATHSIG)."""
+    if not str(exc).startswith("signal "):
+        return
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.terminate()
 
 
 def _run_dask(tasks: list[RunTask], address: str) -> Iterable[tuple[RunTask, dict]]:

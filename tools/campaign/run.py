@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from firmware_py.base.errors import UserError
 from tools.analysis.shape import shape_summary
 from tools.campaign.plan import Run, _jsonable, build_scenario
 from tools.flight.closed_loop import RunTimedOut, run_closed_loop
@@ -30,22 +29,37 @@ class RunTask:
 
 
 def kinematic_runner() -> Callable:
-    try:
-        pass
-    except ImportError as exc:
-        raise UserError("stack=kinematic needs tools.flight.closed_loop.run_closed_loop "
-                        f"({exc})") from None
-
-
     def run(scenario, controller, run_dir, deadline_s=None):
         res = run_closed_loop(scenario, controller, deadline_s=deadline_s)
         # the formation's shape error, beside Table III (tools/analysis/shape.py)
         if not res.diverged:
             res.shape = shape_summary(scenario, res.sysids, res.t_s, res.state[:, :, :3],
                                       res.theta_rad)
+            res.learning = learning_figures(scenario, res)
         return res
 
     return run
+
+
+def learning_figures(scenario, res) -> dict[str, float]:
+    """What issue 13 reports beside Table III, over the recorded samples (every
+    `record_every`-th tick) with t ≥ transient_s, all UAVs: the mean feedforward share
+    ‖u*‖/(‖u^a‖+‖u*‖) (NaN for a law without one), and the fractions of samples with φ_c and
+    with γ_c on their limit. A full-stack run reads the same from its firmware logs
+    (benchmarks/learn_summary.py)."""
+    import numpy as np
+
+    after = res.t_s >= float(scenario.scenario.transient_s)
+    if not after.any():
+        return {"ff_share": float("nan"), "phi_on_limit": float("nan"),
+                "gamma_on_limit": float("nan")}
+    ff = res.series["ff_share"][after]
+    lim = scenario.limits
+    phi = np.abs(res.series["phi_c_rad"][after])
+    gam = np.abs(res.series["gamma_c_rad"][after])
+    return {"ff_share": float(np.nanmean(ff)) if np.isfinite(ff).any() else float("nan"),
+            "phi_on_limit": float((phi >= lim.phi_max_rad * (1 - 1e-6)).mean()),
+            "gamma_on_limit": float((gam >= lim.gamma_max_rad * (1 - 1e-6)).mean())}
 
 
 def sitl_runner() -> Callable:
@@ -125,6 +139,9 @@ def execute_run(task: RunTask) -> dict[str, Any]:
             result = runner(scenario, run.controller, task.run_dir, deadline_s=deadline_s)
         row["metrics"] = _jsonable(_get(result, "metrics", None))
         row["shape"] = _jsonable(_get(result, "shape", None))
+        learning = _get(result, "learning", None)
+        if learning is not None:
+            row["learning"] = _jsonable(learning)
         if _get(result, "diverged", False):
             row["status"] = "diverged"
             at = _get(result, "diverged_at_s")

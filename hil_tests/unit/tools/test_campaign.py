@@ -528,3 +528,77 @@ def test_sigterm_stops_the_campaign_as_ctrl_c_does(tmp_path, procs):
     while pids_mentioning(str(out)) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not pids_mentioning(str(out)), "processes of the campaign left running"
+
+
+# --------------------------------------------------------------------------------------------
+# The learning figures of a kinematic row (issue 13)
+
+def test_learning_figures_count_only_samples_after_the_transient():
+    from types import SimpleNamespace
+
+    from firmware_py.scenario import load_scenario
+    from tools.campaign.run import learning_figures
+    sc = load_scenario(SCENARIO, {"scenario.transient_s": 1.0})
+    lim = sc.limits
+    t = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
+    phi = np.array([[lim.phi_max_rad] * 3] * 2 + [[0.0, -lim.phi_max_rad, 0.1]] * 4)
+    gam = np.zeros((6, 3))
+    gam[5] = lim.gamma_max_rad
+    ff = np.array([[0.9] * 3] * 2 + [[0.2, 0.4, np.nan]] * 4)
+    res = SimpleNamespace(t_s=t, series={"ff_share": ff, "phi_c_rad": phi, "gamma_c_rad": gam})
+    got = learning_figures(sc, res)
+    assert got["phi_on_limit"] == pytest.approx(4 / 12)    # one UAV of three, the 4 samples >= 1 s
+    assert got["gamma_on_limit"] == pytest.approx(3 / 12)  # the last sample, every UAV
+    assert got["ff_share"] == pytest.approx(0.3)           # the NaN left out, the first 2 too
+    res.t_s = t * 0.1                                      # nothing after the transient
+    assert all(math.isnan(v) for v in learning_figures(sc, res).values())
+
+
+def test_a_kinematic_row_carries_the_learning_figures(tmp_path):
+    from tools.campaign.run import RunTask, execute_run
+    spec = write_spec(tmp_path, BASE + """
+[overrides]
+"scenario.duration_s" = 1.0
+"scenario.transient_s" = 0.5
+"esn.reservoir" = 20
+"esn.density" = 0.2
+""")
+    plan = campaign.load_plan(spec)
+    rows = {r.controller: execute_run(RunTask(r, plan.scenario_doc, plan.scenario_where,
+                                              plan.stack, None)) for r in plan.runs}
+    assert rows["proposed"]["status"] == "ok", rows["proposed"]
+    assert 0.0 < rows["proposed"]["learning"]["ff_share"] < 1.0
+    assert rows["backstepping"]["learning"]["ff_share"] == 0.0   # no feedforward
+    for row in rows.values():
+        assert set(row["learning"]) == {"ff_share", "phi_on_limit", "gamma_on_limit"}
+        assert 0.0 <= row["learning"]["phi_on_limit"] <= 1.0
+
+
+@pytest.mark.timeout(180)
+def test_sigterm_does_not_wait_for_the_runs_in_flight(tmp_path, procs):
+    """SIGTERM reaches the campaign only (not its workers, as Ctrl-C does through the process
+    group): the run in flight is stopped too, instead of flying its 1800 s to the end first (it
+    did: a SITL campaign stopped with `kill` took a run's length to exit; here the old code
+    waited 35 s for a 600 s run)."""
+    from hil_tests.support.processes import formation_cmd, pids_mentioning
+
+    spec = write_spec(tmp_path, BASE.replace('["proposed", "backstepping"]', '["proposed"]') + """
+[overrides]
+"scenario.duration_s" = 1800.0
+""")
+    out = tmp_path / "camp"
+    p = procs.start(formation_cmd("campaign", str(spec), "--workers", "1", "--no-progress",
+                                  "--out", str(out)), name="campaign")
+    deadline = time.monotonic() + 60
+    while "1 runs" not in p.stderr():
+        assert p.alive() and time.monotonic() < deadline, p.describe()
+        time.sleep(0.05)
+    time.sleep(8.0)  # the worker is spawned and flying (1800 s of flight: minutes here)
+    t0 = time.monotonic()
+    os.kill(p.pid, signal.SIGTERM)
+    rc = p.wait(60)
+    assert rc == 130, p.stderr()
+    assert time.monotonic() - t0 < 20.0
+    assert "Traceback" not in p.stderr()
+    assert campaign.read_rows(out / campaign.RESULTS_NAME) == []  # cut short: no row, rerun later
+    assert not pids_mentioning(str(out))

@@ -99,7 +99,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "duration_s": _pos(),
         "tick_us": Field("int", TICK_US, lo=100, hi=100_000),
         "transient_s": _nonneg(5.0, doc="metrics: max fluctuation and offset are taken after this"),
-        "seed": Field("int", 1, lo=0, hi=2**31 - 1),
+        "seed": Field("int", 1, lo=0, hi=2**31 - 1,
+                      doc="reserved: no random source reads it (the wind's noise is "
+                          "disturbance.noise_seed, the reservoir's esn.seed; a campaign's `seed` "
+                          "axis sets this and noise_seed)"),
     },
     "origin": {
         "lat_deg": Field("float", 47.397742, lo=-90.0, hi=90.0),
@@ -232,7 +235,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "pitch_kd": _real(0.1, 0.0, 5.0, "flight-path hold: damping per rad/s of pitch rate",
                           "s/rad"),
         "speed_kp": _real(0.3, 0.0, 5.0, "airspeed hold: throttle per m/s of error", "s/m"),
-        "speed_ki": _real(0.06, 0.0, 5.0, "airspeed hold: integral gain", "1/m"),
+        "speed_ki": _real(0.15, 0.0, 5.0, "airspeed hold: integral gain", "1/m"),
         "yaw_damper_k": _real(0.6, 0.0, 5.0, "yaw damper: rudder per rad/s of washed-out yaw "
                               "rate", "s/rad"),
         "integrator_limit": _real(0.3, 0.0, 1.0, "limit of each integrator's contribution "

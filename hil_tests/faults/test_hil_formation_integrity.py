@@ -21,7 +21,8 @@ Before issue 12 the disarmed UAV kept publishing valid neighbour states and drag
 a max |e| of 256 m, 15× their no-fault 17 m (the issue's lockstep measurement, proposed law).
 
 The no-fault figures are those of `formation fly jsbsim-b --controller backstepping` at this
-commit (lockstep, so deterministic; run 2026-12-16, again 2026-12-17 with the same figures):
+commit (lockstep, so deterministic; run 2026-12-16, again 2026-12-17 with the same figures, and
+re-flown after `inner_loop.speed_ki` went from 0.06 to 0.15):
 Table III max fluctuation per axis of UAVs 1 and 3, and the max of the distance between their
 formation origins |(p_1 − Δp_1) − (p_3 − Δp_3)| over t ≥ transient and over t ≥ 40 s (the
 first is at t = 30 s, before any fault, so only the second can see what the fault does).
@@ -42,9 +43,11 @@ VICTIM = 2
 OTHERS = (1, 3)
 CONTROLLER = "backstepping"
 # no-fault, backstepping, jsbsim-b (x, y, z max fluctuation, m)
-NO_FAULT_MAX_E = {1: (3.995, 2.855, 2.689), 3: (3.955, 2.838, 2.641)}
-NO_FAULT_PAIR_SHAPE_M = 0.968        # max for t >= transient (30 s): it is at 30.0 s
-NO_FAULT_PAIR_SHAPE_AFTER_M = 0.629  # max for t >= DISARM_AT_S, the window the fault can change
+# (re-flown 2026-12-17 with the airspeed hold's integral at 0.15; with 0.06 they were
+# (3.995, 2.855, 2.689), (3.955, 2.838, 2.641), 0.968 and 0.629 m)
+NO_FAULT_MAX_E = {1: (3.958, 2.871, 2.627), 3: (3.935, 2.857, 2.579)}
+NO_FAULT_PAIR_SHAPE_M = 0.750        # max for t >= transient (30 s): it is at 30.0 s
+NO_FAULT_PAIR_SHAPE_AFTER_M = 0.594  # max for t >= DISARM_AT_S, the window the fault can change
 WITHIN = 1.10
 
 

@@ -21,6 +21,10 @@ the fault and the return land on):
   the γ limit costs it airspeed, so its along-track gap grows to ~40 m until t ≈ 65 s, and the
   catch-up (the coordination's ΔV, at most 5 % of the path speed) overshoots by ~5 m and swings
   1–4 m for 20 s before it settles. The bounds below are those figures plus ~30–50 %.
+* With the airspeed hold's integral at 0.15 (was 0.06; 2026-12-17, one run each, load ~4):
+  restart back within 2 m 22.2 s after it is valid again (peak 24.5 m), re-arm 55.3 s (peak
+  44.2 m): inside the same bounds, which are kept (the restart's figure moves by 12 s with the
+  tick the fault lands on).
 """
 from __future__ import annotations
 

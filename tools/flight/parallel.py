@@ -16,6 +16,8 @@ re-raised.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -28,6 +30,12 @@ _ticks = None  # this worker's view of the shared counters (set by _init_worker)
 def _init_worker(counters) -> None:
     global _ticks
     _ticks = counters
+    # A caller stopped by `kill PID` (SIGTERM's default action) cannot stop its workers: without
+    # this they would fly on to their end for nothing.
+    from tools.flight.procs import die_with_parent
+    die_with_parent(signal.SIGKILL)
+    if os.getppid() == 1:  # the caller went before prctl took effect
+        os._exit(1)
 
 
 def _fly_one(scenario, kind: str, slot: int, plot_dir: str | None):

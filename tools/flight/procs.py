@@ -33,6 +33,16 @@ from firmware_py.base.errors import UserError
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
+def die_with_parent(signum: int = signal.SIGTERM) -> None:
+    """Linux: have the kernel send this process `signum` when its parent dies (prctl
+    PR_SET_PDEATHSIG); elsewhere nothing (the process group still lets a parent stop it)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _child_preexec() -> None:
     """Runs in the child between fork and exec: die with SIGTERM when the supervisor dies, and
     take SIGINT again. A command started in the background by a shell script inherits SIGINT
@@ -40,11 +50,7 @@ def _child_preexec() -> None:
     flush their logs) and each stop would wait out the deadline for SIGTERM. The child has its
     own process group, so a terminal's Ctrl-C does not reach it either way."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the process group still lets us stop it
-        pass
+    die_with_parent(signal.SIGTERM)
 
 
 class ChildFailed(UserError):

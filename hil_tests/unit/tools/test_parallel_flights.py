@@ -60,3 +60,35 @@ def test_reproduce_refuses_zero_workers_in_one_line(capsys):
     assert main(["reproduce", "paper-b", "--workers", "0", "--no-progress"]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--workers" in err[0], err
+
+
+@pytest.mark.timeout(120)
+def test_workers_die_with_a_killed_reproduce(tmp_path, procs):
+    """`kill -9` of `formation reproduce` mid-flight: its worker processes go with it (they would
+    otherwise fly their controllers to the end, orphaned)."""
+    import os
+    import signal
+    import time
+    from pathlib import Path
+
+    from hil_tests.support.processes import formation_cmd
+
+    p = procs.start(formation_cmd("reproduce", "paper-b", "--no-progress", "--no-plots",
+                                  "--out", str(tmp_path)), name="reproduce")
+    deadline = time.monotonic() + 60
+
+    def workers() -> list[int]:
+        kids = Path(f"/proc/{p.pid}/task/{p.pid}/children")
+        return [int(x) for x in kids.read_text().split()] if kids.exists() else []
+
+    while len(workers()) < 2:
+        assert p.alive() and time.monotonic() < deadline, p.describe()
+        time.sleep(0.05)
+    kids = workers()
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(10)
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{k}").exists() and
+              Path(f"/proc/{k}/stat").read_text().split()[2] != "Z" for k in kids):
+        assert time.monotonic() < deadline, "a worker outlived the killed reproduce"
+        time.sleep(0.05)

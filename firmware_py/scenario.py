@@ -262,6 +262,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
         # much wall time, so a lost datagram costs this, not the vehicle timeout (sitl/sim.py).
         # At most half of both timeouts (cross-field check below).
         "retransmit_ms": Field("int", 15, lo=1, hi=60_000),
+        # The kinematic backend's airspeed: 0 = model (1) exactly (V̇ = 0, the paper's); τ > 0 = a
+        # first-order hold of the firmware's airspeed command, V̇ = (V_c − V)/τ, so that the
+        # path-parameter coordination's ΔV can move a vehicle along the path (issue 12).
+        "kinematic_airspeed_tau_s": _nonneg(0.0, hi=100.0, unit="s",
+                                            doc="kinematic backend: airspeed hold time constant "
+                                                "(0: V held, model (1))"),
     },
     "firmware": {
         "neighbour_timeout_ms": Field("int", 100, lo=1, hi=60_000, unit="ms",

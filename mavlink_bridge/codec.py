@@ -35,7 +35,10 @@ Firmware → simulator, one `ActuatorCommand` = `SERVO_OUTPUT_RAW` then `HIL_ACT
   HIL_ACTUATOR_CONTROLS (93)   time_usec = the answered state's time_usec
     controls[0..3]             aileron, elevator, throttle, rudder (normalised)
     controls[4], controls[5]   φ_c, γ_c in rad (read by the kinematic backend)
-    controls[6..15]            0
+    controls[6]                airspeed command V_c in m/s (the kinematic backend's airspeed hold,
+                               sitl.kinematic_airspeed_tau_s > 0; 0 = none, as every firmware
+                               before 2026-12-17 sent; receive range [0, AIRSPEED_MAX_M_S])
+    controls[7..15]            0
     mode                       MAV_MODE_FLAG_HIL_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED when armed
     flags                      bit 0 = lockstep (HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP)
 
@@ -106,7 +109,7 @@ _HAC = mavlink.MAVLink_hil_actuator_controls_message.unpacker  # <QQ16fB
 _SOR = mavlink.MAVLink_servo_output_raw_message.unpacker  # <IHHHHHHHHBHHHHHHHH
 _DFA = mavlink.MAVLink_debug_float_array_message.unpacker  # <QH10s58f
 _COV_ZEROS = (0.0,) * 38
-_CTRL_ZEROS = (0.0,) * 10
+_CTRL_ZEROS = (0.0,) * 9
 _SERVO_HI_ZEROS = (0,) * 8
 _NBR_ZEROS = (0.0,) * (58 - 16)
 _FORM_ZEROS = (0.0,) * (58 - 12)
@@ -193,7 +196,7 @@ def actuator_payloads(a: ActuatorCommand) -> tuple:
                          *[min(max(round(v), 0), 65535) for v in p[:8]]) + _SOR_TAIL
     hac = _HAC.pack(a.time_usec, FLAG_LOCKSTEP if a.lockstep else 0,
                     a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
-                    *_CTRL_ZEROS, MODE_HIL | (MODE_ARMED if a.armed else 0))
+                    a.airspeed_c_m_s, *_CTRL_ZEROS, MODE_HIL | (MODE_ARMED if a.armed else 0))
     return sor, hac
 
 
@@ -325,17 +328,19 @@ def decode_servo_into(msg, a: ActuatorCommand):
 
 def decode_actuator_into(msg, a: ActuatorCommand):
     c = msg.controls
-    if not _all_finite(c[:6]):
+    if not _all_finite(c[:7]):
         return DROP_NON_FINITE
     if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
             and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
-            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD):
+            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD
+            and 0.0 <= c[6] <= AIRSPEED_MAX_M_S):
         return DROP_OUT_OF_RANGE
     a.sysid = msg.get_srcSystem()
     a.time_usec = msg.time_usec
     a.lockstep = bool(msg.flags & FLAG_LOCKSTEP)
     a.armed = bool(msg.mode & MODE_ARMED)
     a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad = c[:6]
+    a.airspeed_c_m_s = c[6]
     return None
 
 
@@ -465,18 +470,20 @@ def decode_servo_t(t, a: ActuatorCommand):
 
 
 def decode_actuator_t(t, sysid: int, a: ActuatorCommand):
-    c = t[2:8]
+    c = t[2:9]
     if not _isfinite(sum(c)):
         return DROP_NON_FINITE
     if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
             and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
-            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD):
+            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD
+            and 0.0 <= c[6] <= AIRSPEED_MAX_M_S):
         return DROP_OUT_OF_RANGE
     a.sysid = sysid
     a.time_usec = t[0]
     a.lockstep = bool(t[1] & FLAG_LOCKSTEP)
     a.armed = bool(t[18] & MODE_ARMED)
-    a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad = c
+    a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad, \
+        a.airspeed_c_m_s = c
     return None
 
 

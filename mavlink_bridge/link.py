@@ -232,7 +232,8 @@ class Link:
         return True
 
     def send_actuator(self, a: ActuatorCommand, *, flush=True) -> bool:
-        if not _finite(a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad):
+        if not _finite(a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
+                       a.airspeed_c_m_s):
             self.counters.tx_dropped["non_finite"] += 1
             return False
         sor, hac = codec.actuator_payloads(a)

@@ -7,6 +7,12 @@ rejected and one outside the scenario's `[limits]` (±phi_max_rad, ±gamma_max_r
 both counted per vehicle (`CommandGuard`); the flight goes on. The wind is the disturbance (64)
 at the start of each step, held over it, as in `KinematicFleet.step`.
 
+Airspeed: model (1) holds it (V̇ = 0), unless `sitl.kinematic_airspeed_tau_s` τ > 0: then after
+each step V moves towards the command's `airspeed_c_m_s` V_c as V̇ = (V_c − V)/τ, exactly for V_c
+held over the step (V += (1 − e^{−dt/τ}) (V_c − V), after the position update, as
+`tools.flight.closed_loop.run_closed_loop(airspeed_tau_s=τ)` does). V_c = 0 (a firmware that
+sends none) keeps V; a non-finite one is rejected and counted (the codec already drops it).
+
 What a state carries for a point-mass model: roll = the commanded roll (the model turns at
 g tanφ_c / V at once), pitch = γ (no angle of attack), body rates from the turn and γ̇.
 """
@@ -45,6 +51,8 @@ class KinematicBackend(Backend):
         self._gamma_rate = np.zeros(self.n)
         self._truth_list = self.truth.tolist()
         self._kappa = float(scenario.controller.kappa_1_s)
+        self._airspeed_tau_s = float(scenario.sitl.kinematic_airspeed_tau_s)
+        self._airspeed_gain = (0, 0.0)  # (dt_us, 1 − e^{−dt/τ}) of the last step length
         self.reset()
 
     def reset(self) -> None:
@@ -68,6 +76,8 @@ class KinematicBackend(Backend):
         self._phi[:] = [r[0] for r in rows]
         self._gam[:] = [r[1] for r in rows]
         self.fleet.step(dt_us, self._phi, self._gam, self.wind)
+        if self._airspeed_tau_s > 0.0:
+            self._hold_airspeed(dt_us, commands)
         self.time_usec = self.fleet.time_usec
         st = self.fleet.state
         np.subtract(self._gam, st[:, 4], out=self._gamma_rate)
@@ -80,6 +90,18 @@ class KinematicBackend(Backend):
         if each is not None:  # one vectorised step for all: every state is ready now
             for i in range(self.n):
                 each(i)
+
+    def _hold_airspeed(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
+        if self._airspeed_gain[0] != dt_us:
+            self._airspeed_gain = (dt_us, 1.0 - math.exp(-dt_us * 1e-6 / self._airspeed_tau_s))
+        gain = self._airspeed_gain[1]
+        st = self.fleet.state
+        for i in range(self.n):
+            v_c = commands[i].airspeed_c_m_s
+            if not math.isfinite(v_c):
+                self.guard.rejected[i] += 1
+            elif v_c > 0.0:
+                st[i, 5] += gain * (v_c - st[i, 5])
 
     def _fill_truth(self) -> None:
         st = self.fleet.state

@@ -382,13 +382,14 @@ class Simulator:
 
     def _trim_command(self, i: int) -> None:
         """Vehicle i's command to its trim: surfaces and throttle as trimmed (JSBSim), or wings
-        level at its initial flight-path angle (kinematic)."""
+        level at its initial flight-path angle, its airspeed held (kinematic)."""
         c = self.commands[i]
         trim = getattr(self.backend, "trim_cmd", None)
         if trim is not None:
             c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in trim[i])
         c.phi_c_rad = 0.0
         c.gamma_c_rad = float(self.scenario.vehicles[i].gamma_rad)
+        c.airspeed_c_m_s = 0.0
         c.time_usec = -1
 
     # -- message handling ---------------------------------------------------------------------
@@ -421,6 +422,7 @@ class Simulator:
                 cmd.rudder = obj.rudder
                 cmd.phi_c_rad = obj.phi_c_rad
                 cmd.gamma_c_rad = obj.gamma_c_rad
+                cmd.airspeed_c_m_s = obj.airspeed_c_m_s
                 cmd.pwm_us[:] = obj.pwm_us
                 self.answers[i] += 1
                 self.last_answer_ns[i] = self.clock_ns()

@@ -69,13 +69,15 @@ class ActuatorCommand:
     """Firmware → simulator: the answer to the state of `time_usec` (HIL_ACTUATOR_CONTROLS).
 
     Normalised surfaces in [-1, 1] and throttle in [0, 1] for the JSBSim backend; `phi_c_rad` and
-    `gamma_c_rad` are the roll and flight-path commands that the kinematic backend reads; `pwm_us`
-    are the eight servo outputs 1000..2000 µs as a Pixhawk would emit (SERVO_OUTPUT_RAW).
+    `gamma_c_rad` are the roll and flight-path commands that the kinematic backend reads;
+    `airspeed_c_m_s` the airspeed it holds when its scenario has `sitl.kinematic_airspeed_tau_s`
+    > 0 (0: no command, as before); `pwm_us` are the eight servo outputs 1000..2000 µs as a
+    Pixhawk would emit (SERVO_OUTPUT_RAW).
     """
 
     __slots__ = ("sysid", "time_usec", "lockstep",
                  "aileron", "elevator", "throttle", "rudder",
-                 "phi_c_rad", "gamma_c_rad", "armed", "pwm_us")
+                 "phi_c_rad", "gamma_c_rad", "airspeed_c_m_s", "armed", "pwm_us")
 
     def __init__(self, sysid: int = 0) -> None:
         self.sysid = sysid
@@ -87,6 +89,7 @@ class ActuatorCommand:
         self.rudder = 0.0
         self.phi_c_rad = 0.0
         self.gamma_c_rad = 0.0
+        self.airspeed_c_m_s = 0.0
         self.armed = True
         self.pwm_us = [1500, 1500, 1000, 1500, 1500, 1500, 1500, 1500]
 

@@ -107,6 +107,10 @@ class VehicleLoop:
         self.kind = kind
         self.graph = SwitchingGraph(scenario.graph, self.n)
         self.jsbsim = scenario.scenario.backend == "jsbsim"
+        # The kinematic backend holds an airspeed command only when its scenario asks for it
+        # (sitl.kinematic_airspeed_tau_s > 0); otherwise controls[6] stays 0, as before.
+        self.kinematic_airspeed = (not self.jsbsim
+                                   and float(scenario.sitl.kinematic_airspeed_tau_s) > 0.0)
         self.inner = InnerLoop(scenario.inner_loop, vehicle.airspeed_m_s,
                                passthrough=not self.jsbsim,
                                gamma_max_rad=scenario.limits.gamma_max_rad,
@@ -469,6 +473,8 @@ class VehicleLoop:
         cmd = self.cmd
         cmd.phi_c_rad = phi_c
         cmd.gamma_c_rad = gamma_c
+        if self.kinematic_airspeed:
+            cmd.airspeed_c_m_s = self.inner.airspeed_ref_m_s
         cmd.armed = self.armed
         if hold:
             return  # the held answer, unchanged
@@ -587,7 +593,7 @@ class VehicleLoop:
         elif last >= 0 and gap > self.tick_us:
             self._catch_up(last, gap)
         rc = self._law_update(time_usec)
-        if self._sync_on and self.jsbsim:
+        if self._sync_on and (self.jsbsim or self.kinematic_airspeed):
             # the coordination's airspeed correction ΔV_i: the vehicle moves with its corrected
             # virtual target (core/coordination.py)
             dv = float(getattr(self.cout, "airspeed_corr_m_s", 0.0))  # a stand-in law has none

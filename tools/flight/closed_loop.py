@@ -140,17 +140,23 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     `deadline_s` (a `time.monotonic()` instant) stops the run with RunTimedOut once passed,
     checked every DEADLINE_CHECK_TICKS ticks (cooperative: works in a Dask worker thread, where
     no signal can interrupt it).
-    `airspeed_tau_s` (None: model (1), V held, the default) gives every vehicle an airspeed hold,
+    `airspeed_tau_s` (None: the scenario's `sitl.kinematic_airspeed_tau_s`, whose default 0 is
+    model (1), V held; 0: model (1) whatever the scenario says) gives every vehicle an airspeed hold,
     V̇ = (V_ref + ΔV_i − V)/τ, exact for ΔV_i held over the tick, with V_ref its scenario airspeed
     and ΔV_i the path-parameter coordination's airspeed correction (ControlOutput
     .airspeed_corr_m_s, 0 unless controller.path_sync = consensus). Model (1) has no speed input,
     so there the coordination cannot move a vehicle along the path (docs/controller.md); this is
-    the in-process stand-in for the JSBSim aircraft's airspeed loop. Not part of the full stack's
-    kinematic backend: with it the loop is no longer that flight bit for bit.
+    the in-process stand-in for the JSBSim aircraft's airspeed loop, and the same hold as the
+    full stack's kinematic backend with that scenario field (with `wire_float32` the command is
+    rounded like controls[6], so the two stay the same flight bit for bit).
     """
 
     if record_every < 1:
         raise ValueError("record_every must be >= 1")
+    if airspeed_tau_s is None:
+        airspeed_tau_s = float(scenario.sitl.kinematic_airspeed_tau_s) or None
+    elif airspeed_tau_s == 0.0:
+        airspeed_tau_s = None
     n = scenario.n_vehicles
     tick_us = int(scenario.scenario.tick_us)
     dt_s = tick_us * 1e-6
@@ -307,6 +313,9 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
             # saturated command can round up past its limit by half a float32 ulp
             np.clip(phi_c, -phi_max, phi_max, out=phi_c)
             np.clip(gamma_c, -gamma_max, gamma_max, out=gamma_c)
+            if airspeed_tau_s is not None:  # controls[6] is float32 too
+                np.copyto(cmd_f32, v_cmd, casting="same_kind")
+                np.copyto(v_cmd, cmd_f32)
         fleet.step(tick_us, phi_c, gamma_c, wind)
         if airspeed_tau_s is not None:  # the airspeed hold (see the docstring), after the step
             for i in range(n):

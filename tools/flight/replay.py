@@ -61,7 +61,10 @@ _HAC = 93  # HIL_ACTUATOR_CONTROLS
 _SOR = 36  # SERVO_OUTPUT_RAW
 _DFA = 350  # DEBUG_FLOAT_ARRAY
 
-ACT_FIELDS = ("aileron", "elevator", "throttle", "rudder", "phi_c_rad", "gamma_c_rad")
+# HIL_ACTUATOR_CONTROLS controls[0..6] (controls[6], the kinematic airspeed command, is 0
+# unless the scenario holds the kinematic airspeed: mavlink_bridge/codec.py)
+ACT_FIELDS = ("aileron", "elevator", "throttle", "rudder", "phi_c_rad", "gamma_c_rad",
+              "airspeed_c_m_s")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,7 +284,8 @@ def actuator_key(hac, sor) -> tuple:
     """What an actuator message says, as the wire carries it (float32 controls, integer PWM)."""
     pwm = (sor.servo1_raw, sor.servo2_raw, sor.servo3_raw, sor.servo4_raw, sor.servo5_raw,
            sor.servo6_raw, sor.servo7_raw, sor.servo8_raw) if sor is not None else None
-    return (int(hac.time_usec), int(hac.flags), int(hac.mode), tuple(hac.controls[:6]), pwm)
+    return (int(hac.time_usec), int(hac.flags), int(hac.mode),
+            tuple(hac.controls[:len(ACT_FIELDS)]), pwm)
 
 
 _HAC_UNPACK = dialect.MAVLink_hil_actuator_controls_message.unpacker.unpack
@@ -291,7 +295,7 @@ _SOR_UNPACK = dialect.MAVLink_servo_output_raw_message.unpacker.unpack
 def wire_actuator_key(hac: tuple, sor: tuple | None) -> tuple:
     """`actuator_key` from the unpacked payloads (wire order: HIL_ACTUATOR_CONTROLS time_usec,
     flags, controls[16], mode; SERVO_OUTPUT_RAW time_usec, servo1..8, …): the same tuple."""
-    return (int(hac[0]), int(hac[1]), int(hac[18]), hac[2:8],
+    return (int(hac[0]), int(hac[1]), int(hac[18]), hac[2:2 + len(ACT_FIELDS)],
             sor[1:9] if sor is not None else None)
 
 

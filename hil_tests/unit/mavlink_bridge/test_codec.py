@@ -141,6 +141,7 @@ def test_actuator_round_trip(cap, tx):
         a.throttle = rng.uniform(0, 1)
         a.phi_c_rad = rng.uniform(-math.pi, math.pi)
         a.gamma_c_rad = rng.uniform(-math.pi / 2, math.pi / 2)
+        a.airspeed_c_m_s = rng.choice([0.0, rng.uniform(0.0, codec.AIRSPEED_MAX_M_S)])
         a.pwm_us = [rng.randint(800, 2200) for _ in range(8)]
         tx.sent.clear()
         tx.sysid = 4
@@ -151,8 +152,10 @@ def test_actuator_round_trip(cap, tx):
         assert r.sysid == 4 and r.time_usec == a.time_usec
         assert (r.lockstep, r.armed) == (a.lockstep, a.armed)
         assert r.pwm_us == a.pwm_us
-        for name in ("aileron", "elevator", "throttle", "rudder", "phi_c_rad", "gamma_c_rad"):
+        for name in ("aileron", "elevator", "throttle", "rudder", "phi_c_rad", "gamma_c_rad",
+                     "airspeed_c_m_s"):
             assert getattr(r, name) == f32(getattr(a, name))
+        assert got[1][0].controls[6] == f32(a.airspeed_c_m_s)  # the contract's channel
         assert got[1][0].flags & 1 == a.lockstep
 
 
@@ -222,6 +225,11 @@ def test_decode_into_refuses_bad_values():
     assert codec.decode_into(hac, ActuatorCommand()) == "non_finite"
     sor.servo3_raw = 2300
     assert codec.decode_into(sor, ActuatorCommand()) == "out_of_range"
+    for v, why in ((-1.0, "out_of_range"), (codec.AIRSPEED_MAX_M_S * 1.01, "out_of_range"),
+                   (float("nan"), "non_finite")):  # the kinematic airspeed command, controls[6]
+        sor, hac = codec.encode_actuator(a)
+        hac.controls[6] = v
+        assert codec.decode_into(hac, ActuatorCommand()) == why
     s = VehicleState(1)
     lp, hs = codec.encode_state(s)
     lp.x = float("nan")

@@ -75,3 +75,33 @@ def test_nan_and_out_of_range_roll_and_path_commands_are_counted_and_the_flight_
     assert b.fault is None and np.isfinite(b.truth).all()
     b.reset()
     assert b.time_usec == 0 and b.guard.rejected.sum() == 0
+
+
+def _airspeeds(tau_s: float, v_c: float, steps: int, bad_at: int | None = None):
+    sc = load_scenario("paper-b", {"sitl.kinematic_airspeed_tau_s": tau_s})
+    b = KinematicBackend(sc)
+    cmds = [ActuatorCommand(v.sysid) for v in sc.vehicles]
+    for c in cmds:
+        c.airspeed_c_m_s = v_c
+    cmds[2].airspeed_c_m_s = 0.0  # vehicle 3 sends no airspeed command
+    for k in range(steps):
+        cmds[1].airspeed_c_m_s = math.nan if k == bad_at else v_c
+        b.step(2000, cmds)
+    return b
+
+
+def test_without_a_time_constant_the_airspeed_command_is_ignored_as_in_model_1():
+    b = _airspeeds(0.0, 40.0, 500)
+    np.testing.assert_array_equal(b.truth[:, 5], 30.0)
+    assert b.guard.rejected.sum() == 0
+
+
+def test_the_airspeed_hold_is_the_exact_first_order_response_and_zero_means_no_command():
+    tau, t = 3.0, 1.0
+    b = _airspeeds(tau, 40.0, 500, bad_at=100)
+    want = 40.0 + (30.0 - 40.0) * math.exp(-t / tau)
+    assert b.truth[0, 5] == pytest.approx(want, rel=1e-12)
+    # one step of vehicle 2's 500 had a non-finite command: rejected, counted, V held there
+    assert b.guard.rejected[1] == 1 and b.guard.rejected[0] == 0
+    assert b.truth[1, 5] < b.truth[0, 5] and b.truth[1, 5] > 30.0
+    assert b.truth[2, 5] == 30.0  # V_c = 0: no command, V held

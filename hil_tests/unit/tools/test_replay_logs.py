@@ -48,15 +48,16 @@ def run_folder_of(cp) -> Path:
 
 
 def logged_actuators(log_path: Path, sysid: int) -> tuple[np.ndarray, np.ndarray]:
-    """(time_usec, controls[:, 6]) of the HIL_ACTUATOR_CONTROLS vehicle `sysid`'s firmware sent,
-    read from the log with pymavlink's own decoding, independently of the replay."""
+    """(time_usec, controls[:, :7]) of the HIL_ACTUATOR_CONTROLS vehicle `sysid`'s firmware sent
+    (the surfaces, throttle, φ_c, γ_c and the kinematic airspeed command), read from the log with
+    pymavlink's own decoding, independently of the replay."""
     from tools.flight.replay import SIM_COMPID, read_log
 
-    rows = [(m.time_usec, list(m.controls[:6])) for _, m in read_log(log_path).entries
+    rows = [(m.time_usec, list(m.controls[:7])) for _, m in read_log(log_path).entries
             if m.get_msgId() == 93 and m.get_srcSystem() == sysid
             and m.get_srcComponent() != SIM_COMPID]
     return (np.array([t for t, _ in rows], dtype=np.int64),
-            np.array([c for _, c in rows], dtype=np.float64).reshape(len(rows), 6))
+            np.array([c for _, c in rows], dtype=np.float64).reshape(len(rows), 7))
 
 
 def one_line_error(cp) -> str:
@@ -428,7 +429,7 @@ def test_reexecution_run_folder_holds_the_logged_and_new_outputs(flown, tmp_path
     t_log, c_log = logged_actuators(log, 1)
     with np.load(folder / "outputs.npz") as z:
         assert list(z["channels"]) == ["aileron", "elevator", "throttle", "rudder", "phi_c_rad",
-                                       "gamma_c_rad"]
+                                       "gamma_c_rad", "airspeed_c_m_s"]
         assert len(t_log) == doc["logged"] > 0
         assert np.array_equal(z["time_usec"], t_log) and np.array_equal(z["logged"], c_log)
         # No parameter changed: the re-executed series is the logged one, to the bit.

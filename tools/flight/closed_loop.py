@@ -141,7 +141,8 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     checked every DEADLINE_CHECK_TICKS ticks (cooperative: works in a Dask worker thread, where
     no signal can interrupt it).
     `airspeed_tau_s` (None: the scenario's `sitl.kinematic_airspeed_tau_s`, whose default 0 is
-    model (1), V held; 0: model (1) whatever the scenario says) gives every vehicle an airspeed hold,
+    model (1), V held; 0: model (1) whatever the scenario says) gives every vehicle an airspeed
+    hold,
     V̇ = (V_ref + ΔV_i − V)/τ, exact for ΔV_i held over the tick, with V_ref its scenario airspeed
     and ΔV_i the path-parameter coordination's airspeed correction (ControlOutput
     .airspeed_corr_m_s, 0 unless controller.path_sync = consensus). Model (1) has no speed input,

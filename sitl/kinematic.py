@@ -19,7 +19,7 @@ command is held; |φ_c| is clipped below π/2 so tan φ_c stays finite.
 The step is one compiled kernel (`kinematic_step`, numba, cached; issue 11: it was 22 % of
 `formation reproduce paper-b` as numpy calls on [N] arrays). It does the same operations in the
 same order per vehicle as the numpy version did, with the same libm functions, so a flight is
-the same bit for bit (hil_tests/unit/sitl/test_kinematic_kernel.py checks it against a scalar
+the same bit for bit (hil_tests/unit/sitl/test_kinematic_model.py checks it against a scalar
 rendering of the equations above).
 """
 from __future__ import annotations

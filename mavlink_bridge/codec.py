@@ -326,14 +326,19 @@ def decode_servo_into(msg, a: ActuatorCommand):
     return None
 
 
+def _actuator_in_range(c) -> bool:
+    """controls[0..6] (finite) within the receive bounds: surfaces, throttle, φ_c, γ_c, V_c."""
+    return (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
+            and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
+            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD
+            and 0.0 <= c[6] <= AIRSPEED_MAX_M_S)
+
+
 def decode_actuator_into(msg, a: ActuatorCommand):
     c = msg.controls
     if not _all_finite(c[:7]):
         return DROP_NON_FINITE
-    if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
-            and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
-            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD
-            and 0.0 <= c[6] <= AIRSPEED_MAX_M_S):
+    if not _actuator_in_range(c):
         return DROP_OUT_OF_RANGE
     a.sysid = msg.get_srcSystem()
     a.time_usec = msg.time_usec
@@ -473,10 +478,7 @@ def decode_actuator_t(t, sysid: int, a: ActuatorCommand):
     c = t[2:9]
     if not _isfinite(sum(c)):
         return DROP_NON_FINITE
-    if not (abs(c[0]) <= SURFACE_LIMIT and abs(c[1]) <= SURFACE_LIMIT
-            and THROTTLE_MIN <= c[2] <= THROTTLE_MAX and abs(c[3]) <= SURFACE_LIMIT
-            and abs(c[4]) <= PHI_C_LIMIT_RAD and abs(c[5]) <= GAMMA_C_LIMIT_RAD
-            and 0.0 <= c[6] <= AIRSPEED_MAX_M_S):
+    if not _actuator_in_range(c):
         return DROP_OUT_OF_RANGE
     a.sysid = sysid
     a.time_usec = t[0]

@@ -52,7 +52,6 @@ class KinematicBackend(Backend):
         self._truth_list = self.truth.tolist()
         self._kappa = float(scenario.controller.kappa_1_s)
         self._airspeed_tau_s = float(scenario.sitl.kinematic_airspeed_tau_s)
-        self._airspeed_gain = (0, 0.0)  # (dt_us, 1 − e^{−dt/τ}) of the last step length
         self.reset()
 
     def reset(self) -> None:
@@ -92,9 +91,7 @@ class KinematicBackend(Backend):
                 each(i)
 
     def _hold_airspeed(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
-        if self._airspeed_gain[0] != dt_us:
-            self._airspeed_gain = (dt_us, 1.0 - math.exp(-dt_us * 1e-6 / self._airspeed_tau_s))
-        gain = self._airspeed_gain[1]
+        gain = 1.0 - math.exp(-dt_us * 1e-6 / self._airspeed_tau_s)
         st = self.fleet.state
         for i in range(self.n):
             v_c = commands[i].airspeed_c_m_s

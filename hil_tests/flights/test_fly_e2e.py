@@ -193,15 +193,28 @@ def test_report_remakes_the_folder(flight, tmp_path) -> None:
     assert "copy:proposed: formation shape error" in text
 
 
-def _start_flight(procs, run: Path, watch_sysid: int):
-    """A 120 s `formation fly` into `run`, once it is under way: the firmware of `watch_sysid` is
-    answering the simulator (its simulator-side tlog has grown past 50 kB)."""
-    fly = procs.start(formation_cmd("fly", "--duration", "120", "--run-dir", str(run),
-                                    "--no-progress"), name="fly")
+def _start_flight(procs, run: Path, watch_sysid: int, duration_s: float = 120.0):
+    """A `formation fly` of `duration_s` into `run`, once it is under way: the firmware of
+    `watch_sysid` is answering the simulator (its simulator-side tlog has grown past 50 kB)."""
+    fly = procs.start(formation_cmd("fly", "--duration", f"{duration_s:g}", "--run-dir",
+                                    str(run), "--no-progress"), name="fly")
     tlog = run / f"sim-vehicle{watch_sysid}.tlog"
     wait_for(lambda: tlog.exists() and tlog.stat().st_size > 50_000, 120,
              what="the flight to start")
     return fly
+
+
+def _pids_of(run: Path, wanted) -> list[int]:
+    """The live processes of the flight in `run` whose argv (a list of bytes) `wanted` accepts."""
+    out = []
+    for pid in pids_mentioning(str(run)):
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if wanted(cmd):
+            out.append(pid)
+    return out
 
 
 def _assert_nothing_left_running(run: Path) -> None:
@@ -238,18 +251,10 @@ def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) ->
     run = tmp_path / "crashed"
     fly = _start_flight(procs, run, watch_sysid=2)
 
-    def firmware2() -> list[int]:
-        out = []
-        for pid in pids_mentioning(str(run)):
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"firmware" in cmd and b"--sysid" in cmd and cmd[cmd.index(b"--sysid") + 1] == b"2":
-                out.append(pid)
-        return out
+    def firmware2(cmd) -> bool:
+        return b"firmware" in cmd and b"--sysid" in cmd and cmd[cmd.index(b"--sysid") + 1] == b"2"
 
-    victim = wait_for(firmware2, 10, what="firmware 2's process")[0]
+    victim = wait_for(lambda: _pids_of(run, firmware2), 10, what="firmware 2's process")[0]
     os.kill(victim, signal.SIGKILL)
     rc = fly.wait(90)
     assert rc == 1, fly.stderr()
@@ -268,24 +273,9 @@ def test_a_simulator_stalled_past_the_firmwares_idle_exit_loses_no_vehicle(procs
     simulator as long as it runs (PX4's lockstep SITL does the same), so the flight completes
     with every tick answered and no vehicle timed out."""
     run = tmp_path / "stalled"
-    fly = procs.start(formation_cmd("fly", "--duration", "8", "--run-dir", str(run),
-                                    "--no-progress"), name="fly")
-    tlog = run / "sim-vehicle1.tlog"
-    wait_for(lambda: tlog.exists() and tlog.stat().st_size > 50_000, 120,
-             what="the flight to start")
-
-    def simulator() -> list[int]:
-        out = []
-        for pid in pids_mentioning(str(run)):
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"sim" in cmd and b"--ports-file" in cmd:
-                out.append(pid)
-        return out
-
-    sim = wait_for(simulator, 10, what="the simulator's process")[0]
+    fly = _start_flight(procs, run, watch_sysid=1, duration_s=8.0)
+    sim = wait_for(lambda: _pids_of(run, lambda cmd: b"sim" in cmd and b"--ports-file" in cmd),
+                   10, what="the simulator's process")[0]
     os.kill(sim, signal.SIGSTOP)
     try:
         time.sleep(6.5)

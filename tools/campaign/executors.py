@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import signal
-import sys
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -12,6 +10,7 @@ from typing import Any, Iterable
 
 from firmware_py.base.errors import UserError
 from tools.campaign.run import RunTask, _one_line, execute_run, failed_row
+from tools.flight.procs import SignalInterrupt, pool_worker_dies_with_parent, terminate_pool_workers
 
 DASK_CONNECT_TIMEOUT_S = 10.0  # how long to try reaching --scheduler before giving up
 # Numerical libraries must not spread one run over several threads: the runs already fill the
@@ -24,16 +23,7 @@ def _worker_init() -> None:
     """Pool worker start-up: die with the campaign. A campaign killed with SIGKILL cannot stop
     its workers, and an orphaned worker would fly on (and hold a core) for nothing; on Linux the
     kernel sends the worker SIGKILL when its parent goes (prctl PR_SET_PDEATHSIG)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-        if os.getppid() == 1:  # the parent went before prctl took effect
-            os._exit(1)
+    pool_worker_dies_with_parent()
 
 
 def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, dict]]:  # noqa: C901, PLR0915 -- process-pool driver; not split yet
@@ -123,14 +113,12 @@ def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, di
 
 def _stop_workers_on_signal(pool: ProcessPoolExecutor, exc: KeyboardInterrupt) -> None:
     """A terminal's Ctrl-C reaches the workers too (one process group): each stops its run the
-    Ctrl-C way. `kill PID` and SIGHUP (tools.flight.procs.signals_as_interrupt: "signal N")
+    Ctrl-C way. `kill PID` and SIGHUP (tools.flight.procs.signals_as_interrupt: SignalInterrupt)
     reach only this process, and the shutdown would wait for every run in flight to fly to its
     end, minutes for a SITL flight. So the workers are terminated: a run cut short has no row
     and runs again on --resume; a SITL run's processes die with their worker (PDEATHSIG)."""
-    if not str(exc).startswith("signal "):
-        return
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
-        proc.terminate()
+    if isinstance(exc, SignalInterrupt):
+        terminate_pool_workers(pool)
 
 
 def _run_dask(tasks: list[RunTask], address: str) -> Iterable[tuple[RunTask, dict]]:

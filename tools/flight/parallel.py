@@ -16,11 +16,11 @@ re-raised.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
-import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from pathlib import Path
+
+from tools.flight.procs import pool_worker_dies_with_parent, terminate_pool_workers
 
 POLL_S = 0.2  # how often the caller folds the workers' tick counts into `on_ticks`
 
@@ -32,32 +32,28 @@ def _init_worker(counters) -> None:
     _ticks = counters
     # A caller stopped by `kill PID` (SIGTERM's default action) cannot stop its workers: without
     # this they would fly on to their end for nothing.
-    from tools.flight.procs import die_with_parent
-    die_with_parent(signal.SIGKILL)
-    if os.getppid() == 1:  # the caller went before prctl took effect
-        os._exit(1)
+    pool_worker_dies_with_parent()
 
 
 def _fly_one(scenario, kind: str, slot: int, plot_dir: str | None):
-    """In a worker: the closed loop of one controller, then its own figures."""
-    from tools.flight.closed_loop import run_closed_loop
-
+    """In a worker: `_fly_and_plot`, its ticks counted in the shared counter `slot`."""
     def progress(n: int) -> None:
         _ticks[slot] += n
 
-    res = run_closed_loop(scenario, kind, progress=progress)
-    plots: list[Path] = []
-    if plot_dir is not None:
-        plots = _controller_plots(scenario, res, plot_dir)
-    return res, plots
+    return _fly_and_plot(scenario, kind, plot_dir, progress)
 
 
-def _controller_plots(scenario, res, plot_dir) -> list[Path]:
+def _fly_and_plot(scenario, kind: str, plot_dir, progress) -> tuple:
+    """The closed loop of one controller, then (with `plot_dir`) its own figures."""
     from firmware_py.core.paths import make_path
     from tools.analysis.plots import controller_plots
+    from tools.flight.closed_loop import run_closed_loop
 
+    res = run_closed_loop(scenario, kind, progress=progress)
+    if plot_dir is None:
+        return res, []
     path = make_path(scenario.leader.path, scenario.leader.params)
-    return controller_plots(res, path, Path(plot_dir), scenario=scenario)
+    return res, controller_plots(res, path, Path(plot_dir), scenario=scenario)
 
 
 def fly_controllers(scenario, kinds: Sequence[str], *, workers: int,
@@ -94,21 +90,16 @@ def fly_controllers(scenario, kinds: Sequence[str], *, workers: int,
             plots += written
         return results, plots
     except BaseException:
-        procs = list((getattr(pool, "_processes", None) or {}).values())
+        terminate_pool_workers(pool)  # a worker still flying another controller: no need
         pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:  # a worker still flying another controller: no need to finish it
-            p.terminate()
         raise
     finally:
         pool.shutdown(wait=True)
 
 
 def _fly_here(scenario, kinds, plot_dir, on_ticks) -> tuple[dict, list[Path]]:
-    from tools.flight.closed_loop import run_closed_loop
-
     results, plots = {}, []
     for kind in kinds:
-        results[kind] = run_closed_loop(scenario, kind, progress=on_ticks)
-        if plot_dir is not None:
-            plots += _controller_plots(scenario, results[kind], plot_dir)
+        results[kind], written = _fly_and_plot(scenario, kind, plot_dir, on_ticks)
+        plots += written
     return results, plots

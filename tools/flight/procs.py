@@ -43,6 +43,23 @@ def die_with_parent(signum: int = signal.SIGTERM) -> None:
         pass
 
 
+def pool_worker_dies_with_parent() -> None:
+    """A process-pool worker's initializer: SIGKILL when the parent goes (an orphaned worker
+    would run its task on for nothing, holding a core), and exit at once if the parent went
+    before prctl took effect."""
+    die_with_parent(signal.SIGKILL)
+    if os.getppid() == 1:
+        os._exit(1)
+
+
+def terminate_pool_workers(pool) -> None:
+    """SIGTERM every worker process of a ProcessPoolExecutor, so that its shutdown does not wait
+    for the tasks in flight. It reaches the pool's private `_processes` (behind a getattr: a
+    Python that renames it gets the plain, waiting shutdown)."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.terminate()
+
+
 def _child_preexec() -> None:
     """Runs in the child between fork and exec: die with SIGTERM when the supervisor dies, and
     take SIGINT again. A command started in the background by a shell script inherits SIGINT
@@ -276,6 +293,11 @@ def _signals_deferred() -> Iterator[None]:
                 signal.signal(sig, old)
 
 
+class SignalInterrupt(KeyboardInterrupt):
+    """The KeyboardInterrupt of a SIGTERM or SIGHUP (`signals_as_interrupt`): unlike a terminal's
+    Ctrl-C, it reached this process only, not its process group."""
+
+
 @contextlib.contextmanager
 def signals_as_interrupt() -> Iterator[None]:
     """Within the block, SIGTERM (and SIGHUP) raise KeyboardInterrupt like Ctrl-C does.
@@ -283,7 +305,7 @@ def signals_as_interrupt() -> Iterator[None]:
     So `kill PID` of `formation fly` goes through the same path as Ctrl-C: children stopped, run
     folder marked incomplete. Outside the main thread this does nothing."""
     def handler(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise SignalInterrupt(f"signal {signum}")
 
     previous = {}
     try:

@@ -14,12 +14,16 @@ one 2 ms tick by default) and sample k is a pure function of (noise_seed, k), wh
 or the rate of the calls (a 1 kHz physics loop and a 500 Hz loop see the same noise). Samples are
 drawn in blocks of `block_samples` into a buffer allocated once, from a generator seeded by
 (noise_seed, block index), so a call allocates nothing except, once per block, the generator.
+The per-call arithmetic is one compiled kernel, `wind_into`: a few µs less per tick than the
+numpy calls it replaced, the same operations in the same order (libm's sin, which numpy's
+float64 sin is on this project's machines: docs/decisions.md).
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from numba import njit
 
 from firmware_py.base.constants import TICK_US
 
@@ -60,8 +64,6 @@ class Disturbance:
         # Preallocated: one block of unit normal samples and the deterministic part.
         self._block = np.empty((self.block_samples, self.n_vehicles, 3))
         self._block_index = -1
-        self._det = np.empty(3)
-        self._arg = np.empty(3)
 
     def reset(self) -> None:
         self._block_index = -1
@@ -74,11 +76,9 @@ class Disturbance:
 
     def deterministic_into(self, time_usec: int, out3: np.ndarray) -> np.ndarray:
         """The noise-free part of (64) at `time_usec` into out3[3]."""
-        t_s = time_usec * 1e-6
-        np.multiply(self.omega_rad_s, t_s, out=self._arg)
-        self._arg += self.phase_rad
-        np.sin(self._arg, out=out3)
-        out3 *= self.amplitude_m_s
+        for c in range(3):
+            out3[c] = gust(self.omega_rad_s, self.phase_rad, self.amplitude_m_s,
+                           time_usec * 1e-6, c)
         return out3
 
     def eval_into(self, time_usec: int, out: np.ndarray) -> np.ndarray:
@@ -88,11 +88,26 @@ class Disturbance:
             return out
         if time_usec < 0:
             raise ValueError(f"time_usec must be >= 0, got {time_usec}")
-        self.deterministic_into(time_usec, self._det)
         k = int(time_usec) // self.sample_us
         b, j = divmod(k, self.block_samples)
         if b != self._block_index:
             self._load_block(b)
-        np.multiply(self._block[j], self.noise_std_m_s, out=out)
-        out += self._det
+        wind_into(out, self._block[j], self.noise_std_m_s, self.omega_rad_s, self.phase_rad,
+                  self.amplitude_m_s, time_usec * 1e-6)
         return out
+
+
+@njit(cache=True)
+def wind_into(out, noise, noise_std, omega, phase, amplitude, t_s):
+    """(64) into out[N, 3]: amplitude·sin(ω t + phase) + noise·σ per vehicle and axis, with
+    noise[N, 3] this sample's unit normals (cos is sin with the phase π/2)."""
+    for c in range(3):
+        det = gust(omega, phase, amplitude, t_s, c)
+        for i in range(out.shape[0]):
+            out[i, c] = noise[i, c] * noise_std[c] + det
+
+
+@njit(cache=True)
+def gust(omega, phase, amplitude, t_s, c):
+    """The deterministic part of (64) on axis c at t_s: amplitude·sin(ω t + phase)."""
+    return math.sin(omega[c] * t_s + phase[c]) * amplitude[c]

@@ -17,8 +17,9 @@ import sys
 import numpy as np
 import pytest
 
+from firmware_py.core.formation import FormationController
 from firmware_py.scenario import load_scenario
-from tools.flight.closed_loop import run_closed_loop
+from tools.flight.closed_loop import _tick_ok, run_closed_loop
 
 SHORT = {"scenario.duration_s": 4.0, "scenario.transient_s": 2.0, "esn.reservoir": 100}
 MARGIN = 1.5
@@ -213,3 +214,66 @@ def test_a_non_finite_command_is_caught_by_the_loop_with_vehicle_time_and_quanti
     assert res.divergence_reason == "non-finite command"
     assert res.n_ticks_run == 100
     assert res.metrics["1"]["x"]["iae"] > 0.0  # the ticks flown are kept, and marked diverged
+
+
+class _ThroughMethods(FormationController):
+    """A FormationController whose own update and publish_into run: the loop's Python path."""
+
+    def update(self, *args, **kwargs):
+        return super().update(*args, **kwargs)
+
+    def publish_into(self, nbr_row):
+        super().publish_into(nbr_row)
+
+
+def _same_flight(a, b):
+    assert json.dumps(a.summary() | {"wall_s": 0}) == json.dumps(b.summary() | {"wall_s": 0})
+    assert json.dumps(a.metrics) == json.dumps(b.metrics)  # NaN-safe, bit for bit via repr
+    assert a.series.keys() == b.series.keys()
+    for name in a.series:
+        np.testing.assert_array_equal(a.series[name], b.series[name], err_msg=name)
+
+
+@pytest.mark.parametrize("name,over,f32,blowup", [
+    ("paper-b", {**SHORT, "scenario.duration_s": 3.0}, False, None),
+    # topology switches and the reconfiguration
+    ("paper-a", {"scenario.duration_s": 9.0, "esn.reservoir": 100}, True, None),
+    # coordination with the airspeed hold, the wire's rounding, the bounded policy
+    ("paper-b", {**SHORT, "controller.path_sync": "consensus",
+                 "sitl.kinematic_airspeed_tau_s": 3.0, "esn.policy": "bounded",
+                 "esn.drift": "backstepping"}, True, None),
+    # the literal law's divergence on its first ticks
+    ("paper-b", {**SHORT, "scenario.duration_s": 0.2, "esn.mode": "literal"}, False, None),
+    # the loop's own check: an error beyond blowup_m ends the run
+    ("paper-b", {**SHORT, "scenario.duration_s": 0.5}, False, 10.2),
+])
+@pytest.mark.parametrize("kind", ["proposed", "backstepping", "dob"])
+def test_the_compiled_tick_flies_the_python_loops_flight_bit_for_bit(name, over, f32, blowup,
+                                                                      kind):
+    """run_closed_loop runs the controllers' tick as one kernel (_laws_tick) when they are plain
+    FormationControllers, and through their methods otherwise: the same flight either way."""
+    sc = load_scenario(name, over)
+    kw = {"record_every": 1, "wire_float32": f32}
+    if blowup is not None:
+        kw["blowup_m"] = blowup
+    compiled = run_closed_loop(sc, kind, **kw)
+    python = run_closed_loop(sc, kind, controller_factory=_ThroughMethods, **kw)
+    _same_flight(compiled, python)
+    if blowup is not None:
+        assert compiled.diverged and "beyond" in compiled.divergence_reason
+
+
+def test_the_compiled_tick_check_catches_a_non_finite_command_or_error():
+    e = np.zeros((3, 3))
+    cmd = np.zeros(3)
+    assert _tick_ok(cmd, cmd, e, 1.0)
+    for bad in (float("nan"), float("inf")):
+        c = cmd.copy()
+        c[2] = bad
+        assert not _tick_ok(c, cmd, e, 1.0) and not _tick_ok(cmd, c, e, 1.0)
+        b = e.copy()
+        b[1, 2] = bad
+        assert not _tick_ok(cmd, cmd, b, 1.0)
+    b = e.copy()
+    b[0, 0] = -1.5
+    assert not _tick_ok(cmd, cmd, b, 1.0) and _tick_ok(cmd, cmd, b, 1.5)

@@ -8,13 +8,15 @@ On the formation tracking error e_i = p_i − Δp_i − p0(θ_i), for each UAV a
 A run shorter than the transient has no steady-state samples: those two are then NaN.
 
 `TrackingMetrics` accumulates on every tick with no per-tick allocation; the closed loop feeds it
-every tick even though it stores its time series decimated.
+every tick even though it stores its time series decimated. Its sums are one compiled kernel,
+`accumulate_tick`, which the in-process closed loop's compiled tick also calls.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from numba import njit
 
 AXES = ("x", "y", "z")
 METRIC_NAMES = ("iae", "max_fluctuation", "offset")
@@ -33,7 +35,6 @@ class TrackingMetrics:
         self.sum_e = np.zeros((self.n, 3))
         self.n_steady = 0
         self.n_ticks = 0
-        self._abs = np.zeros((self.n, 3))
 
     def reset(self) -> None:
         self.iae[...] = 0.0
@@ -44,14 +45,10 @@ class TrackingMetrics:
 
     def update(self, t_s: float, e: np.ndarray, dt_s: float) -> None:
         """Add one tick: e[N, 3] at time t_s, held for dt_s."""
-        np.abs(e, out=self._abs)
-        self._abs *= dt_s
-        self.iae += self._abs
+        steady = t_s >= self.transient_s
+        accumulate_tick(self.iae, self.max_abs, self.sum_e, e, dt_s, steady)
         self.n_ticks += 1
-        if t_s >= self.transient_s:
-            np.abs(e, out=self._abs)
-            np.maximum(self.max_abs, self._abs, out=self.max_abs)
-            self.sum_e += e
+        if steady:
             self.n_steady += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -73,6 +70,22 @@ class TrackingMetrics:
                 axis: {m: float(arr[m][i, k]) for m in METRIC_NAMES} for k, axis in enumerate(AXES)
             }
         return out
+
+
+@njit(cache=True)
+def accumulate_tick(iae, max_abs, sum_e, e, dt_s, steady):
+    """One tick of the module docstring's sums on e[N, 3]: iae += |e|·dt; from the transient on
+    (`steady`) also max_abs = max(max_abs, |e|) (NaN kept, as np.maximum keeps it) and
+    sum_e += e."""
+    for i in range(e.shape[0]):
+        for k in range(3):
+            a = abs(e[i, k])
+            iae[i, k] += a * dt_s
+            if steady:
+                m = max_abs[i, k]
+                if a > m or a != a:  # np.maximum: the larger, or the NaN
+                    max_abs[i, k] = a
+                sum_e[i, k] += e[i, k]
 
 
 def metrics_from_series(t_s: np.ndarray, e: np.ndarray, dt_s: float, transient_s: float,

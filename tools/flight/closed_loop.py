@@ -23,9 +23,22 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from numba import njit
 
 from firmware_py.base.errors import UserError
-from firmware_py.core.formation import ControlOutput, FormationController
+from firmware_py.core.blocks import (
+    FM_PUB,
+    I_SYNC_ACTIVE,
+    I_SYNC_ON,
+    O_AIRSPEED_CORR,
+    O_DIVERGED,
+    O_E,
+    O_GAMMA_C,
+    O_PHI_C,
+    O_THETA,
+    guard_cache,
+)
+from firmware_py.core.formation import ControlOutput, FormationController, formation_step
 from firmware_py.core.graph import SwitchingGraph
 from sitl.disturbance import Disturbance
 from sitl.kinematic import KinematicFleet
@@ -120,6 +133,91 @@ def _first_nonfinite_state(row: np.ndarray) -> str | None:
     return None
 
 
+@njit(cache=True)
+def _laws_tick(Fs, IBs, EFs, EIs, Os, t_us, own_in, nbr_in, nbr_valid, adjacency, th_in,
+               sync_on, no_theta, adj_row, nbr_next, th_next, phi_c, gamma_c, v_ref, v_cmd,
+               e_now, rejected, blowup_m):
+    """Steps 2–3 of the module docstring for every vehicle, compiled, and the tick's divergence
+    check: the loop over the controllers that `run_closed_loop` otherwise writes out in Python,
+    with each controller's `FormationController.update` (its `formation_step` on its own blocks)
+    and `publish_into` inlined. The same operations in the same order, so the same bits.
+    Returns the index of the first vehicle whose controller reported a divergence (its outputs
+    and the later vehicles' left as they are, as the Python loop breaks there); else -2 when a
+    command is non-finite or an error is beyond `blowup_m` or non-finite (the caller names
+    which); else -1."""
+    n = own_in.shape[0]
+    for i in range(n):
+        for j in range(n):  # np.multiply(adjacency[i], nbr_valid): the bool taken as 1.0 / 0.0
+            adj_row[j] = adjacency[i, j] * (1.0 if nbr_valid[j] else 0.0)
+        adj_row[i] = 0.0
+        IB = IBs[i]
+        O = Os[i]
+        if sync_on[i]:
+            IB[I_SYNC_ACTIVE] = IB[I_SYNC_ON]
+            status = formation_step(Fs[i], IB, EFs[i], EIs[i], O, t_us, own_in[i], nbr_in,
+                                    nbr_valid, adj_row, th_in)
+        else:
+            IB[I_SYNC_ACTIVE] = 0
+            status = formation_step(Fs[i], IB, EFs[i], EIs[i], O, t_us, own_in[i], nbr_in,
+                                    nbr_valid, adj_row, no_theta)
+        if O[O_DIVERGED] != 0.0:
+            return i
+        if status != 0:
+            rejected[i] += 1
+        F = Fs[i]
+        for q in range(4):
+            for c in range(3):
+                nbr_next[i, q, c] = F[FM_PUB + 3 * q + c]
+        th_next[i] = O[O_THETA]
+        phi_c[i] = O[O_PHI_C]
+        gamma_c[i] = O[O_GAMMA_C]
+        v_cmd[i] = v_ref[i] + O[O_AIRSPEED_CORR]
+        for c in range(3):
+            e_now[i, c] = O[O_E + c]
+    return -1 if _tick_ok(phi_c, gamma_c, e_now, blowup_m) else -2
+
+
+@njit(cache=True)
+def _tick_ok(phi_c, gamma_c, e_now, blowup_m):
+    """The tick's divergence check: every command finite and every |error| ≤ blowup_m (NaN
+    fails `<=`, so this also catches a non-finite error)."""
+    for i in range(e_now.shape[0]):
+        if not (math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i])):
+            return False
+        for c in range(3):
+            if not abs(e_now[i, c]) <= blowup_m:
+                return False
+    return True
+
+
+# _laws_tick has formation_step, a kernel of another file, compiled into it
+guard_cache(__file__, _laws_tick, _tick_ok)
+
+
+def _name_divergence(n, phi_c, gamma_c, e_now, blowup_m, t_us):
+    """The rare path of the tick's divergence check: (vehicle, quantity, reason, time) of the
+    first vehicle with a non-finite command, or a non-finite error or one beyond blowup_m;
+    None if there is none."""
+    for i in range(n):
+        if not (math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i])):
+            return (i, "phi_c_rad" if not math.isfinite(phi_c[i]) else "gamma_c_rad",
+                    "non-finite command", t_us)
+        if not np.isfinite(e_now[i]).all():
+            return (i, "e_m", "non-finite tracking error", t_us)
+        if np.abs(e_now[i]).max() > blowup_m:
+            return (i, "e_m", f"tracking error beyond {blowup_m:g} m", t_us)
+    return None  # only a NaN blowup_m fails every `<=` with nothing to name
+
+
+def _compiled_laws(ctrls) -> bool:
+    """Whether the controllers' tick can run as `_laws_tick`: every one a FormationController
+    whose update and publish_into are the class's own. A test's recording subclass or wrapper
+    keeps the Python loop, which calls its methods."""
+    return all(isinstance(c, FormationController)
+               and type(c).update is FormationController.update
+               and type(c).publish_into is FormationController.publish_into for c in ctrls)
+
+
 def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | None = None,  # noqa: C901, PLR0915 -- the closed-loop simulation; not split yet
                     record_every: int = 10, blowup_m: float = BLOWUP_M,
                     progress_every: int = 500, controller_factory=None,
@@ -202,12 +300,18 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
         v_gain = 1.0 - math.exp(-dt_s / airspeed_tau_s)
     wind = np.zeros((n, 3))
     e_now = np.zeros((n, 3))
-    e_abs = np.zeros((n, 3))
-    cmd_abs = np.zeros(n)
     n_rec = n_ticks // record_every + 1
     rec = {name: np.full((n_rec, n, *shape), np.nan) for name, shape in SERIES.items()}
     t_rec = np.full(n_rec, np.nan)
     rejected = [0] * n
+    compiled = _compiled_laws(ctrls)
+    if compiled:  # the blocks of every controller, and what _laws_tick fills
+        blocks = (tuple(c.F for c in ctrls), tuple(c.IB for c in ctrls),
+                  tuple(c._EF for c in ctrls), tuple(c._EI for c in ctrls),
+                  tuple(o.O for o in outs))
+        sync_flags = np.array(sync_on, dtype=bool)
+        no_theta = np.zeros(n)
+        rejected_arr = np.zeros(n, dtype=np.int64)
 
     k_rec = 0
     since_progress = 0
@@ -237,7 +341,18 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
         else:
             own_in, nbr_in, th_in = state, nbr_prev, th_prev
         bad = None
-        for i in range(n):
+        if compiled:
+            i_bad = _laws_tick(*blocks, t_us, own_in, nbr_in, nbr_valid, adjacency, th_in,
+                               sync_flags, no_theta, adj_row, nbr_next, th_next, phi_c, gamma_c,
+                               v_ref, v_cmd, e_now, rejected_arr, blowup_m)
+            if i_bad >= 0:
+                o = outs[i_bad]
+                at = o.diverged_at_usec
+                bad = (i_bad, o.first_nonfinite or "controller", "controller reported divergence",
+                       at if at is not None and at >= 0 else t_us)
+            elif i_bad == -2:
+                bad = _name_divergence(n, phi_c, gamma_c, e_now, blowup_m, t_us)
+        for i in range(0 if compiled else n):  # the same step, through each controller's methods
             np.multiply(adjacency[i], nbr_valid, out=adj_row)
             adj_row[i] = 0.0
             if sync_on[i]:
@@ -259,25 +374,8 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
             gamma_c[i] = o.gamma_c_rad
             v_cmd[i] = v_ref[i] + o.airspeed_corr_m_s
             e_now[i] = o.e_m
-        if bad is None:
-            # One reduction per tick; NaN fails `<=`, so this also catches non-finite values.
-            np.abs(e_now, out=e_abs)
-            np.abs(phi_c, out=cmd_abs)
-            ok = e_abs.max() <= blowup_m and math.isfinite(cmd_abs.max())
-            np.abs(gamma_c, out=cmd_abs)
-            ok = ok and math.isfinite(cmd_abs.max())
-            if not ok:  # rare path: name the vehicle and the quantity
-                for i in range(n):
-                    if not (math.isfinite(phi_c[i]) and math.isfinite(gamma_c[i])):
-                        bad = (i, "phi_c_rad" if not math.isfinite(phi_c[i]) else "gamma_c_rad",
-                               "non-finite command", t_us)
-                        break
-                    if not np.isfinite(e_now[i]).all():
-                        bad = (i, "e_m", "non-finite tracking error", t_us)
-                        break
-                    if np.abs(e_now[i]).max() > blowup_m:
-                        bad = (i, "e_m", f"tracking error beyond {blowup_m:g} m", t_us)
-                        break
+        if bad is None and not compiled and not _tick_ok(phi_c, gamma_c, e_now, blowup_m):
+            bad = _name_divergence(n, phi_c, gamma_c, e_now, blowup_m, t_us)
         if bad is not None:
             i, qty, reason, at_us = bad
             res.diverged = True
@@ -345,6 +443,8 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     res.n_ticks_run = k if res.diverged else n_ticks
     res.wall_s = time.perf_counter() - wall0
     res.metrics = metrics.as_dict(sysids)
+    if compiled:
+        rejected = [int(r) for r in rejected_arr]
     res.rejected_inputs = [int(getattr(c, "rejected_inputs", r)) for c, r in zip(ctrls, rejected)]
     res.refused_switches = int(getattr(graph, "refused_switches", 0))
     res.t_s = t_rec[:k_rec].copy()

@@ -76,7 +76,8 @@ def _assert_long_timed_out_short_ok(rows: dict[float, dict], limit_s: float) -> 
 
 
 def test_closed_loop_deadline_stops_the_run_part_way():
-    sc = load_scenario("paper-b", {**SMALL, "scenario.duration_s": 20.0})
+    # 600 s: far more than the loop flies in 0.5 s (the compiled tick flies 20 s in less)
+    sc = load_scenario("paper-b", {**SMALL, "scenario.duration_s": 600.0})
     limit_s = 0.5
     # the compiled core's one-time start in this process (numba import, LLVM: ~0.45 s, see
     # docs/controller.md) is paid before the clock starts: the test is about the loop's checks
@@ -88,13 +89,13 @@ def test_closed_loop_deadline_stops_the_run_part_way():
     waited_s = time.monotonic() - t0
     exc = info.value
     assert isinstance(exc, TimeoutError)
-    assert exc.sim_s_planned == pytest.approx(20.0)
+    assert exc.sim_s_planned == pytest.approx(600.0)
     # Stopped at a check (every DEADLINE_CHECK_TICKS ticks) past the start and before the end.
     tick_s = sc.scenario.tick_us * 1e-6
     n_checks = exc.sim_s_run / (DEADLINE_CHECK_TICKS * tick_s)
-    assert 0 < exc.sim_s_run < 20.0 and math.isclose(n_checks, round(n_checks))
+    assert 0 < exc.sim_s_run < 600.0 and math.isclose(n_checks, round(n_checks))
     assert waited_s >= limit_s
-    assert "of 20 s simulated" in str(exc)
+    assert "of 600 s simulated" in str(exc)
 
 
 def test_a_deadline_not_reached_changes_nothing():
@@ -231,8 +232,9 @@ def _assert_timed_out_flight(run: Path, limit_s: float) -> None:
 def test_fly_timeout_stops_the_flight_and_every_process(tmp_path):
     run = tmp_path / "run"
     # Long enough for the four processes to start and fly a few ticks on a loaded 2-core
-    # machine (at load 5, 3 s was sometimes all start-up: no tick, an empty truth.npz).
-    limit_s = 6.0
+    # machine (at load 5, 3 s was sometimes all start-up: no tick, an empty truth.npz; at load
+    # 7, on 2026-12-17, so was 6 s).
+    limit_s = 12.0
     cp = run_formation(["fly", "paper-b", "--duration", str(LONG_S), "--timeout", str(limit_s),
                         "--set", "esn.reservoir=20", "--set", "esn.density=0.2",
                         "--run-dir", str(run), "--no-progress"], timeout_s=150)

@@ -602,6 +602,17 @@ def scenario_from_dict(doc: Mapping[str, Any], where: str = "<dict>",
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 
+def learning_law(esn) -> str:
+    """What the proposed controller's learning is, in words, from its `esn` section: the paper's
+    law or this project's bounded-policy variant with its switches (issue 13: `formation fly`
+    and `reproduce` name it, so no one takes the one for the other)."""
+    if esn.policy == "quadratic":
+        return f"the paper's law ((32), quadratic policy, {esn.mode} mode)"
+    return (f"the bounded-policy variant (esn.policy = bounded, drift {esn.drift}, weighting "
+            f"{esn.weighting}, bound_frac {esn.bound_frac:g}; not the paper's law: "
+            "docs/controller.md \"The bounded policy\")")
+
+
 def resolve_scenario_path(name_or_path: str) -> Path:
     """`paper-b` → scenarios/paper-b.toml; anything with a suffix or a slash is a path."""
     p = Path(name_or_path)

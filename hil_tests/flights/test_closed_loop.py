@@ -139,6 +139,13 @@ def test_reproduce_writes_the_run_folder_and_reports_a_divergence(tmp_path):
     assert "fig12_comparison.png" in pngs and "fig07_trajectories_backstepping.png" in pngs
     assert "shape_error_backstepping.png" in pngs
     assert (run / "table.txt").read_text().startswith("Table III")
+    # issue 13: what the proposed controller's learning is, where the figures are
+    law = doc["_runs"]["proposed"]["learning_law"]
+    assert law == "the paper's law ((32), quadratic policy, literal mode)"
+    proposed_line = next(ln for ln in (run / "table.txt").read_text().splitlines()
+                         if ln.startswith("proposed: "))
+    assert f"; learning: {law}" in proposed_line
+    assert "learning_law" not in doc["_runs"]["backstepping"]
 
 
 def test_learned_virtual_control_feedforward_vanishes_when_r_tau_e_block_equals_r_d():

@@ -1,11 +1,12 @@
 """Issue 12's first target, through the full stack: the default `formation fly` (jsbsim-b, the
-proposed law with the path-parameter coordination, three firmware processes and the JSBSim
-simulator in lockstep, 120 s) holds the formation's shape error after the transient within 2 m,
-and reports it beside Table III (metrics.json `_shape`, table.txt).
+proposed controller with the path-parameter coordination, three firmware processes and the
+JSBSim simulator in lockstep, 120 s) holds the formation's shape error after the transient within
+2 m, and reports it beside Table III (metrics.json `_shape`, table.txt).
 
-Measured 2026-12-17: 1.11 m. With the J3Cub's airspeed integral at 0.06, as until that day, the
-same flight gave 2.04 m and this test fails (docs/controller.md, "The airspeed hold's
-integral"). The proposed law's closed loop on jsbsim-b is chaotic (a 1 mm change moves its
+Measured 2026-12-17: 1.11 m under the paper's law; 1.108 m under the bounded-policy variant,
+jsbsim-b's learning since that day (issue 13). With the J3Cub's airspeed integral at 0.06, as
+until that day, the paper's law gave 2.04 m and this test failed (docs/controller.md, "The
+airspeed hold's integral"). The closed loop on jsbsim-b is chaotic (a 1 mm change moves its
 maxima by up to 8 %), but lockstep makes this one flight the same every time.
 """
 from __future__ import annotations

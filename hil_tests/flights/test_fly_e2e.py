@@ -43,6 +43,10 @@ def test_short_flight_leaves_a_complete_run_folder(flight) -> None:
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "complete" and status["reason"] is None
     assert status["scenario"] == "jsbsim-b" and status["pacing"] == "lockstep"
+    # issue 13: the default flight flies the bounded-policy variant and says so, in the console
+    # and in status.json, so no one takes it for the paper's law
+    assert status["learning_law"].startswith("the bounded-policy variant (esn.policy = bounded")
+    assert f"  learning: {status['learning_law']}\n" in cp.stdout
     # the flight's speed where users look: status.json, table.txt and the console
     sim = json.loads((run / "sim-summary.json").read_text())
     rtf = status["real_time_factor"]

@@ -419,10 +419,12 @@ TABLE3_RUNS = (
     ("paper-a", "paper-a", {}, False, False),
     ("paper-b-6s", "paper-b", {"scenario.duration_s": 6.0, "scenario.transient_s": 3.0}, False,
      False),
-    # jsbsim-b's numbers under the paper's law (its path_sync is this project's addition, which the
-    # reference core of a4faddf does not have: compared like with like)
+    # jsbsim-b's numbers under the paper's law (its path_sync and its bounded-policy learning are
+    # this project's additions, which the reference core of a4faddf does not have: compared like
+    # with like)
     ("jsbsim-b-10s-f32", "jsbsim-b", {"scenario.duration_s": 10.0, "scenario.transient_s": 5.0,
-                                      "controller.path_sync": "none"}, True, False),
+                                      "controller.path_sync": "none", "esn.policy": "quadratic",
+                                      "esn.drift": "none"}, True, False),
     ("paper-b", "paper-b", {}, False, True),
 )
 TABLE3_FILE = FIXTURE_DIR / "table3.json"

@@ -70,6 +70,8 @@ def run(args) -> int:
                        runs_root=args.out, timeout_s=timeout_s)
     print(f"formation fly: {res.scenario_name} · {res.controller}: {res.status}"
           + (f" ({res.reason})" if res.reason else ""))
+    if res.learning_law:
+        print(f"  learning: {res.learning_law}")
     if res.metrics:
         for sysid, axes in res.metrics.items():
             print(f"  UAV{sysid}: IAE x/y/z " + " / ".join(_fmt(axes[a]["iae"]) for a in "xyz")

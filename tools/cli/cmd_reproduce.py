@@ -16,7 +16,13 @@ import sys
 import time
 
 from firmware_py.base.errors import UserError
-from firmware_py.scenario import CONTROLLERS, ScenarioError, load_scenario, parse_override
+from firmware_py.scenario import (
+    CONTROLLERS,
+    ScenarioError,
+    learning_law,
+    load_scenario,
+    parse_override,
+)
 
 
 def add_parser(sub) -> None:
@@ -137,6 +143,8 @@ def _metrics_doc(sc, results: dict, wall_total_s: float) -> dict:
             info["partial_metrics"] = res.metrics
         else:
             doc[kind] = res.metrics
+        if kind == "proposed":
+            info["learning_law"] = learning_law(sc.esn)
         runs[kind] = info
     doc["_runs"] = runs
     doc["_shape"] = {kind: shape_summary(sc, res.sysids, res.t_s, res.state[:, :, :3],
@@ -160,6 +168,8 @@ def _table_text(sc, kinds: list[str], results: dict, doc: dict) -> str:
     notes = []
     for kind, res in results.items():
         line = f"{kind}: {res.n_ticks_run * res.tick_us * 1e-6:g} s simulated in {res.wall_s:.1f} s"
+        if kind == "proposed":
+            line += f"; learning: {learning_law(sc.esn)}"
         if res.diverged:
             line += (f"; DIVERGED at t = {res.diverged_at_s:.3f} s (UAV{res.diverged_vehicle}, "
                      f"first non-finite: {res.first_nonfinite}, {res.divergence_reason})")

@@ -44,7 +44,7 @@ from firmware_py.base.structs import NeighbourState
 from firmware_py.core.offsets import FormationOffsets
 from firmware_py.core.paths import make_path
 from firmware_py.core.warmup import warm_up
-from firmware_py.scenario import CONTROLLERS, Scenario, load_scenario
+from firmware_py.scenario import CONTROLLERS, Scenario, learning_law, load_scenario
 from mavlink_bridge import codec, open_link, read_tlog
 from tools.analysis import plots
 from tools.analysis.acmi import COLORS, AcmiObject, export_tracks
@@ -82,6 +82,7 @@ class FlyResult:
     shape: dict | None = None
     interrupted: bool = False
     timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
+    learning_law: str | None = None  # the proposed controller's learning (None: other kinds)
 
     @property
     def ok(self) -> bool:
@@ -156,8 +157,10 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     (folder / "scenario.json").write_text(json.dumps(sc.raw, indent=2, default=str) + "\n")
     gcs_urls = [gcs] if isinstance(gcs, str) else list(gcs or [])
     pacing = "lockstep" if lockstep else "realtime"
+    law = learning_law(sc.esn) if kind == "proposed" else None
     status = {"status": "running", "reason": None, "scenario": sc.scenario.name,
-              "controller": kind, "pacing": pacing, "backend": sc.scenario.backend,
+              "controller": kind, "learning_law": law, "pacing": pacing,
+              "backend": sc.scenario.backend,
               "duration_s": sc.scenario.duration_s, "started_utc": utc_now(),
               "pid": os.getpid()}
     _write_status(folder, status)
@@ -174,7 +177,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     result = FlyResult(folder, "incomplete" if flight.reason else "complete", flight.reason,
                        sc.scenario.name, kind, interrupted=flight.interrupted,
-                       timed_out=flight.timed_out)
+                       timed_out=flight.timed_out, learning_law=law)
     status.update({"ended_utc": utc_now(), "wall_s": round(wall, 3)})
     if analyse:
         _analyse_into(result, folder, kind)

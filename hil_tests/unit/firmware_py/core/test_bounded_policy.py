@@ -16,7 +16,7 @@ import pytest
 
 from firmware_py.core.esn import CriticESN
 from firmware_py.core.formation import FormationController
-from firmware_py.scenario import ScenarioError, load_scenario
+from firmware_py.scenario import ScenarioError, learning_law, load_scenario
 from hil_tests.support.core_scenarios import paper_b, random_critic_state
 from tools.flight.closed_loop import run_closed_loop
 
@@ -122,7 +122,7 @@ def test_infinite_bounds_give_the_quadratic_policy_back():
     np.testing.assert_allclose(b.W3, q.W3, rtol=1e-9, atol=1e-15)
 
 
-def test_closed_loop_feedforward_within_bounds_and_default_is_quadratic():
+def test_closed_loop_feedforward_within_bounds_and_only_jsbsim_b_flies_the_variant():
     sc = load_scenario("paper-b", {"scenario.duration_s": 2.0, "scenario.transient_s": 1.0,
                                    "esn.reservoir": 50, "esn.density": 0.1,
                                    "esn.policy": "bounded", "esn.r_d": 2.0,
@@ -147,8 +147,14 @@ def test_closed_loop_feedforward_within_bounds_and_default_is_quadratic():
     assert np.all(np.abs(res.series["fid_ff"]) <= sc.esn.fid_max_m_s)
     assert np.abs(res.series["fid_ff"]).max() > 0.0                # f_id* learns (r_d ≠ r_τ)
     assert all(c.esn.policy == "bounded" for c in ctrls)
-    assert load_scenario("paper-b").esn.policy == "quadratic"
-    assert load_scenario("jsbsim-b").esn.policy == "quadratic"
+    # the schema's default and the reproductions are the paper's law; jsbsim-b, the default
+    # flight, flies the variant (issue 13), named as such by `formation fly`
+    for name in ("paper-a", "paper-b", "jsbsim-a"):
+        assert load_scenario(name).esn.policy == "quadratic", name
+    jb = load_scenario("jsbsim-b").esn
+    assert (jb.policy, jb.drift, jb.bound_frac) == ("bounded", "backstepping", 0.1)
+    assert learning_law(jb).startswith("the bounded-policy variant")
+    assert learning_law(load_scenario("paper-b").esn).startswith("the paper's law")
 
 
 @pytest.mark.parametrize("field,value,expected", [

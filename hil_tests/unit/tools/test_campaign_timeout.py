@@ -233,8 +233,10 @@ def test_fly_timeout_stops_the_flight_and_every_process(tmp_path):
     run = tmp_path / "run"
     # Long enough for the four processes to start and fly a few ticks on a loaded 2-core
     # machine (at load 5, 3 s was sometimes all start-up: no tick, an empty truth.npz; at load
-    # 7, on 2026-12-17, so was 6 s).
-    limit_s = 12.0
+    # 7, on 2026-12-17, so were 6 s and, once, 12 s), and far short of the LONG_S flight
+    # (paper-b flies at several times real time: 30 s of wall is well under 600 simulated s, which
+    # _assert_timed_out_flight checks). The limit is the test's set-up, not what it measures.
+    limit_s = 30.0
     cp = run_formation(["fly", "paper-b", "--duration", str(LONG_S), "--timeout", str(limit_s),
                         "--set", "esn.reservoir=20", "--set", "esn.density=0.2",
                         "--run-dir", str(run), "--no-progress"], timeout_s=150)

@@ -54,8 +54,13 @@ def pool_worker_dies_with_parent() -> None:
 
 def terminate_pool_workers(pool) -> None:
     """SIGTERM every worker process of a ProcessPoolExecutor, so that its shutdown does not wait
-    for the tasks in flight. It reaches the pool's private `_processes` (behind a getattr: a
-    Python that renames it gets the plain, waiting shutdown)."""
+    for the tasks in flight. Python 3.14 has this as `terminate_workers()`; before it, the only
+    way is the pool's private `_processes` (behind a getattr: a Python that has neither gets the
+    plain, waiting shutdown)."""
+    public = getattr(pool, "terminate_workers", None)
+    if callable(public):
+        public()
+        return
     for proc in list((getattr(pool, "_processes", None) or {}).values()):
         proc.terminate()
 

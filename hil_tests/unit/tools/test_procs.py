@@ -233,3 +233,53 @@ def test_missing_executable_is_a_user_error(tmp_path: Path) -> None:
     with Supervisor(tmp_path) as sup:
         with pytest.raises(UserError, match="cannot start x"):
             sup.start("x", [str(tmp_path / "no-such-program")])
+
+
+def _sleep_s(seconds: float) -> float:
+    time.sleep(seconds)
+    return seconds
+
+
+def test_terminate_pool_workers_stops_a_task_in_flight() -> None:
+    # A real ProcessPoolExecutor with a task that would run 60 s: after terminate_pool_workers the
+    # shutdown returns at once, the worker is gone and the task's future fails (the pool is broken).
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    from tools.flight.procs import terminate_pool_workers
+
+    pool = ProcessPoolExecutor(max_workers=1)
+    fut = pool.submit(_sleep_s, 60.0)
+    deadline = time.monotonic() + 20.0
+    while not fut.running() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    (pid,) = [p.pid for p in pool._processes.values()]  # the test may look inside; the code not
+    t0 = time.monotonic()
+    terminate_pool_workers(pool)
+    pool.shutdown(wait=True)
+    assert time.monotonic() - t0 < 10.0
+    with pytest.raises(BrokenProcessPool):
+        fut.result(timeout=10.0)
+    deadline = time.monotonic() + 10.0
+    while alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not alive(pid)
+
+
+def test_terminate_pool_workers_takes_the_public_method_where_python_has_it() -> None:
+    # Python 3.14's ProcessPoolExecutor.terminate_workers(); only that is called then.
+    from tools.flight.procs import terminate_pool_workers
+
+    class Pool:
+        calls: list[str] = []
+
+        def terminate_workers(self) -> None:
+            self.calls.append("terminate_workers")
+
+        @property
+        def _processes(self):  # must not be reached
+            raise AssertionError("reached the private attribute")
+
+    pool = Pool()
+    terminate_pool_workers(pool)
+    assert pool.calls == ["terminate_workers"]

@@ -243,6 +243,15 @@ def test_filtered_forwarding_is_not_counted_as_loss_but_real_loss_is():
                     s.counters.msgs_in == want for s in sims)), [s.counters.msgs_in for s in sims]
                 lost = k == lost_tick
                 if lost:
+                    # The NBR the router just forwarded to firmware 1 must be in the proxy before
+                    # the cut, or a loaded machine drops it too (the proxy's thread had not read
+                    # it yet): the cut is for the state datagram alone.
+                    deadline = time.monotonic() + 3.0
+                    while (proxy.counters()["routes"][0][DOWN]["received"]
+                           < sims[0].counters.datagrams_out and time.monotonic() < deadline):
+                        time.sleep(0.005)
+                    assert (proxy.counters()["routes"][0][DOWN]["received"]
+                            == sims[0].counters.datagrams_out)
                     proxy.block(DOWN)
                 for s, st in zip(sims, states):
                     st.time_usec = k

@@ -271,7 +271,10 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
 # along-track error on jsbsim-b is 13–17 m in the turn for every UAV, docs/sitl.md).
 REJOIN_SCENARIO = "jsbsim-b"
 KILL_AFTER_S = 10.0
-REJOIN_FLY_S = 15.0
+REJOIN_FLY_S = 45.0  # past the rejoin bound of faults/test_hil_rejoin_slot.py (40 s): 15 s was
+# shorter than a rejoin takes (22-38 s measured there), and held only while the others were as far
+# off as the paper's law keeps them (13-17 m); under the variant (1.7 m) a restart late in the turn
+# swung 13-23 m for 15 s (2026-12-17, at load 4, backstepping alike)
 PLACEMENT_TOL_M = 0.5  # |e| of its first tick back vs the true distance to the nearest path point
 REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max |e| over the same 2 s
 
@@ -293,7 +296,7 @@ def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: flo
 @pytest.mark.slow
 def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, tmp_path):  # noqa: PLR0915 -- one kill/restart scenario; not split yet
     from firmware_py.scenario import load_scenario
-    sc = load_scenario(REJOIN_SCENARIO, {"scenario.duration_s": 60.0,
+    sc = load_scenario(REJOIN_SCENARIO, {"scenario.duration_s": 90.0,
                                          "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     ticks_per_s = 1_000_000 // sc.scenario.tick_us
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()

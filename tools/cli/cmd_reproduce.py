@@ -169,7 +169,7 @@ def _table_text(sc, kinds: list[str], results: dict, doc: dict) -> str:
     for kind, res in results.items():
         line = f"{kind}: {res.n_ticks_run * res.tick_us * 1e-6:g} s simulated in {res.wall_s:.1f} s"
         if kind == "proposed":
-            line += f"; learning: {learning_law(sc.esn)}"
+            line += f"; learning: {doc['_runs']['proposed']['learning_law']}"
         if res.diverged:
             line += (f"; DIVERGED at t = {res.diverged_at_s:.3f} s (UAV{res.diverged_vehicle}, "
                      f"first non-finite: {res.first_nonfinite}, {res.divergence_reason})")

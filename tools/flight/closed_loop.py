@@ -303,7 +303,7 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     n_rec = n_ticks // record_every + 1
     rec = {name: np.full((n_rec, n, *shape), np.nan) for name, shape in SERIES.items()}
     t_rec = np.full(n_rec, np.nan)
-    rejected = [0] * n
+    rejected = np.zeros(n, dtype=np.int64)  # inputs each controller refused, either path
     compiled = _compiled_laws(ctrls)
     if compiled:  # the blocks of every controller, and what _laws_tick fills
         blocks = (tuple(c.F for c in ctrls), tuple(c.IB for c in ctrls),
@@ -311,7 +311,6 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
                   tuple(o.O for o in outs))
         sync_flags = np.array(sync_on, dtype=bool)
         no_theta = np.zeros(n)
-        rejected_arr = np.zeros(n, dtype=np.int64)
 
     k_rec = 0
     since_progress = 0
@@ -344,7 +343,7 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
         if compiled:
             i_bad = _laws_tick(*blocks, t_us, own_in, nbr_in, nbr_valid, adjacency, th_in,
                                sync_flags, no_theta, adj_row, nbr_next, th_next, phi_c, gamma_c,
-                               v_ref, v_cmd, e_now, rejected_arr, blowup_m)
+                               v_ref, v_cmd, e_now, rejected, blowup_m)
             if i_bad >= 0:
                 o = outs[i_bad]
                 at = o.diverged_at_usec
@@ -443,8 +442,6 @@ def run_closed_loop(scenario, kind: str, *, progress: Callable[[int], None] | No
     res.n_ticks_run = k if res.diverged else n_ticks
     res.wall_s = time.perf_counter() - wall0
     res.metrics = metrics.as_dict(sysids)
-    if compiled:
-        rejected = [int(r) for r in rejected_arr]
     res.rejected_inputs = [int(getattr(c, "rejected_inputs", r)) for c, r in zip(ctrls, rejected)]
     res.refused_switches = int(getattr(graph, "refused_switches", 0))
     res.t_s = t_rec[:k_rec].copy()

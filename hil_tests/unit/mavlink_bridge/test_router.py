@@ -5,6 +5,7 @@ import pytest
 
 from firmware_py.base.structs import NeighbourState
 from hil_tests.support.bridge_helpers import drain
+from hil_tests.support.processes import wait_for
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link
 
 
@@ -246,12 +247,9 @@ def test_filtered_forwarding_is_not_counted_as_loss_but_real_loss_is():
                     # The NBR the router just forwarded to firmware 1 must be in the proxy before
                     # the cut, or a loaded machine drops it too (the proxy's thread had not read
                     # it yet): the cut is for the state datagram alone.
-                    deadline = time.monotonic() + 3.0
-                    while (proxy.counters()["routes"][0][DOWN]["received"]
-                           < sims[0].counters.datagrams_out and time.monotonic() < deadline):
-                        time.sleep(0.005)
-                    assert (proxy.counters()["routes"][0][DOWN]["received"]
-                            == sims[0].counters.datagrams_out)
+                    wait_for(lambda: (proxy.counters()["routes"][0][DOWN]["received"]
+                                      == sims[0].counters.datagrams_out), 3.0, 0.005,
+                             what="the proxy holding every datagram sent to firmware 1")
                     proxy.block(DOWN)
                 for s, st in zip(sims, states):
                     st.time_usec = k

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hil_tests.support.processes import REPO_ROOT
+from hil_tests.support.processes import REPO_ROOT, wait_for
 from tools.flight.procs import ChildFailed, Ready, Supervisor
 
 PY = sys.executable
@@ -250,9 +250,7 @@ def test_terminate_pool_workers_stops_a_task_in_flight() -> None:
 
     pool = ProcessPoolExecutor(max_workers=1)
     fut = pool.submit(_sleep_s, 60.0)
-    deadline = time.monotonic() + 20.0
-    while not fut.running() and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for(fut.running, 20.0, what="the 60 s task to start")
     (pid,) = [p.pid for p in pool._processes.values()]  # the test may look inside; the code not
     t0 = time.monotonic()
     terminate_pool_workers(pool)
@@ -260,10 +258,7 @@ def test_terminate_pool_workers_stops_a_task_in_flight() -> None:
     assert time.monotonic() - t0 < 10.0
     with pytest.raises(BrokenProcessPool):
         fut.result(timeout=10.0)
-    deadline = time.monotonic() + 10.0
-    while alive(pid) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not alive(pid)
+    assert wait_gone(pid)
 
 
 def test_terminate_pool_workers_takes_the_public_method_where_python_has_it() -> None:

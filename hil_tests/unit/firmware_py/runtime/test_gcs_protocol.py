@@ -646,7 +646,7 @@ def test_streams_at_the_highest_rate_arrive_and_the_gcs_stage_cost_is_printed():
     """ATTITUDE, GLOBAL_POSITION_INT and FORM all at 100 Hz (INTERVAL_MIN_US) for 1000 ticks
     of 2 ms on a real port and clock, after the same at the default 10 Hz: each stream arrives
     at >= 70 Hz. The GCS stage's time and overruns at both rates are printed, not asserted: they
-    are a speed figure of the machine (docs/mavlink.md, "The GCS stage at the highest rate").
+    are a speed figure of the machine (docs/mavlink.md, "Tick budget at the highest rate").
     The overrun A/B this test held until 2026-12-17 failed in full-suite runs on a slower
     machine (diffs 110-131 of 1000 against 0-31 alone), and the code of 2026-12-16 gives the
     same figures there, so it measured the machine, not the streams."""

@@ -19,6 +19,10 @@
     retransmit lockstep: every `sitl.retransmit_ms` (15 ms) of wall time without a complete tick,
                the tick's state is re-sent to the vehicles that have not answered it (counted per
                vehicle, `retransmits`), so a lost datagram does not wait for the timeout.
+    keepalive  lockstep: while a tick waits for a vehicle that has not answered, the vehicles that
+               have are sent the tick's state again every half `firmware.failsafe_timeout_ms`
+               (counted, `keepalives`): they answer it with their cached answer, unstepped, and
+               their wall-clock failsafe does not take the waiting simulator for a dead one.
     router     `mavlink_bridge.Router`: the other vehicles' DEBUG_FLOAT_ARRAY (neighbour states
                "NBR", telemetry "FORM") go to every vehicle link; everything a firmware sends but
                its per-tick actuator answer goes to every `--gcs` output; a GCS's messages go to
@@ -142,7 +146,8 @@ class LockstepGate:
     """Which vehicles answered the current tick, and which are overdue.
 
     `begin(time_usec)` opens a tick; `answer(i, time_usec)` records vehicle i's answer when its
-    time matches (else it is stale and counted); `overdue()` lists the vehicles that have not
+    time matches (else it is stale and counted; a repeat of it is counted in `duplicates`);
+    `overdue()` lists the vehicles that have not
     answered `timeout_ns` after the vehicle's last answer (or the tick's start). A vehicle marked
     `lost` (timed out, commands held) is not waited for until it answers a current tick again.
     """
@@ -160,15 +165,20 @@ class LockstepGate:
         self.opened_ns = 0
         self.waiting = n
         self.stale = [0] * n
+        self.got = [False] * n  # vehicle i's own answer to the current tick has come
+        self.duplicates = [0] * n  # answers to the current tick after the first (re-answers)
 
     def begin(self, time_usec: int) -> None:
         self.prev_time_usec = self.time_usec
         self.time_usec = time_usec
         self.opened_ns = self.clock_ns()
         self.answered = list(self.lost)  # lost vehicles count as answered (held)
+        self.got = [False] * self.n
         self.waiting = self.n - sum(self.answered)
 
     def answer(self, i: int, time_usec: int) -> bool:
+        """True for vehicle i's first answer to the current tick (the one to use); a stale one
+        or a repeat (a firmware re-answers a re-sent state with the answer it cached) is False."""
         if time_usec != self.time_usec:
             self.stale[i] += 1
             if self.lost[i] and time_usec == self.prev_time_usec:
@@ -179,6 +189,10 @@ class LockstepGate:
                 log.warning("vehicle %d answers again at t = %.3f s", self.sysids[i],
                             time_usec / 1e6)
             return False
+        if self.got[i]:
+            self.duplicates[i] += 1
+            return False
+        self.got[i] = True
         if self.lost[i]:
             self.lost[i] = False
             log.warning("vehicle %d answers again at t = %.3f s", self.sysids[i], time_usec / 1e6)
@@ -303,6 +317,12 @@ class Simulator:
         # Default 15 ms: above a loaded firmware's usual answer time (p99 tick ~2-5 ms here), well
         # under its 200 ms failsafe (the scenario check keeps it at most half of both timeouts).
         self.retransmit_ms = int(scenario.sitl.retransmit_ms)
+        # Lockstep: the vehicles that have answered a tick still waiting for another are sent its
+        # state again at half their failsafe timeout. A firmware takes a state it already
+        # answered as the simulator alive (it re-sends its cached answer, the law is not stepped),
+        # so a fleet waiting for one silent vehicle (up to sitl.vehicle_timeout_ms, 2 s) does
+        # not go to failsafe vehicle by vehicle; a PX4 firmware in lockstep sees no time pass.
+        self.keepalive_ms = max(1, int(scenario.firmware.failsafe_timeout_ms) // 2)
         self.on_timeout = scenario.sitl.on_timeout
         self.late_threshold_us = late_threshold_us
         self.states = [VehicleState(s) for s in self.sysids]
@@ -318,6 +338,7 @@ class Simulator:
         self.foreign_answers = [0] * self.n  # an actuator from another sysid on this link
         self.timeouts = [0] * self.n
         self.retransmits = [0] * self.n  # lockstep: states re-sent to a vehicle not yet answered
+        self.keepalives = [0] * self.n  # lockstep: states re-sent to one that has, while others wait
         self.forwarded = 0
         self.last_answer_ns = [0] * self.n  # realtime: wall time of each vehicle's newest answer
         self._reported = [False] * self.n
@@ -591,7 +612,8 @@ class Simulator:
         # (idempotent), so
         # the flight stays deterministic; the vehicle timeout still catches a dead firmware.
         retransmit_ns = self.retransmit_ms * 1_000_000
-        sent_ns = self.clock_ns()
+        keepalive_ns = self.keepalive_ms * 1_000_000
+        sent_ns = kept_ns = self.clock_ns()
         while True:
             if gate.complete:
                 # Step every vehicle, then send every state: measured 2x faster than sending
@@ -610,7 +632,7 @@ class Simulator:
                     return EXIT_DONE, "end of scenario", tick
                 self.flush_gcs()
                 gate.begin(backend.time_usec)
-                sent_ns = gate.opened_ns
+                sent_ns = kept_ns = gate.opened_ns
                 if self.stop_signal is not None:
                     return (*self._stop_status(), tick)
                 continue
@@ -640,10 +662,21 @@ class Simulator:
                         self.links[i].send_state(self.states[i])  # the current tick's state
                         self.retransmits[i] += 1
                 sent_ns = now
+            if now - kept_ns >= keepalive_ns:
+                self._keepalive(gate)
+                kept_ns = now
             self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
             remaining_ns = min(gate.timeout_ns - (now - gate.opened_ns),
-                               sent_ns + retransmit_ns - now)
+                               sent_ns + retransmit_ns - now, kept_ns + keepalive_ns - now)
             self.poll_ready(min(0.05, max(0, remaining_ns) / 1e9), 1)
+
+    def _keepalive(self, gate) -> None:
+        """The tick's state again to each vehicle that answered it (not to one given up as
+        lost): the simulator is alive, waiting for another vehicle."""
+        for i in range(self.n):
+            if gate.answered[i] and not gate.lost[i]:
+                self.links[i].send_state(self.states[i])
+                self.keepalives[i] += 1
 
     def _run_realtime(self):
         backend, pacer, tick_us = self.backend, self.pacer, self.tick_us
@@ -709,6 +742,8 @@ class Simulator:
                 "foreign_answers": self.foreign_answers[i],
                 "timeouts": self.timeouts[i],
                 "retransmits": self.retransmits[i],
+                "keepalives": self.keepalives[i],
+                "duplicate_answers": self.gate.duplicates[i],
                 # Every link counter (a superset of dropped / msgs_in / msgs_out): CRC, parse and
                 # truncation errors too, so a test can account for every rejected input.
                 "link": self.links[i].counters.as_dict(),

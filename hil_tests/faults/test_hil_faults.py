@@ -9,6 +9,8 @@
 - The simulator's state stops for 0.5 s (the simulator process is stopped with SIGSTOP and
   resumed with SIGCONT): every firmware enters its failsafe at its 200 ms timeout (not before,
   and within FAILSAFE_SLACK_MS after) and leaves it within EXIT_AFTER_STATE_MS of the first state.
+- One firmware is stopped for 1 s (SIGSTOP), under the simulator's vehicle timeout: the fleet waits
+  for it, and the simulator's keepalive keeps the other two out of their failsafe.
 - One firmware is killed mid-flight (jsbsim-b, 10 s in; its command goes to trim while it is
   dead): the simulator reports it (by system id) and flies on, the others drop it from the graph
   (counted) and keep formation; restarted, it answers again ("answers again"), reports its rejoin,
@@ -251,6 +253,51 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
             f"(timeout {timeout_ms} ms + {FAILSAFE_SLACK_MS:g} ms slack)")
         assert -1.0 <= back[s] <= EXIT_AFTER_STATE_MS, (
             f"firmware {s} left failsafe after {back[s]:.0f} ms")
+
+
+# ------------------------------------------------------------------------------------------
+# One firmware stopped for 1 s: the simulator waits for it, the others wait with it
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.timeout(300)
+def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path):
+    """Lockstep: firmware 3 is stopped (SIGSTOP) for 1 s, under the simulator's 2 s vehicle
+    timeout, so the fleet waits for it. The simulator re-sends the waiting tick's state to the
+    two that answered it at half their failsafe timeout (its keepalive): they re-answer and
+    do not go to failsafe. Before 2026-12-17 each reported "failsafe: no state for 200 ms" (and
+    HEARTBEAT CRITICAL) 200 ms into the wait, though nothing had failed."""
+    sc = _scenario({"scenario.duration_s": 30.0})  # long enough; the test stops it
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    victim, others = flight.sysids[-1], flight.sysids[:-1]
+    try:
+        _wait_flying(flight)
+        flight.fw[victim].signal(signal.SIGSTOP)
+        t_stop = time.monotonic()
+        time.sleep(1.0)
+        flight.fw[victim].signal(signal.SIGCONT)
+        t_cont = time.monotonic()
+        n_then = len(flight.nbr().t_us[victim])
+        wait_for(lambda: len(flight.nbr().t_us[victim]) > n_then + 500, 60,
+                 what="the fleet flying 1 s on after the stopped firmware resumed")
+        alive = {s: p.alive() for s, p in flight.fw.items()}
+    finally:
+        flight.fw[victim].signal(signal.SIGCONT)
+        flight.sim.stop()
+        flight.stop_firmwares()
+        flight.close()
+    assert all(alive.values()), alive
+    v = flight.summary()["counters"]["vehicles"]
+    print("\n" + ", ".join(f"UAV {s}: keepalives {v[str(s)]['keepalives']}, timeouts "
+                           f"{v[str(s)]['timeouts']}" for s in flight.sysids))
+    assert all(v[str(s)]["timeouts"] == 0 for s in flight.sysids), v
+    for s in others:
+        # the wait lasted from the stop to the victim's first answer after SIGCONT: ≥ 1 s,
+        # at least 5 keepalives of 100 ms (fewer only if the simulator itself stalled)
+        assert v[str(s)]["keepalives"] >= 5, (s, v[str(s)])
+        entered = [(t, text) for t, text in _statustexts(flight.fw_gcs[s])
+                   if text.startswith("failsafe:") and t_stop <= t <= t_cont + 0.5]
+        assert not entered, f"firmware {s} went to failsafe while the fleet waited: {entered}"
+    assert v[str(victim)]["keepalives"] == 0, v[str(victim)]
 
 
 # ------------------------------------------------------------------------------------------

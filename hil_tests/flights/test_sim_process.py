@@ -154,6 +154,30 @@ def test_a_silent_vehicle_is_reported_and_its_command_held(procs, tmp_path):
     assert "vehicle 3 did not answer within 300 ms" in sim.stderr()
 
 
+def test_while_a_tick_waits_the_vehicles_that_answered_it_are_kept_alive(procs, tmp_path):
+    """Vehicle 3 goes silent at 0.5 s and the simulator waits 1 s for it. Vehicles 1 and 2,
+    which answered, are sent the tick's state again every half failsafe timeout (100 ms), so
+    that their firmwares do not take the waiting simulator for a dead one; the responder answers
+    each copy, and the repeats are counted, not used (each tick is answered once)."""
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "2",
+                               "--param", "sitl.vehicle_timeout_ms=1000",
+                               "--param", "sitl.on_timeout=hold", scenario="paper-b")
+    _responder(procs, ports, "--silent-sysid", "3", "--silent-from-s", "0.5")
+    assert _finish(sim) == 0, sim.describe()
+    v = json.loads(summary.read_text())["counters"]["vehicles"]
+    print("\n" + ", ".join(f"UAV {s}: keepalives {c['keepalives']}, duplicate answers "
+                           f"{c['duplicate_answers']}, stale {c['stale_answers']}"
+                           for s, c in v.items()))
+    for s in ("1", "2"):
+        # 1000 ms of waiting at one copy per 100 ms: 9 or 10, fewer only when the simulator
+        # itself is descheduled; never more (it re-sends only once the interval has passed)
+        assert 5 <= v[s]["keepalives"] <= 10, v[s]
+        # every copy answered: the repeat of the waiting tick, or stale once the tick is gone
+        assert v[s]["duplicate_answers"] + v[s]["stale_answers"] == v[s]["keepalives"], v[s]
+        assert v[s]["answers"] == 1000 and v[s]["timeouts"] == 0, v[s]
+    assert v["3"]["keepalives"] == 0 and v["3"]["timeouts"] == 1, v["3"]
+
+
 def test_a_silent_vehicle_holds_its_command_or_goes_to_trim(procs, tmp_path):
     """Every vehicle is flown off trim (elevator −0.2 where the J3Cub trims near 0); vehicle 3
     goes silent at 0.5 s. With "hold" it keeps flying the off-trim command like the others; with

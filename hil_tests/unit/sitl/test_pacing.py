@@ -45,7 +45,9 @@ def test_lockstep_gate_waits_for_every_vehicle_of_the_current_tick():
     assert g.answer(0, 4000)
     assert not g.answer(1, 2000)  # an answer to an older state does not count
     assert g.stale[1] == 1
-    assert g.answer(1, 4000) and g.answer(1, 4000)  # a duplicate is harmless
+    # a repeat (a re-answer of a re-sent state) is counted and not used: the first answer stands
+    assert g.answer(1, 4000) and not g.answer(1, 4000)
+    assert g.duplicates[1] == 1 and g.stale[1] == 1
     assert not g.complete
     assert g.overdue() == []  # before the timeout nobody is overdue
     clk.t += 100_000_000
@@ -79,6 +81,10 @@ def test_accept_held_counts_a_rejected_answer_as_answered():
     g.begin(0)
     g.accept_held(0)
     assert g.complete
+    # a good answer after the rejected one is still the vehicle's first: it is used
+    assert g.answer(0, 0) and g.duplicates[0] == 0
+    g.begin(2000)  # every tick starts with nobody's answer in
+    assert g.answer(0, 2000) and not g.answer(0, 2000) and g.duplicates[0] == 1
 
 
 def test_truth_recorder_decimates_and_saves_npz(tmp_path):

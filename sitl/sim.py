@@ -338,7 +338,7 @@ class Simulator:
         self.foreign_answers = [0] * self.n  # an actuator from another sysid on this link
         self.timeouts = [0] * self.n
         self.retransmits = [0] * self.n  # lockstep: states re-sent to a vehicle not yet answered
-        self.keepalives = [0] * self.n  # lockstep: states re-sent to one that has, while others wait
+        self.keepalives = [0] * self.n  # lockstep: states re-sent to one that has (others wait)
         self.forwarded = 0
         self.last_answer_ns = [0] * self.n  # realtime: wall time of each vehicle's newest answer
         self._reported = [False] * self.n

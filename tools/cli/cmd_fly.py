@@ -62,6 +62,10 @@ def run(args) -> int:
         except ValueError:
             raise UserError(f"--timeout: expected a positive number of seconds, got "
                             f"{args.timeout!r}") from None
+    from mavlink_bridge.transport import parse_url
+
+    for url in args.gcs:  # checked here: the simulator would refuse it after the run had started
+        parse_url(url)
     overrides = dict(parse_override(t) for t in args.set)
     if args.duration is not None:
         overrides["scenario.duration_s"] = args.duration

@@ -267,8 +267,12 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
     do not go to failsafe. Before 2026-12-17 each reported "failsafe: no state for 200 ms" (and
     HEARTBEAT CRITICAL) 200 ms into the wait, though nothing had failed."""
     sc = _scenario({"scenario.duration_s": 30.0})  # long enough; the test stops it
-    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    folder = tmp_path / "f"
+    keeper = 1  # a vehicle kept alive, whose firmware log is replayed
+    flight = ManualFlight(procs, folder, sc, lockstep=True,
+                          fw_args={keeper: ("--tlog-dir", str(folder))}).start()
     victim, others = flight.sysids[-1], flight.sysids[:-1]
+    assert keeper in others
     try:
         _wait_flying(flight)
         flight.fw[victim].signal(signal.SIGSTOP)
@@ -297,7 +301,16 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
         entered = [(t, text) for t, text in _statustexts(flight.fw_gcs[s])
                    if text.startswith("failsafe:") and t_stop <= t <= t_cont + 0.5]
         assert not entered, f"firmware {s} went to failsafe while the fleet waited: {entered}"
-    assert v[str(victim)]["keepalives"] == 0, v[str(victim)]
+    # (the victim itself may get one when another vehicle is late after it is back, at load:
+    # that it gets none while it is silent is test_sim_process.py's, with a responder)
+    # The keepalive copies and the re-answers are in the firmware's log: its replay re-answers
+    # them unstepped too, and every logged actuator message is reproduced exactly.
+    from tools.flight.replay import read_log, reexecute
+
+    rep = reexecute(read_log(folder / f"firmware{keeper}_sim.tlog"), keeper, sc)
+    print(f"replay of firmware {keeper}: {rep.reanswers} re-answers; {rep.verdict()}")
+    assert rep.exact and rep.reanswers >= v[str(keeper)]["keepalives"], (rep.verdict(),
+                                                                         rep.reanswers)
 
 
 # ------------------------------------------------------------------------------------------

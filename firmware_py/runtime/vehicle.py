@@ -180,6 +180,12 @@ class VehicleLoop:
         self._rejoin_asked_usec = -1  # the tick whose law step was asked to rejoin
         self.cmd = ActuatorCommand(sysid)
         self.cmd.lockstep = pacing == "lockstep"
+        # The time of the scenario's last state: the simulator sends none after it (its last tick
+        # is stepped unanswered), so once it is answered, silence is the flight's end, not a loss
+        # of the simulator. A simulator flying longer sends states past it, and the failsafe
+        # watches again; one flying shorter never sends it.
+        self.final_state_usec = (self.scenario.n_ticks - 1) * self.tick_us
+        self._end_reported = False
         self.nstate = NeighbourState(sysid)
         self.telem = FormationTelemetry(sysid)
 
@@ -430,7 +436,9 @@ class VehicleLoop:
                     self.inner.airspeed_ref_m_s = self.airspeed_ref_m_s
                     self._statustext(P.MAV_SEVERITY_NOTICE, "failsafe cleared: state is back")
             self.cmd.time_usec = intake.pending.time_usec
-        if self.failsafe.check(now_us):
+        if intake.answered_usec == self.final_state_usec:
+            self._report_end(now_us)
+        elif self.failsafe.check(now_us):
             self.inner.airspeed_ref_m_s = self.failsafe.hold_airspeed_m_s
             self._statustext(P.MAV_SEVERITY_CRITICAL,
                              f"failsafe: no state for {self.failsafe.timeout_us // 1000} ms, "
@@ -438,6 +446,15 @@ class VehicleLoop:
         if self.store.apply():
             self._parameters_update()
         return new_state
+
+    def _report_end(self, now_us: int) -> None:
+        """The scenario's last state is answered: where the failsafe would start, say once that
+        the flight is over instead (a lockstep PX4 sees its time stop with the simulator's)."""
+        fs = self.failsafe
+        if not self._end_reported and now_us - fs.last_good_us > fs.timeout_us:
+            self._end_reported = True
+            self._statustext(P.MAV_SEVERITY_NOTICE,
+                             f"scenario over at t={self.final_state_usec / 1e6:.3f}s: no failsafe")
 
     def _law_stage(self, sim_time: int, hold: bool, fs: bool) -> tuple[float, float]:
         """The formation law's (φ_c, γ_c); skipped in failsafe (its inputs are stale) and after

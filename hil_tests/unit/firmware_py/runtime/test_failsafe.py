@@ -152,3 +152,34 @@ def test_lockstep_failsafe_is_reported_but_leaves_the_flight_unchanged():
     assert stalled == plain
     assert not loop.failsafe.active and loop.failsafe.entries == 1
     assert law_stalled.last_adj.tolist() == law_plain.last_adj.tolist() == [0.0, 1.0, 0.0]
+
+
+def _fly_to(k_last: int, pacing: str = "lockstep"):
+    """A 0.1 s scenario (its last state at t = 98 ms, k = 49) flown to state k_last, then 300 ms
+    without a state."""
+    from hil_tests.support.runtime_fakes import scenario
+
+    sc = scenario(**{"scenario.duration_s": 0.1, "scenario.transient_s": 0.05})
+    loop, clock, sim, _, _ = make_loop(sc, pacing=pacing)
+    assert loop.final_state_usec == 98_000
+    for k in range(k_last + 1):
+        feed_tick(loop, sim, clock, k)
+    for _ in range(150):
+        loop.tick(loop.state.time_usec, timer=True) if pacing == "lockstep" else loop.tick(None)
+        clock.advance_us(2000)
+    return loop, sim
+
+
+def test_silence_after_the_scenarios_last_state_is_its_end_not_a_failsafe():
+    """The simulator sends no state after the scenario's last one (it steps its last tick and
+    ends): a firmware that answered it says once that the flight is over, and does not report a
+    loss of the simulator. One tick before it, the same silence is a failsafe."""
+    for pacing in ("lockstep", "realtime"):
+        loop, sim = _fly_to(49, pacing)
+        assert not loop.failsafe.active and loop.failsafe.entries == 0, pacing
+        ends = [t for t in _texts(sim) if t.startswith("scenario over")]
+        assert ends == ["scenario over at t=0.098s: no failsafe"], (pacing, _texts(sim))
+        assert not any(t.startswith("failsafe") for t in _texts(sim)), pacing
+        loop, sim = _fly_to(48, pacing)
+        assert loop.failsafe.active and loop.failsafe.entries == 1, pacing
+        assert not any(t.startswith("scenario over") for t in _texts(sim)), pacing

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import operator
+import re
 import struct
 
 import fastcrc
@@ -99,6 +100,33 @@ FAST_MSGIDS = frozenset((64, 115, 93, 36, 350))  # LPNC, HSQ, HIL_ACTUATOR_CONTR
 FAST_UNPACK = {mid: (CLASSES[mid].unpacker.unpack_from, CLASSES[mid].unpacker.unpack,
                      CLASSES[mid].unpacker.size) for mid in FAST_MSGIDS}
 ZERO_PAD = tuple(bytes(k) for k in range(256))  # the trimmed tail of a MAVLink 2 payload
+
+
+def _leading(mid: int, fmt: str):
+    """(unpack_from, unpack, size) of the leading fields `fmt` of message `mid`'s payload, checked
+    to be a prefix of pymavlink's layout (same types, same offsets)."""
+    full = CLASSES[mid].unpacker.format
+    full = full.decode() if isinstance(full, bytes) else full
+    if not _one_by_one(full).startswith(_one_by_one(fmt)):
+        raise ValueError(f"{fmt} is not a prefix of message {mid}'s layout {full}")
+    s = struct.Struct(fmt)
+    return s.unpack_from, s.unpack, s.size
+
+
+def _one_by_one(fmt: str) -> str:
+    """A little-endian struct format with its counts written out ("<Q3f10s" → "Qfff10s")."""
+    return "".join(n + c if c == "s" else c * int(n or 1)
+                   for n, c in re.findall(r"(\d*)([A-Za-z])", fmt.lstrip("<")))
+
+
+# What the receive path's decoders (codec.decode_*_t) read of each per-tick payload: the whole of
+# the three short ones, and only the leading fields of the two long ones, whose tails the project
+# leaves zero (LOCAL_POSITION_NED_COV up to covariance[6], of 45; DEBUG_FLOAT_ARRAY up to data[15],
+# of 58: NBR uses 16, FORM 12). Unpacking the 56- and 61-field tuples for the 17 and 19 fields
+# read was most of the unpack's cost. The field indices are those of the full tuple.
+DECODE_UNPACK = dict(FAST_UNPACK)
+DECODE_UNPACK[64] = _leading(64, "<Q9f7f")  # time_usec, x..az, covariance[0..6]
+DECODE_UNPACK[350] = _leading(350, "<QH10s16f")  # time_usec, array_id, name, data[0..15]
 
 
 def fast_name(name10: bytes) -> str:

@@ -24,6 +24,7 @@ from . import codec
 from .counters import Counters
 from .frames import (
     CRC_EXTRA,
+    DECODE_UNPACK,
     FAST_UNPACK,
     HDR_V1,
     HDR_V2,
@@ -246,10 +247,11 @@ class FrameScanner:
         self._typed(msg, msgid, sysid)
 
     def _fast_frame(self, buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:  # noqa: C901, PLR0915 -- per-frame receive path; not split yet
-        """The per-tick messages (FAST_UNPACK): one precompiled unpack of the payload (its trimmed
-        zeros put back) into the sender's struct, with codec's tuple checks, and a FastMessage
-        for the handler instead of a pymavlink object. Same counters and results as `_typed`."""
-        unpack_from, unpack, size = FAST_UNPACK[msgid]
+        """The per-tick messages (FAST_UNPACK): one precompiled unpack of the payload's fields that
+        the decoders read (DECODE_UNPACK; trimmed zeros put back) into the sender's struct, with
+        codec's tuple checks, and a FastMessage for the handler instead of a pymavlink object.
+        Same counters and results as `_typed`."""
+        unpack_from, unpack, size = DECODE_UNPACK[msgid]
         p0 = i + hdr
         if plen >= size:
             t = unpack_from(buf, p0)

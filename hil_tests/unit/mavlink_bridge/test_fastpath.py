@@ -116,6 +116,38 @@ def test_debug_float_array_decodes_identically(pair, sysid, t, array_id, name, d
     _same(pair, bytes(m.pack(mav)))
 
 
+@settings(max_examples=200, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(sysid=u8, t=st.integers(0, 2**40), cov_tail=st.lists(small, min_size=38, max_size=38),
+       data_tail=st.lists(small, min_size=42, max_size=42), nbr=st.booleans())
+def test_the_tails_the_decoders_do_not_read_change_nothing(pair, sysid, t, cov_tail, data_tail,
+                                                           nbr):
+    """The fast path unpacks only the leading fields of LOCAL_POSITION_NED_COV (to covariance[6])
+    and DEBUG_FLOAT_ARRAY (to data[15]) (frames.DECODE_UNPACK): whatever their tails hold (NaN,
+    Inf, any value; this project sends zeros), the fast and pymavlink paths agree."""
+    mav = _mav(sysid)
+    lp = mav.local_position_ned_cov_encode(t, 0, *([1.0] * 9),
+                                           [1.0, 0.01, 25.0, 0.1, 0.02, 1.5, float(sysid)]
+                                           + cov_tail)
+    hs = mav.hil_state_quaternion_encode(t, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                         0, 0, 0, 0)
+    m = mav.debug_float_array_encode(t, b"NBR" if nbr else b"FORM", 1,
+                                     [0.5] * 13 + [1.0, 1.0, 0.0] + data_tail)
+    _same(pair, bytes(lp.pack(mav)) + bytes(hs.pack(mav)) + bytes(m.pack(mav)))
+
+
+def test_the_leading_layouts_are_prefixes_of_pymavlinks():
+    from mavlink_bridge import frames
+
+    for mid in (64, 350):
+        lead, full = frames.DECODE_UNPACK[mid], frames.FAST_UNPACK[mid]
+        assert lead[2] < full[2]
+        payload = bytes(range(256))[:full[2]]
+        assert lead[1](payload[:lead[2]]) == full[1](payload)[:len(lead[1](payload[:lead[2]]))]
+    with pytest.raises(ValueError, match="not a prefix"):
+        frames._leading(64, "<Q9f7d")
+
+
 def test_trimmed_zero_payloads_decode_identically(pair):
     """All-zero tails are trimmed by MAVLink 2 (a one-byte payload at the extreme): the fast
     path pads them back before unpacking."""

@@ -122,8 +122,9 @@ def _one_by_one(fmt: str) -> str:
 # What the receive path's decoders (codec.decode_*_t) read of each per-tick payload: the whole of
 # the three short ones, and only the leading fields of the two long ones, whose tails the project
 # leaves zero (LOCAL_POSITION_NED_COV up to covariance[6], of 45; DEBUG_FLOAT_ARRAY up to data[15],
-# of 58: NBR uses 16, FORM 12). Unpacking the 56- and 61-field tuples for the 17 and 19 fields
-# read was most of the unpack's cost. The field indices are those of the full tuple.
+# of 58: NBR uses 16, FORM 12), not the 56- and 61-field tuples for the 17 and 19 fields read
+# (a firmware's datagram of two states and two NBR: 47.7 -> 41.1 µs through FrameScanner.feed,
+# 2026-12-17). The field indices are those of the full tuple.
 DECODE_UNPACK = dict(FAST_UNPACK)
 DECODE_UNPACK[64] = _leading(64, "<Q9f7f")  # time_usec, x..az, covariance[0..6]
 DECODE_UNPACK[350] = _leading(350, "<QH10s16f")  # time_usec, array_id, name, data[0..15]

@@ -111,8 +111,11 @@ _DFA = mavlink.MAVLink_debug_float_array_message.unpacker  # <QH10s58f
 _COV_ZEROS = (0.0,) * 38
 _CTRL_ZEROS = (0.0,) * 9
 _SERVO_HI_ZEROS = (0,) * 8
-_NBR_ZEROS = (0.0,) * (58 - 16)
-_FORM_ZEROS = (0.0,) * (58 - 12)
+# NBR and FORM packed without their all-zero data tails: the link trims trailing zeros from every
+# payload, so the frame is the same as of the full 58-float payload (test_fastpath.py checks
+# both against pymavlink's pack)
+_NBR_HEAD = struct.Struct("<QH10s16f")
+_FORM_HEAD = struct.Struct("<QH10s12f")
 _SOR_HEAD = struct.Struct("<IHHHHHHHH")  # servo1..8; port and servo9..16 are 0
 _SOR_TAIL = bytes(_SOR.size - _SOR_HEAD.size)
 
@@ -205,16 +208,17 @@ def neighbour_payload(n: NeighbourState) -> bytes:
     th = n.theta_rad
     th_hi = f32(th) if math.isfinite(th) else th
     th_lo = th - th_hi if math.isfinite(th) else 0.0
-    return _DFA.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
-                     e[0], e[1], e[2], f[0], f[1], f[2], ed[0], ed[1], ed[2], fd[0], fd[1], fd[2],
-                     th_hi, float(n.topology), 1.0 if n.valid else 0.0, th_lo, *_NBR_ZEROS)
+    return _NBR_HEAD.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
+                          e[0], e[1], e[2], f[0], f[1], f[2], ed[0], ed[1], ed[2], fd[0], fd[1],
+                          fd[2], th_hi, float(n.topology), 1.0 if n.valid else 0.0, th_lo)
 
 
 def telemetry_payload(t: FormationTelemetry) -> bytes:
     e, f = t.e_m, t.ftilde_m_s
-    return _DFA.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME,
-                     e[0], e[1], e[2], f[0], f[1], f[2], t.w3_norm, t.e_h, float(t.gamma_op),
-                     t.ff_share, float(t.controller), 1.0 if t.failsafe else 0.0, *_FORM_ZEROS)
+    return _FORM_HEAD.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME,
+                           e[0], e[1], e[2], f[0], f[1], f[2], t.w3_norm, t.e_h,
+                           float(t.gamma_op), t.ff_share, float(t.controller),
+                           1.0 if t.failsafe else 0.0)
 
 
 def _msg_from_payload(cls, payload: bytes):
@@ -251,11 +255,13 @@ def encode_actuator(a: ActuatorCommand) -> tuple:
 
 
 def encode_neighbour(n: NeighbourState):
-    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message, neighbour_payload(n))
+    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message,
+                             neighbour_payload(n).ljust(_DFA.size, b"\x00"))
 
 
 def encode_telemetry(t: FormationTelemetry):
-    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message, telemetry_payload(t))
+    return _msg_from_payload(mavlink.MAVLink_debug_float_array_message,
+                             telemetry_payload(t).ljust(_DFA.size, b"\x00"))
 
 
 # ---------------------------------------------------------------------------------------------

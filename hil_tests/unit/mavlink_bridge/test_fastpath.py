@@ -16,7 +16,12 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from firmware_py.base.structs import ActuatorCommand, NeighbourState, VehicleState
+from firmware_py.base.structs import (
+    ActuatorCommand,
+    FormationTelemetry,
+    NeighbourState,
+    VehicleState,
+)
 from mavlink_bridge import Router, codec
 from mavlink_bridge.frames import FastMessage
 from mavlink_bridge.link import Link
@@ -313,6 +318,35 @@ def test_actuator_frames_are_pymavlinks_bytes(sysid, t, ctl, pwm, armed, lockste
         link.mav.seq = 17
         assert link.send_actuator(a)
         assert out[-1] == _pymavlink_bytes(codec.encode_actuator(a), sysid, 17)
+    finally:
+        link.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(sysid=u8, t=u64, vals=st.lists(st.one_of(big, st.just(0.0)), min_size=18, max_size=18),
+       theta=st.one_of(st.floats(-1e4, 1e4), st.just(0.0)), topology=st.integers(0, 255),
+       flag=st.booleans(), gamma_op=st.integers(0, 1000), controller=st.integers(0, 2))
+def test_neighbour_and_telemetry_frames_are_pymavlinks_bytes(sysid, t, vals, theta, topology,
+                                                             flag, gamma_op, controller):
+    """NBR and FORM are packed without their zero data tails (codec._NBR_HEAD, _FORM_HEAD):
+    the frames are those of pymavlink's pack of the full 58-float message, zeros and all."""
+    link, out = _tx(sysid)
+    try:
+        n = NeighbourState(sysid)
+        n.time_usec, n.theta_rad, n.topology, n.valid = t, theta, topology, flag
+        n.e_m, n.ftilde_m_s, n.edot_m_s, n.ftilde_dot_m_s2 = (vals[k:k + 3] for k in (0, 3, 6, 9))
+        link.mav.seq = 5
+        assert link.send_neighbour(n)
+        assert out[-1] == _pymavlink_bytes([codec.encode_neighbour(n)], sysid, 5)
+        tl = FormationTelemetry(sysid)
+        tl.time_usec, tl.e_m, tl.ftilde_m_s = t, vals[12:15], vals[15:18]
+        tl.w3_norm, tl.e_h, tl.ff_share = abs(vals[0]), vals[1], vals[2]
+        tl.gamma_op, tl.controller, tl.failsafe = gamma_op, controller, flag
+        link.mav.seq = 6
+        assert link.send_telemetry(tl)
+        assert out[-1] == _pymavlink_bytes([codec.encode_telemetry(tl)], sysid, 6)
+        # the message pymavlink builds of it is the full one: 58 floats, the tail zero
+        assert len(codec.encode_neighbour(n).data) == 58 == len(codec.encode_telemetry(tl).data)
     finally:
         link.close()
 

@@ -129,15 +129,18 @@ def _campaign(folder: Path, uav: int) -> None:
         fig["seed"] = r["point"].get("seed")
         groups.setdefault(key, []).append(fig)
     print(f"{folder}: {len(ok)} of {len(rows)} rows ok; median [5 %, 95 %] over the runs")
+    # the last three columns come from the run folders' logs: a resumed campaign folder holds
+    # only the runs it flew itself, so they count their own runs ("runs with logs")
     print("| controller | point | runs | seeds | mean IAE (m·s) | worst max (m) | shape max (m) "
-          "| ff share | φ_c on limit | γ_c on limit |")
-    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|")
+          "| runs with logs | ff share | φ_c on limit | γ_c on limit |")
+    print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     for (ctl, point), figs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         seeds = sorted(f["seed"] for f in figs if f["seed"] is not None)
         seed_txt = f"{seeds[0]}–{seeds[-1]}" if seeds else "–"
         cols = [_spread([f["mean_iae"] for f in figs], 1),
                 _spread([f["worst_max"] for f in figs], 2),
-                _spread([f["shape_max"] for f in figs], 2)]
+                _spread([f["shape_max"] for f in figs], 2),
+                str(sum("ff_share" in f for f in figs))]
         for k in ("ff_share", "phi_on_limit", "gamma_on_limit"):
             cols.append(_spread([f[k] for f in figs if k in f], 3))
         pt = ", ".join(f"{k} {v}" for k, v in point) or "–"

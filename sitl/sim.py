@@ -147,9 +147,9 @@ class LockstepGate:
 
     `begin(time_usec)` opens a tick; `answer(i, time_usec)` records vehicle i's answer when its
     time matches (else it is stale and counted; a repeat of it is counted in `duplicates`);
-    `overdue()` lists the vehicles that have not
-    answered `timeout_ns` after the vehicle's last answer (or the tick's start). A vehicle marked
-    `lost` (timed out, commands held) is not waited for until it answers a current tick again.
+    `overdue()` lists the vehicles that have not answered `timeout_ns` after the vehicle's last
+    answer (or the tick's start). A vehicle marked `lost` (timed out, commands held) is not
+    waited for until it answers a current tick again.
     """
 
     def __init__(self, n: int, timeout_ms: int, clock_ns: Callable[[], int] = time.monotonic_ns,

@@ -23,17 +23,21 @@ import os
 import platform
 import socket
 import statistics
+import sys
 import time
+from pathlib import Path
 
-from firmware_py.base.structs import VehicleState
-from firmware_py.runtime import gcs_protocol as G
-from firmware_py.runtime.budgets import scaled_budgets
-from firmware_py.runtime.clock import FakeClock
-from firmware_py.runtime.mav_port import MavPort
-from firmware_py.runtime.vehicle import VehicleLoop
-from firmware_py.scenario import load_scenario
-from mavlink_bridge.frames import NAMES
-from mavlink_bridge.link import Link
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # hil_tests is not installed
+
+from firmware_py.base.structs import VehicleState  # noqa: E402
+from firmware_py.runtime import gcs_protocol as G  # noqa: E402
+from firmware_py.runtime.budgets import scaled_budgets  # noqa: E402
+from firmware_py.runtime.clock import FakeClock  # noqa: E402
+from firmware_py.runtime.mav_port import MavPort  # noqa: E402
+from firmware_py.runtime.vehicle import VehicleLoop  # noqa: E402
+from firmware_py.scenario import load_scenario  # noqa: E402
+from hil_tests.support.bridge_helpers import count_waiting_datagrams  # noqa: E402
+from mavlink_bridge.link import Link  # noqa: E402
 
 GCS_SYSID, GCS_COMPID = 255, 190
 
@@ -73,13 +77,7 @@ def run(sc, interval_us: int | None, n_ticks: int) -> tuple[list[int], dict[str,
             loop.tick(k * 2000)
             cpu_ns[k] = time.thread_time_ns() - t0
             clock.advance_us(2000)
-            while True:
-                try:
-                    rx.recv_into(buf)
-                except BlockingIOError:
-                    break
-                name = NAMES.get(buf[7] | buf[8] << 8 | buf[9] << 16, "?")
-                counts[name] = counts.get(name, 0) + 1
+            count_waiting_datagrams(rx, buf, counts)
         return cpu_ns, counts
     finally:
         link.close()

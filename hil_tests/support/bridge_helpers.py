@@ -13,3 +13,17 @@ def drain(link, pred, timeout_s=3.0):
         link.wait(0.02)
         link.poll(lambda m, s: out.append(m))
     return out
+
+
+def count_waiting_datagrams(sock, buf: bytearray, counts: dict) -> None:
+    """Read every datagram waiting on the non-blocking UDP socket `sock` into `buf` and count
+    each under its message's name (one MAVLink 2 frame per datagram: the id at bytes 7–9)."""
+    from mavlink_bridge.frames import NAMES
+
+    while True:
+        try:
+            sock.recv_into(buf)
+        except BlockingIOError:
+            return
+        name = NAMES.get(buf[7] | buf[8] << 8 | buf[9] << 16, "?")
+        counts[name] = counts.get(name, 0) + 1

@@ -599,8 +599,8 @@ def _gcs_stage_run(interval_us: int | None, n_ticks: int = 1000):
     from firmware_py.runtime.clock import MonotonicClock
     from firmware_py.runtime.mav_port import MavPort
     from firmware_py.runtime.vehicle import VehicleLoop
+    from hil_tests.support.bridge_helpers import count_waiting_datagrams
     from hil_tests.support.runtime_fakes import FakePort, StandInLaw, StandInOutput, scenario
-    from mavlink_bridge.frames import NAMES
     from mavlink_bridge.link import Link
 
     clock = MonotonicClock()
@@ -627,13 +627,7 @@ def _gcs_stage_run(interval_us: int | None, n_ticks: int = 1000):
             loop.poll()
             loop.tick(k * 2000)
             sim.sent.clear()
-            while True:
-                try:
-                    rx.recv_into(buf)
-                except BlockingIOError:
-                    break
-                name = NAMES.get(buf[7] | buf[8] << 8 | buf[9] << 16, "?")
-                counts[name] = counts.get(name, 0) + 1
+            count_waiting_datagrams(rx, buf, counts)
             t_next += 0.002
             time.sleep(max(0.0, t_next - time.monotonic()))
         return loop.perf["gcs"], counts

@@ -29,7 +29,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # hil_tests is not installed
 
-from firmware_py.base.structs import VehicleState  # noqa: E402
 from firmware_py.runtime import gcs_protocol as G  # noqa: E402
 from firmware_py.runtime.budgets import scaled_budgets  # noqa: E402
 from firmware_py.runtime.clock import FakeClock  # noqa: E402
@@ -37,21 +36,10 @@ from firmware_py.runtime.mav_port import MavPort  # noqa: E402
 from firmware_py.runtime.vehicle import VehicleLoop  # noqa: E402
 from firmware_py.scenario import load_scenario  # noqa: E402
 from hil_tests.support.bridge_helpers import count_waiting_datagrams  # noqa: E402
+from hil_tests.support.runtime_fakes import state  # noqa: E402
 from mavlink_bridge.link import Link  # noqa: E402
 
 GCS_SYSID, GCS_COMPID = 255, 190
-
-
-def _state(k: int) -> VehicleState:
-    """A level flight east at 30 m/s, 500 m up: a state the law and the inner loop accept."""
-    st = VehicleState(1)
-    st.time_usec = k * 2000
-    st.x_m, st.y_m, st.z_m = 0.06 * k, 0.0, -500.0
-    st.vx_m_s = 30.0
-    st.yaw_rad = 0.0
-    st.airspeed_m_s = 30.0
-    st.lat_deg, st.lon_deg, st.alt_m = 47.4, 8.5, 500.0
-    return st
 
 
 def run(sc, interval_us: int | None, n_ticks: int) -> tuple[list[int], dict[str, int]]:
@@ -72,7 +60,7 @@ def run(sc, interval_us: int | None, n_ticks: int) -> tuple[list[int], dict[str,
                                      GCS_COMPID)
         cpu_ns, counts, buf = [0] * n_ticks, {}, bytearray(65536)
         for k in range(n_ticks):
-            loop.on_state(_state(k))
+            loop.on_state(state(1, k * 2000))  # the GCS test's level state, 500 m up
             t0 = time.thread_time_ns()
             loop.tick(k * 2000)
             cpu_ns[k] = time.thread_time_ns() - t0

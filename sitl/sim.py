@@ -656,27 +656,25 @@ class Simulator:
                 continue
             now = self.clock_ns()
             if now - sent_ns >= retransmit_ns:
-                answered = gate.answered
-                for i in range(n):
-                    if not answered[i]:
-                        self.links[i].send_state(self.states[i])  # the current tick's state
-                        self.retransmits[i] += 1
+                self._resend_state(gate, answered=False)
                 sent_ns = now
             if now - kept_ns >= keepalive_ns:
-                self._keepalive(gate)
+                self._resend_state(gate, answered=True)
                 kept_ns = now
             self.flush_gcs()  # vehicle links: the forwarded frames leave with the next state
             remaining_ns = min(gate.timeout_ns - (now - gate.opened_ns),
                                sent_ns + retransmit_ns - now, kept_ns + keepalive_ns - now)
             self.poll_ready(min(0.05, max(0, remaining_ns) / 1e9), 1)
 
-    def _keepalive(self, gate) -> None:
-        """The tick's state again to each vehicle that answered it (not to one given up as
-        lost): the simulator is alive, waiting for another vehicle."""
+    def _resend_state(self, gate, *, answered: bool) -> None:
+        """The current tick's state again: to each vehicle that has not answered it (a
+        retransmission, counted in `retransmits`), or to each that has, but one given up as lost
+        (a keepalive, counted in `keepalives`: the simulator is alive, waiting for another)."""
+        counts = self.keepalives if answered else self.retransmits
         for i in range(self.n):
-            if gate.answered[i] and not gate.lost[i]:
+            if gate.answered[i] == answered and not gate.lost[i]:
                 self.links[i].send_state(self.states[i])
-                self.keepalives[i] += 1
+                counts[i] += 1
 
     def _run_realtime(self):
         backend, pacer, tick_us = self.backend, self.pacer, self.tick_us

@@ -148,7 +148,8 @@ def test_the_leading_layouts_are_prefixes_of_pymavlinks():
         lead, full = frames.DECODE_UNPACK[mid], frames.FAST_UNPACK[mid]
         assert lead[2] < full[2]
         payload = bytes(range(256))[:full[2]]
-        assert lead[1](payload[:lead[2]]) == full[1](payload)[:len(lead[1](payload[:lead[2]]))]
+        head = lead[1](payload[:lead[2]])
+        assert head == full[1](payload)[:len(head)]
     with pytest.raises(ValueError, match="not a prefix"):
         frames._leading(64, "<Q9f7d")
 

@@ -71,11 +71,15 @@ class StableOptions:
     project: bool = True        # ‖Ŵ3‖_F ≤ w3_max after each tick
 
 
+def row_counts(n: int, density: float) -> tuple[int, int]:
+    """(k1, k2): the non-zeros per reservoir row in W1 (of 6 inputs) and in W2 (of n units)."""
+    return max(1, int(round(density * 6))), max(1, int(round(density * n)))
+
+
 def _build_reservoir(n: int, density: float, rho: float, input_scale: float, seed: int):
     """CSR arrays (data, indices, indptr) of [W1 W2] (n × (6+n)) and the W2 scaling used."""
     rng = np.random.default_rng(seed)
-    k2 = max(1, int(round(density * n)))
-    k1 = max(1, int(round(density * 6)))
+    k1, k2 = row_counts(n, density)
     rows_idx = []
     rows_val = []
     w2_rows = []
@@ -183,6 +187,29 @@ E_SH = _E["E_SH"]
 E_SPL = _E["E_SPL"]
 E_SA = _E["E_SA"]
 EI_HDR = 2  # EI = [n, nnz, indptr (n+1), indices (nnz)]
+
+
+@dataclass(frozen=True)
+class ESNSizes:
+    """The sizes of one critic's blocks, from its reservoir size and density alone (what
+    `CriticESN` allocates, without drawing the reservoir or solving for its spectral radius:
+    tools/analysis/pixhawk_fit.py counts a tick's work from these)."""
+    n: int
+    nnz: int   # non-zeros of [W1 W2]: n (k1 + k2)
+    m: int     # 6 + n, the length of z = [z_i; b] and a row of Ŵ3
+    ef_len: int  # float64 block: header, Ŵ3 (6 m), z (m), drive (n), CSR values (nnz)
+    ei_len: int  # int32 block: header, row pointers (n + 1), column indices (nnz)
+
+    @property
+    def storage_bytes(self) -> int:
+        return 8 * self.ef_len + 4 * self.ei_len
+
+
+def esn_sizes(n: int, density: float) -> ESNSizes:
+    k1, k2 = row_counts(n, density)
+    nnz = n * (k1 + k2)
+    m = 6 + n
+    return ESNSizes(n, nnz, m, E_HDR + 6 * m + m + n + nnz, EI_HDR + n + 1 + nnz)
 
 
 @njit(cache=True)
@@ -570,10 +597,10 @@ class CriticESN:
         self.n = n = int(s.reservoir)
         data, indices, indptr, self.w2_scale = _build_reservoir(
             n, float(s.density), float(s.spectral_radius), float(s.input_scale), int(s.seed))
-        self.nnz = nnz = int(data.size)
-        m = 6 + n
-        self.EF = np.zeros(E_HDR + 6 * m + m + n + nnz)
-        self.EI = np.zeros(EI_HDR + n + 1 + nnz, dtype=np.int32)
+        sizes = esn_sizes(n, float(s.density))
+        self.nnz = nnz = sizes.nnz
+        self.EF = np.zeros(sizes.ef_len)
+        self.EI = np.zeros(sizes.ei_len, dtype=np.int32)
         self.EI[0] = n
         self.EI[1] = nnz
         _, self.W3, self.z, self.drive, self.data, self.indptr, self.indices = esn_views(

@@ -218,9 +218,9 @@ def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_url
         stopped_by = _serve(host, loops, ready, duration_s=duration_s, idle_exit_s=idle_exit_s,
                             connect_timeout_s=connect_timeout_s)
         # What must survive a stop deadline first: the tlogs (closing flushes them) and the JSON
-        # report; then the printed report, whose Pixhawk-fit lines build the n = 1000 reservoir
-        # (measured 3.1 s at load 10: a supervisor's SIGTERM 5 s after SIGINT used to kill the
-        # firmware there, before its tlog tail and report were written).
+        # report; then the printed report. (Its Pixhawk-fit lines once drew the n = 1000
+        # reservoir, 3.1 s at load 10, and a supervisor's SIGTERM 5 s after SIGINT killed the
+        # firmware there; they are counted from the block sizes now, but the order stays.)
         report = {str(l.sysid): perf_dict(l) for l in loops}
         for link in links:
             link.close()

@@ -1,7 +1,9 @@
 """Does one tick fit a Pixhawk? Multiply-accumulates and state memory at a reservoir size.
 
-Counted from the arrays the core actually allocates (a `CriticESN` built for the size, its CSR
-`nnz`, its `W3` shape, `storage_bytes()`), per tick of `CriticESN.advance` + `evaluate`:
+Counted from the sizes of the arrays the core allocates (`esn.esn_sizes`, from which `CriticESN`
+allocates its blocks: the CSR `nnz`, Ŵ3's shape, the bytes held; no reservoir is drawn, since
+drawing the 1000-unit one and solving for its spectral radius took 1.1 s of CPU in every
+firmware's stop report), per tick of `CriticESN.advance` + `evaluate`:
 
     reservoir matvec [W1 W2] z          nnz
     rank-one update Ŵ3 += a zᵀ          6 (6+n)
@@ -21,7 +23,7 @@ float64 + int32 layout of this Python core.
 from __future__ import annotations
 
 from firmware_py.base.constants import TICK_US
-from firmware_py.core.esn import CriticESN
+from firmware_py.core.esn import esn_sizes
 from firmware_py.scenario import Section
 
 CPU_HZ = 216_000_000
@@ -45,19 +47,20 @@ def tick_cost(esn_section, reservoir: int | None = None) -> dict:
     key = tuple(sorted((k, str(v)) for k, v in values.items()))
     if key in _cache:
         return _cache[key]
-    esn = CriticESN(Section("esn", values))
-    n = esn.n
-    w = esn.W3.shape[0] * esn.W3.shape[1]  # 6 (6+n)
-    sparse = esn.nnz
-    dense = w + 2 * n + w + w + w + esn.z.size + SUBSTEP_MAC * esn.substeps + LAW_FIXED_MAC \
+    sec = Section("esn", values)
+    size = esn_sizes(int(sec.reservoir), float(sec.density))
+    n = size.n
+    w = 6 * size.m  # Ŵ3: 6 × (6+n)
+    sparse = size.nnz
+    dense = w + 2 * n + w + w + w + size.m + SUBSTEP_MAC * int(sec.substeps) + LAW_FIXED_MAC \
         + INNER_MAC
     cycles = sparse * CYCLES_PER_SPARSE_MAC + dense * CYCLES_PER_DENSE_MAC
     # float32 + int16 layout: values, column indices, row pointers (int32), Ŵ3, z, drive, buffers
-    m7_bytes = sparse * (4 + 2) + (n + 1) * 4 + w * 4 + (esn.z.size * 3 + n) * 4
-    out = {"reservoir": n, "nnz": sparse, "w3_shape": tuple(esn.W3.shape),
+    m7_bytes = sparse * (4 + 2) + (n + 1) * 4 + w * 4 + (size.m * 3 + n) * 4
+    out = {"reservoir": n, "nnz": sparse, "w3_shape": (6, size.m),
            "mac": sparse + dense, "cycles": cycles, "m7_us": cycles / CPU_HZ * 1e6,
            "m7_tick_share": cycles / CPU_HZ * 1e6 / TICK_US,
-           "python_bytes": esn.storage_bytes(), "m7_bytes": m7_bytes,
+           "python_bytes": size.storage_bytes, "m7_bytes": m7_bytes,
            "m7_ram_share": m7_bytes / RAM_BYTES}
     _cache[key] = out
     return out

@@ -1,14 +1,26 @@
 """Critic ESN: (34) against its closed form, the gradient against finite differences, the
-sparse storage at reservoir 1000, the matvec, the spectral radius, T2's sign."""
+sparse storage at reservoir 1000, the block sizes, the matvec, the spectral radius, T2's
+sign."""
 import numpy as np
 import pytest
 
-from firmware_py.core.esn import CriticESN
+from firmware_py.core.esn import CriticESN, esn_sizes
 from hil_tests.support.core_scenarios import paper_b, random_critic_state
 
 
 def _esn(n=100, **kw):
     return CriticESN(paper_b(n, **kw).esn)
+
+
+@pytest.mark.parametrize("n, density", [(100, 0.1), (1000, 0.01), (37, 0.05), (8, 0.9)])
+def test_esn_sizes_are_what_the_critic_allocates(n, density):
+    # the Pixhawk fit counts a tick from esn_sizes without drawing the reservoir
+    esn = _esn(n, density=density)
+    size = esn_sizes(n, density)
+    assert (size.n, size.nnz, size.m) == (esn.n, esn.data.size, esn.z.size)
+    assert esn.W3.shape == (6, size.m) and esn.nnz == size.nnz
+    assert (size.ef_len, size.ei_len) == (esn.EF.size, esn.EI.size)
+    assert size.storage_bytes == esn.storage_bytes()
 
 
 def _mats(esn, G):

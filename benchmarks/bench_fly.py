@@ -2,14 +2,21 @@
 targets: ≥ 10× at N = 3, ≥ 3× at N = 10).
 
     python3 benchmarks/bench_fly.py [--vehicles 3,10] [--seconds 30] [--controller proposed]
+    python3 benchmarks/bench_fly.py --ab OLD_TREE [--rounds N] [--vehicles 3] [--seconds 30]
 
 For each N: the default scenario (jsbsim-b) with N vehicles — for N other than its own 3, the V
 formation on a complete graph that `formation timing --vehicles N` uses
 (`tools.cli.cmd_timing.n_vehicle_scenario`) — shortened to `--seconds`, flown lockstep by
 `tools.flight.fly.fly_scenario` (the simulator and N firmware processes over loopback sockets,
-as `formation fly` does). Prints, per N, the simulator's real-time factor (simulated s over the
-wall s from its start to its last state; status.json `real_time_factor`), the wall time of the
-whole command (start-up and analysis included) and its status. Asserts nothing.
+as `formation fly` does), in a fresh process. Prints, per flight, the simulator's real-time
+factor (simulated s over the wall s from its start to its last state; status.json
+`real_time_factor`), the simulator's CPU, the wall time of the whole command (start-up and
+analysis included) and its status.
+
+With `--ab OLD_TREE` (a checkout of an older commit, e.g. `git archive HEAD~1 | tar -x -C
+/tmp/old`) the flights alternate between that tree's code and this one's (old, new, old, …, old:
+`--rounds` new flights), and each new flight's ratios against the mean of the old flights beside
+it are printed: on a shared machine only same-run ratios compare. Asserts nothing.
 """
 from __future__ import annotations
 
@@ -17,43 +24,90 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
 
-from firmware_py.scenario import load_scenario, scenario_from_dict  # noqa: E402
-from tools.cli.cmd_timing import n_vehicle_scenario  # noqa: E402
-from tools.flight.fly import fly_scenario  # noqa: E402
-from tools.flight.scenario_toml import document, write_scenario_toml  # noqa: E402
+# One flight in a fresh process whose PYTHONPATH is the tree measured; prints one JSON line.
+# Written against the API both trees have (fly_scenario, n_vehicle_scenario, document).
+_ONE = r"""
+import json, sys, tempfile, time
+from pathlib import Path
+from firmware_py.scenario import load_scenario, scenario_from_dict
+from tools.cli.cmd_timing import n_vehicle_scenario
+from tools.flight.fly import fly_scenario
+from tools.flight.scenario_toml import document, write_scenario_toml
+n, seconds, controller = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+sc = n_vehicle_scenario(load_scenario("jsbsim-b"), n)
+raw = document(sc)
+raw["scenario"].update(duration_s=seconds, transient_s=min(seconds / 2, 30.0))
+sc = scenario_from_dict(raw, sc.path)
+with tempfile.TemporaryDirectory() as tmp:
+    path = write_scenario_toml(sc, Path(tmp) / f"jsbsim-b-n{n}.toml")
+    t0 = time.monotonic()
+    res = fly_scenario(str(path), controller, Path(tmp) / "run", lockstep=True, progress=False)
+    wall = time.monotonic() - t0
+    status = json.loads((Path(tmp) / "run" / "status.json").read_text())
+    sim = json.loads((Path(tmp) / "run" / "sim-summary.json").read_text())
+print(json.dumps({"rtf": status.get("real_time_factor"), "sim_wall_s": sim["wall_s"],
+                  "sim_cpu_s": sim["cpu_s"], "command_wall_s": wall, "status": res.status,
+                  "reason": res.reason}))
+"""
+
+
+def measure(tree: Path, n: int, seconds: float, controller: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, "-c", _ONE, str(n), str(seconds), controller],
+                         cwd=tree, env=env, capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r["load"] = os.getloadavg()[0]
+    return r
+
+
+def line(tag: str, n: int, seconds: float, r: dict) -> str:
+    return (f"{tag:>4} N = {n:2d}: real-time factor {r['rtf']}× over {seconds:g} s flown "
+            f"(simulator {r['sim_wall_s']:.1f} s wall, {r['sim_cpu_s']:.1f} s CPU); the command "
+            f"{r['command_wall_s']:.1f} s wall; {r['status']}"
+            f"{'' if r['reason'] is None else ' (' + r['reason'] + ')'}; load {r['load']:.2f}")
+
+
+def ab(old: Path, n: int, seconds: float, controller: str, rounds: int) -> None:
+    runs = []
+
+    def run(tag, tree):
+        runs.append((tag, measure(tree, n, seconds, controller)))
+        print(line(tag, n, seconds, runs[-1][1]), flush=True)
+
+    run("old", old)
+    for _ in range(rounds):
+        run("new", ROOT)
+        run("old", old)
+    for k in range(1, len(runs), 2):
+        new, before, after = runs[k][1], runs[k - 1][1], runs[k + 1][1]
+        rtf_old = (before["rtf"] + after["rtf"]) / 2
+        cpu_old = (before["sim_cpu_s"] + after["sim_cpu_s"]) / 2
+        wall_old = (before["command_wall_s"] + after["command_wall_s"]) / 2
+        print(f"round {k // 2 + 1}: real-time factor new/old {new['rtf'] / rtf_old:.2f}x; "
+              f"simulator CPU old/new {cpu_old / new['sim_cpu_s']:.2f}x; command wall old/new "
+              f"{wall_old / new['command_wall_s']:.2f}x")
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vehicles", default="3,10")
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--controller", default="proposed")
+    ap.add_argument("--ab", type=Path, default=None, metavar="OLD_TREE")
+    ap.add_argument("--rounds", type=int, default=1)
     a = ap.parse_args()
     print(f"{platform.node()}: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f} at start")
-    base = load_scenario("jsbsim-b")
     for n in (int(x) for x in a.vehicles.split(",")):
-        sc = n_vehicle_scenario(base, n)
-        raw = document(sc)
-        raw["scenario"].update(duration_s=a.seconds, transient_s=min(a.seconds / 2, 30.0))
-        sc = scenario_from_dict(raw, sc.path)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = write_scenario_toml(sc, Path(tmp) / f"jsbsim-b-n{n}.toml")
-            t0 = time.monotonic()
-            res = fly_scenario(str(path), a.controller, Path(tmp) / "run", lockstep=True,
-                               progress=False)
-            wall = time.monotonic() - t0
-            status = json.loads((Path(tmp) / "run" / "status.json").read_text())
-        print(f"N = {n:2d}: real-time factor {status.get('real_time_factor')}× over "
-              f"{a.seconds:g} s flown; the command {wall:.1f} s wall; {res.status}"
-              f"{'' if res.reason is None else ' (' + res.reason + ')'}; load "
-              f"{os.getloadavg()[0]:.2f}")
+        if a.ab is not None:
+            ab(a.ab.resolve(), n, a.seconds, a.controller, a.rounds)
+        else:
+            print(line("", n, a.seconds, measure(ROOT, n, a.seconds, a.controller)))
 
 
 if __name__ == "__main__":

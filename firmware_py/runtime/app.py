@@ -170,23 +170,6 @@ def set_realtime_priority(priority: int) -> None:
         pass
 
 
-def set_batch_scheduling() -> bool:
-    """SCHED_BATCH for a lockstep firmware: True when the policy took.
-
-    In lockstep the simulator sends the tick's states one vehicle after the other; a firmware
-    woken by its state would otherwise preempt the simulator on its core (CFS wake-up
-    preemption) and hold back the next vehicle's state for a whole firmware tick while the
-    other core idles. A SCHED_BATCH task never preempts on wake-up: it waits for the simulator
-    to finish sending and block, then the firmwares share both cores. Lockstep time is the
-    simulator's, so nothing in the flight depends on it; real time keeps the normal policy,
-    whose wake-up preference is what makes a 2 ms deadline. Needs no privilege (sched(7))."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (OSError, AttributeError):  # not Linux, or refused: the normal policy is correct too
-        return False
-    return True
-
-
 def _sim_urls(sysids, sim_url: str | None, sim_ports_file: Path | None) -> dict[int, str]:
     if sim_ports_file is not None:
         try:
@@ -213,8 +196,6 @@ def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_url
                  signing_key=None, rt_priority=0, report_lines=None) -> int:
     if rt_priority:
         set_realtime_priority(rt_priority)
-    elif pacing == "lockstep":
-        set_batch_scheduling()
     _check_sysids(scenario, sysids)
     sims = _sim_urls(sysids, sim_url, sim_ports_file)
     clock = MonotonicClock()

@@ -316,3 +316,33 @@ def test_lockstep_flight_is_bit_identical_twice(scenario, tmp_path):
         for k, (x, y) in enumerate(zip(pa[key], pb[key])):
             assert x == y, f"{key}: message {k} differs"
     print(f"\nDETERMINISM: {len(pa)} streams, {sum(map(len, pa.values()))} payloads identical")
+
+
+@pytest.mark.timeout(600)
+def test_one_firmware_process_hosting_the_three_vehicles_flies_the_same_flight(procs, tmp_path):
+    """`formation firmware --sysid 1,2,3 --sim-ports-file`: the same lockstep flight as one process
+    per vehicle (`formation fly`), message for message; only the layout of the processes differs."""
+    from hil_tests.support.processes import formation_cmd, wait_for
+
+    a, c = tmp_path / "per-vehicle", tmp_path / "hosted"
+    a.mkdir()
+    c.mkdir()
+    fly("paper-a", "proposed", a, {"scenario.duration_s": 2.0})
+    scenario = next(a.rglob("scenario.toml"))  # the very file that flight flew
+    ports = c / "ports.json"
+    sim = procs.start(formation_cmd("sim", "--scenario", str(scenario), "--lockstep",
+                                    "--base-port", "0", "--ports-file", str(ports),
+                                    "--tlog-dir", str(c), "--connect-timeout-s", "60"),
+                      name="sim")
+    wait_for(lambda: ports.exists() and ports.stat().st_size > 0, 60,
+             what="the simulator's ports file")
+    fw = procs.start(formation_cmd("firmware", "--sysid", "1,2,3", "--scenario", str(scenario),
+                                   "--sim-ports-file", str(ports), "--lockstep",
+                                   "--tlog-dir", str(c)), name="fw")
+    assert sim.wait(300) == 0, sim.describe() + "\n" + fw.describe()
+    fw.stop()
+    pa, pc = _payloads(a), _payloads(c)
+    assert pa and sorted(pa) == sorted(pc), (sorted(pa), sorted(pc))
+    for key in pa:
+        assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
+        assert pa[key] == pc[key], f"{key}: the hosted flight's messages differ"

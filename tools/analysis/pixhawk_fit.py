@@ -35,18 +35,13 @@ SUBSTEP_MAC = 150
 LAW_FIXED_MAC = 300
 INNER_MAC = 40
 
-_cache: dict[tuple, dict] = {}
-
 
 def tick_cost(esn_section, reservoir: int | None = None) -> dict:
-    """MACs, cycles, time and memory of one tick for the ESN of `esn_section` (size overridable)."""
-
+    """MACs, cycles, time and memory of one tick for the ESN of `esn_section` (size overridable).
+    Counted from the sizes alone, so cheap enough to need no cache."""
     values = esn_section.as_dict() if hasattr(esn_section, "as_dict") else dict(esn_section)
     if reservoir is not None:
         values["reservoir"] = int(reservoir)
-    key = tuple(sorted((k, str(v)) for k, v in values.items()))
-    if key in _cache:
-        return _cache[key]
     sec = Section("esn", values)
     size = esn_sizes(int(sec.reservoir), float(sec.density))
     n = size.n
@@ -57,13 +52,11 @@ def tick_cost(esn_section, reservoir: int | None = None) -> dict:
     cycles = sparse * CYCLES_PER_SPARSE_MAC + dense * CYCLES_PER_DENSE_MAC
     # float32 + int16 layout: values, column indices, row pointers (int32), Ŵ3, z, drive, buffers
     m7_bytes = sparse * (4 + 2) + (n + 1) * 4 + w * 4 + (size.m * 3 + n) * 4
-    out = {"reservoir": n, "nnz": sparse, "w3_shape": (6, size.m),
-           "mac": sparse + dense, "cycles": cycles, "m7_us": cycles / CPU_HZ * 1e6,
-           "m7_tick_share": cycles / CPU_HZ * 1e6 / TICK_US,
-           "python_bytes": size.storage_bytes, "m7_bytes": m7_bytes,
-           "m7_ram_share": m7_bytes / RAM_BYTES}
-    _cache[key] = out
-    return out
+    return {"reservoir": n, "nnz": sparse, "w3_shape": (6, size.m),
+            "mac": sparse + dense, "cycles": cycles, "m7_us": cycles / CPU_HZ * 1e6,
+            "m7_tick_share": cycles / CPU_HZ * 1e6 / TICK_US,
+            "python_bytes": size.storage_bytes, "m7_bytes": m7_bytes,
+            "m7_ram_share": m7_bytes / RAM_BYTES}
 
 
 def fit_lines(scenario, sizes=(100, 1000)) -> list[str]:

@@ -28,6 +28,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ab_rounds import alternate  # benchmarks/ab_rounds.py, beside this script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # One flight in a fresh process whose PYTHONPATH is the tree measured; prints one JSON line.
@@ -74,22 +76,14 @@ def line(tag: str, n: int, seconds: float, r: dict) -> str:
 
 
 def ab(old: Path, n: int, seconds: float, controller: str, rounds: int) -> None:
-    runs = []
-
-    def run(tag, tree):
-        runs.append((tag, measure(tree, n, seconds, controller)))
-        print(line(tag, n, seconds, runs[-1][1]), flush=True)
-
-    run("old", old)
-    for _ in range(rounds):
-        run("new", ROOT)
-        run("old", old)
-    for k in range(1, len(runs), 2):
-        new, before, after = runs[k][1], runs[k - 1][1], runs[k + 1][1]
+    rounds_run = alternate(lambda: measure(old, n, seconds, controller),
+                           lambda: measure(ROOT, n, seconds, controller), rounds,
+                           lambda tag, r: print(line(tag, n, seconds, r), flush=True))
+    for k, (new, before, after) in enumerate(rounds_run, 1):
         rtf_old = (before["rtf"] + after["rtf"]) / 2
         cpu_old = (before["sim_cpu_s"] + after["sim_cpu_s"]) / 2
         wall_old = (before["command_wall_s"] + after["command_wall_s"]) / 2
-        print(f"round {k // 2 + 1}: real-time factor new/old {new['rtf'] / rtf_old:.2f}x; "
+        print(f"round {k}: real-time factor new/old {new['rtf'] / rtf_old:.2f}x; "
               f"simulator CPU old/new {cpu_old / new['sim_cpu_s']:.2f}x; command wall old/new "
               f"{wall_old / new['command_wall_s']:.2f}x")
 

@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ab_rounds import alternate  # benchmarks/ab_rounds.py, beside this script
+
 ROOT = Path(__file__).resolve().parent.parent
 
 # run in a fresh process with PYTHONPATH = the tree measured; prints one JSON line
@@ -59,21 +61,15 @@ def line(tag: str, r: dict) -> str:
 
 
 def ab(log_path: Path, old: Path, rounds: int) -> None:
-    runs = [("old", measure(log_path, old))]
-    print(line(*runs[-1]), flush=True)
-    for _ in range(rounds):
-        for tag, tree in (("new", ROOT), ("old", old)):
-            runs.append((tag, measure(log_path, tree)))
-            print(line(*runs[-1]), flush=True)
-    for k in range(1, len(runs), 2):
-        new, before, after = runs[k][1], runs[k - 1][1], runs[k + 1][1]
+    rounds_run = alternate(lambda: measure(log_path, old), lambda: measure(log_path, ROOT),
+                           rounds, lambda tag, r: print(line(tag, r), flush=True))
+    for k, (new, before, after) in enumerate(rounds_run, 1):
         for key in ("read_cpu", "reexec_cpu"):
             o = (before[key] + after[key]) / 2
-            print(f"run {k // 2 + 1}: {key} old {o:.2f} s / new {new[key]:.2f} s = "
-                  f"{o / new[key]:.2f}x")
+            print(f"run {k}: {key} old {o:.2f} s / new {new[key]:.2f} s = {o / new[key]:.2f}x")
         o = (before["read_cpu"] + before["reexec_cpu"] + after["read_cpu"]
              + after["reexec_cpu"]) / 2
-        print(f"run {k // 2 + 1}: read + re-execution CPU old {o:.2f} s / new "
+        print(f"run {k}: read + re-execution CPU old {o:.2f} s / new "
               f"{new['read_cpu'] + new['reexec_cpu']:.2f} s = "
               f"{o / (new['read_cpu'] + new['reexec_cpu']):.2f}x")
 

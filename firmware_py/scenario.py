@@ -262,6 +262,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         # much wall time, so a lost datagram costs this, not the vehicle timeout (sitl/sim.py).
         # At most half of both timeouts (cross-field check below).
         "retransmit_ms": Field("int", 15, lo=1, hi=60_000),
+        # Lockstep: a vehicle is stepped as soon as its own answer to the tick is in, while the
+        # others still compute (sitl/sim.py); false steps every vehicle when the tick is complete.
+        # The same flight bit for bit either way (hil_tests: test_sim_process.py).
+        "early_step": Field("bool", True, doc="lockstep: step each vehicle as soon as its "
+                            "answer is in (false: all when the tick is complete; same flight)"),
         # The kinematic backend's airspeed: 0 = model (1) exactly (V̇ = 0, the paper's); τ > 0 = a
         # first-order hold of the firmware's airspeed command, V̇ = (V_c − V)/τ, so that the
         # path-parameter coordination's ΔV can move a vehicle along the path (issue 12).

@@ -4,8 +4,7 @@ A backend flies the scenario's N vehicles. The simulator process (`sitl.sim`) dr
 
     backend.reset()                         # every vehicle at its initial state, time_usec = 0
     backend.write_states(states)            # fill one VehicleState per vehicle (paper + geodetic)
-    backend.step(dt_us, commands, each)     # advance by dt_us with one ActuatorCommand per vehicle;
-                                            # each(i) as soon as vehicle i is stepped
+    backend.step(dt_us, commands)           # advance by dt_us with one ActuatorCommand per vehicle
     backend.truth                           # float64[N, len(TRUTH_FIELDS)] ground truth,
                                             # paper frame
     backend.fault                           # None, or a one-line description of a fatal fault
@@ -115,12 +114,15 @@ class Backend(ABC):
     def reset(self) -> None:
         """Every vehicle at the scenario's initial state; time_usec = 0; counters cleared."""
 
-    @abstractmethod
-    def step(self, dt_us: int, commands: Sequence[ActuatorCommand], each=None) -> None:
-        """Advance every vehicle by dt_us with commands[i] (already the held one if it is late).
+    # A backend whose vehicles share nothing inside a step may also offer the step in parts
+    # (`vehicle_steps = True`: begin_step(dt_us), step_vehicle(i, command) once per vehicle in
+    # any order, finish_step()), which the lockstep simulator uses to step a vehicle as soon as
+    # its answer is in. The parts in index order are `step`, bit for bit.
+    vehicle_steps = False
 
-        `each(i)`, when given, is called as soon as vehicle i's new state is ready (the simulator
-        sends it at once, so that firmware computes while the other vehicles are stepped)."""
+    @abstractmethod
+    def step(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
+        """Advance every vehicle by dt_us with commands[i] (already the held one if it is late)."""
 
     @abstractmethod
     def write_state(self, i: int, state: VehicleState) -> None:

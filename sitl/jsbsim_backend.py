@@ -148,6 +148,11 @@ class JSBSimBackend(Backend):
         self._raw = [[0.0] * len(_STATE_PROPS) for _ in range(self.n)]  # last JSBSim read-out
         self._truth_list = self.truth.tolist()  # the same rows as plain floats
         self._psi = [0.0] * self.n  # unwrapped ψ of the air-relative velocity, per vehicle
+        self._no_faults = [None] * self.n
+        self._faults = [None] * self.n  # this tick's fault per vehicle (None: none)
+        self._frames = self.frames_per_tick  # JSBSim frames of the step under way
+        self._wind_rows = self.wind.tolist()
+        self._step_end_usec = 0
 
         jsbsim.FGJSBBase().debug_lvl = 0  # no banner per FGFDMExec
         root = jsbsim_root()
@@ -223,31 +228,55 @@ class JSBSimBackend(Backend):
             we.set_double_value(wy / FT)
             wd.set_double_value(-wz / FT)  # paper z up → NED down
 
-    def step(self, dt_us: int, commands: Sequence[ActuatorCommand], each=None) -> None:
-        frames = (self.frames_per_tick if dt_us == self.tick_us
-                  else substeps_per_tick(self.physics_hz, dt_us))
+    # A tick in three parts, so that a lockstep simulator can step a vehicle as soon as its
+    # answer is in, while the other firmwares still compute theirs (sim.py): `begin_step` (the
+    # wind of (64) at the tick's start, for every vehicle), `step_vehicle(i, command)` once per
+    # vehicle in any order, `finish_step` (the clock, the truth, the first fault by vehicle
+    # index). The vehicles share nothing inside a tick, so the order changes no bit of it.
+    # `step` is the three in index order.
+    vehicle_steps = True
+
+    def step(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
+        self.begin_step(dt_us)
+        for i in range(self.n):
+            self.step_vehicle(i, commands[i])
+        self.finish_step()
+
+    def begin_step(self, dt_us: int) -> None:
+        self._frames = (self.frames_per_tick if dt_us == self.tick_us
+                        else substeps_per_tick(self.physics_hz, dt_us))
         # Wind of (64) at the start of the step, held over it (its fastest term is 0.5 rad/s).
         self.disturbance.eval_into(self.time_usec, self.wind)
         self._apply_wind()
-        self.time_usec += dt_us
-        wind = self.wind.tolist()
-        guard, rows, nodes, fdms = self.guard, self._cmd_rows, self._cmd_nodes, self.fdms
-        for i in range(self.n):
-            row = rows[i]
-            guard.apply(i, commands[i], row)
-            ail, elev, thr, rud = row
-            n_ail, n_elev, n_thr, n_rud = nodes[i]
-            n_ail.set_double_value(ail)  # the signs of _CMD_PROPS: JSBSim's elevator and rudder
-            n_elev.set_double_value(-elev)  # are the opposite of PX4's
-            n_thr.set_double_value(thr)
-            n_rud.set_double_value(-rud)
-            fdm = fdms[i]
-            for _ in range(frames):
-                fdm.run()
-            self._read_vehicle(i, wind[i])
-            if each is not None:
-                each(i)
+        self._wind_rows = self.wind.tolist()
+        self._step_end_usec = self.time_usec + dt_us
+        self._faults[:] = self._no_faults
+
+    def step_vehicle(self, i: int, command: ActuatorCommand) -> None:
+        row = self._cmd_rows[i]
+        self.guard.apply(i, command, row)
+        ail, elev, thr, rud = row
+        n_ail, n_elev, n_thr, n_rud = self._cmd_nodes[i]
+        n_ail.set_double_value(ail)  # the signs of _CMD_PROPS: JSBSim's elevator and rudder
+        n_elev.set_double_value(-elev)  # are the opposite of PX4's
+        n_thr.set_double_value(thr)
+        n_rud.set_double_value(-rud)
+        run = self.fdms[i].run
+        for _ in range(self._frames):
+            run()
+        self._faults[i] = self._read_vehicle(i, self._wind_rows[i], self._step_end_usec)
+
+    def finish_step(self) -> None:
+        self.time_usec = self._step_end_usec
         self.truth[:] = self._truth_list
+        self._first_fault()
+
+    def _first_fault(self) -> None:
+        if self.fault is None:
+            for msg in self._faults:
+                if msg is not None:
+                    self.fault = msg
+                    return
 
     @property
     def cmd(self) -> np.ndarray:
@@ -258,10 +287,12 @@ class JSBSimBackend(Backend):
     def _read_truth(self) -> None:
         wind = self.wind.tolist()
         for i in range(self.n):
-            self._read_vehicle(i, wind[i])
+            self._faults[i] = self._read_vehicle(i, wind[i], self.time_usec)
         self.truth[:] = self._truth_list
+        self._first_fault()
 
-    def _read_vehicle(self, i: int, w) -> None:
+    def _read_vehicle(self, i: int, w, time_usec: int) -> str | None:
+        """Vehicle i's truth row from JSBSim; returns what is wrong with its state (None: fine)."""
         # Plain floats here (numpy scalar arithmetic costs ~10x more per operation); the numpy
         # `truth` row is written once.
         s = [node.get_double_value() for node in self._state_nodes[i]]
@@ -289,13 +320,12 @@ class JSBSimBackend(Backend):
         self._psi[i] = psi
         self._truth_list[i] = (x, y, z, psi, gamma, v_air, vn, ve, -vd, s[6], s[7],
                                w[0], w[1], w[2], s[8])
-        if self.fault is None:
-            if not math.isfinite(sum(s)):  # a NaN or an infinity anywhere propagates
-                self.fault = (f"vehicle {self.sysids[i]}: non-finite JSBSim state at "
-                              f"t = {self.time_usec / 1e6:.3f} s")
-            elif s[13] <= 0.0 or s[14] > 0.0:  # below the terrain, or a wheel on it
-                self.fault = (f"vehicle {self.sysids[i]}: hit the ground at "
-                              f"t = {self.time_usec / 1e6:.3f} s")
+        if not math.isfinite(sum(s)):  # a NaN or an infinity anywhere propagates
+            return (f"vehicle {self.sysids[i]}: non-finite JSBSim state at "
+                    f"t = {time_usec / 1e6:.3f} s")
+        if s[13] <= 0.0 or s[14] > 0.0:  # below the terrain, or a wheel on it
+            return f"vehicle {self.sysids[i]}: hit the ground at t = {time_usec / 1e6:.3f} s"
+        return None
 
     def write_state(self, i: int, st: VehicleState) -> None:
         s = self._raw[i]

@@ -67,7 +67,7 @@ class KinematicBackend(Backend):
         self.disturbance.eval_into(0, self.wind)
         self._fill_truth()
 
-    def step(self, dt_us: int, commands: Sequence[ActuatorCommand], each=None) -> None:
+    def step(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
         self.disturbance.eval_into(self.time_usec, self.wind)
         rows = self._cmd_rows
         for i in range(self.n):
@@ -86,9 +86,6 @@ class KinematicBackend(Backend):
             bad = int(np.flatnonzero(~np.isfinite(st).all(axis=1))[0])
             self.fault = (f"vehicle {self.sysids[bad]}: non-finite kinematic state at "
                           f"t = {self.time_usec / 1e6:.3f} s")
-        if each is not None:  # one vectorised step for all: every state is ready now
-            for i in range(self.n):
-                each(i)
 
     def _hold_airspeed(self, dt_us: int, commands: Sequence[ActuatorCommand]) -> None:
         gain = 1.0 - math.exp(-dt_us * 1e-6 / self._airspeed_tau_s)

@@ -345,6 +345,9 @@ class Simulator:
         self._act_seen = [0] * self.n  # HIL_ACTUATOR_CONTROLS counted in by the link
         self._act_delivered = [0] * self.n  # of which the link delivered (passed its checks)
         self._act_ok = [0] * self.n
+        self._answered_now: list[int] = []  # lockstep: vehicles whose answer to this tick came
+        # in since the loop last looked (it steps them at once, backend.vehicle_steps)
+        self.early_step = bool(scenario.sitl.early_step)
         self.stop_signal: int | None = None
         # The mavlink_bridge router: vehicle links receive the other vehicles' DEBUG_FLOAT_ARRAY
         # (neighbour states "NBR", telemetry "FORM") and what a GCS sends them; GCS outputs receive
@@ -421,6 +424,7 @@ class Simulator:
         router = self.router
         gate = self.gate
         lockstep = self.pacing == "lockstep"
+        answered = self._answered_now
 
         def handler(msg, obj) -> None:
             mid = msg.get_msgId()
@@ -432,6 +436,7 @@ class Simulator:
                 if lockstep:
                     if not gate.answer(i, obj.time_usec):
                         return
+                    answered.append(i)  # its first answer: the command of this tick is final
                 elif obj.time_usec < cmd.time_usec or obj.time_usec > self.backend.time_usec:
                     return  # realtime: keep the newest answer to a state already sent
                 cmd.time_usec = obj.time_usec
@@ -603,8 +608,19 @@ class Simulator:
         send_state = self._send_state
         n = self.n
         tick = 0
+        # Step each vehicle as soon as its own answer is in (a backend whose vehicles share
+        # nothing inside a step; JSBSim): the step leaves the tick's critical path but for the
+        # vehicle that answers last. Only an answer the gate took as the tick's first is final;
+        # a held command (rejected, lost) can still be replaced by a late good answer, so those
+        # vehicles are stepped when the tick is complete, as every vehicle was before.
+        split = backend.vehicle_steps and self.early_step
+        answered_now = self._answered_now
+        stepped = [False] * n
         self._send_states()
         gate.begin(backend.time_usec)
+        answered_now.clear()
+        if split:
+            backend.begin_step(tick_us)
         # Retransmission (a lost state or answer must not stall the fleet for the vehicle
         # timeout): every `sitl.retransmit_ms` of wall time without a complete tick, the tick's
         # state is sent again to each vehicle that has not answered it. The firmware answers a
@@ -615,12 +631,17 @@ class Simulator:
         keepalive_ns = self.keepalive_ms * 1_000_000
         sent_ns = kept_ns = self.clock_ns()
         while True:
+            if split and answered_now:
+                self._step_answered(stepped)
             if gate.complete:
                 # Step every vehicle, then send every state: measured 2x faster than sending
                 # each state as soon as its vehicle is stepped (fewer wake-ups and context
                 # switches on both sides). The last tick sends nothing.
                 last = backend.time_usec + tick_us >= self.end_usec
-                backend.step(tick_us, commands)
+                if split:
+                    self._step_the_rest(stepped)
+                else:
+                    backend.step(tick_us, commands)
                 if not last:
                     for i in range(n):
                         send_state(i)
@@ -632,6 +653,9 @@ class Simulator:
                     return EXIT_DONE, "end of scenario", tick
                 self.flush_gcs()
                 gate.begin(backend.time_usec)
+                answered_now.clear()
+                if split:
+                    backend.begin_step(tick_us)
                 sent_ns = kept_ns = gate.opened_ns
                 if self.stop_signal is not None:
                     return (*self._stop_status(), tick)
@@ -665,6 +689,23 @@ class Simulator:
             remaining_ns = min(gate.timeout_ns - (now - gate.opened_ns),
                                sent_ns + retransmit_ns - now, kept_ns + keepalive_ns - now)
             self.poll_ready(min(0.05, max(0, remaining_ns) / 1e9), 1)
+
+    def _step_answered(self, stepped: list) -> None:
+        """Step the vehicles whose answer to this tick has come since the loop last looked."""
+        backend, commands = self.backend, self.commands
+        for i in self._answered_now:
+            backend.step_vehicle(i, commands[i])
+            stepped[i] = True
+        self._answered_now.clear()
+
+    def _step_the_rest(self, stepped: list) -> None:
+        """The tick is complete: step the vehicles not stepped yet (held commands), finish."""
+        backend, commands = self.backend, self.commands
+        for i in range(self.n):
+            if not stepped[i]:
+                backend.step_vehicle(i, commands[i])
+            stepped[i] = False
+        backend.finish_step()
 
     def _resend_state(self, gate, *, answered: bool) -> None:
         """The current tick's state again: to each vehicle that has not answered it (a

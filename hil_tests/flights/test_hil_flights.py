@@ -319,6 +319,30 @@ def test_lockstep_flight_is_bit_identical_twice(scenario, tmp_path):
 
 
 @pytest.mark.timeout(600)
+def test_stepping_each_vehicle_on_its_answer_flies_the_same_flight(tmp_path):
+    """The lockstep simulator steps a JSBSim vehicle as soon as its answer is in
+    (`sitl.early_step`, default); the flight is the one stepping every vehicle when the tick is
+    complete, message for message and bit for bit in the ground truth."""
+    a, b = tmp_path / "on-answer", tmp_path / "when-complete"
+    a.mkdir()
+    b.mkdir()
+    fly("jsbsim-b", "proposed", a, {"scenario.duration_s": 2.0})
+    fly("jsbsim-b", "proposed", b, {"scenario.duration_s": 2.0, "sitl.early_step": False})
+    assert "early_step = false" in next(b.rglob("scenario.toml")).read_text()
+    pa, pb = _payloads(a), _payloads(b)
+    assert pa and sorted(pa) == sorted(pb), (sorted(pa), sorted(pb))
+    for key in pa:
+        assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
+        assert pa[key] == pb[key], f"{key}: the messages differ"
+    ta, tb = np.load(next(a.rglob("truth.npz"))), np.load(next(b.rglob("truth.npz")))
+    assert sorted(ta.files) == sorted(tb.files)
+    arrays = [f for f in ta.files if f != "meta"]  # meta: the run's paths and wall-clock counters
+    assert "state" in arrays and len(ta["time_usec"]) >= 1000, ta.files
+    for f in arrays:
+        assert np.array_equal(ta[f], tb[f]), f
+
+
+@pytest.mark.timeout(600)
 def test_one_firmware_process_hosting_the_three_vehicles_flies_the_same_flight(procs, tmp_path):
     """`formation firmware --sysid 1,2,3 --sim-ports-file`: the same lockstep flight as one process
     per vehicle (`formation fly`), message for message; only the layout of the processes differs."""

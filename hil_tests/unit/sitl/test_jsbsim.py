@@ -227,3 +227,69 @@ def test_touching_the_ground_is_a_fault_not_a_flight():
             break
     assert b.fault is not None and "vehicle 1: hit the ground at t = " in b.fault
     assert b.time_usec < 10_000_000
+
+
+def _varied_commands(b, k):
+    """Trim plus a different small deflection per vehicle and tick (every channel moves)."""
+    cmds = _trim_commands(b)
+    for i, c in enumerate(cmds):
+        w = 0.7 * k + 1.3 * i
+        c.aileron += 0.05 * math.sin(w)
+        c.elevator += 0.03 * math.cos(1.1 * w)
+        c.throttle += 0.1 * math.sin(0.3 * w)
+        c.rudder += 0.02 * math.cos(w)
+    return cmds
+
+
+def test_the_step_in_parts_in_any_vehicle_order_is_the_step_bit_for_bit():
+    # The lockstep simulator steps a vehicle as soon as its answer is in (sitl/sim.py), so the
+    # vehicles are stepped in answer order; with the wind of (64) on.
+    whole, parts = (JSBSimBackend(load_scenario("jsbsim-b")) for _ in range(2))
+    whole.reset()
+    parts.reset()
+    assert whole.vehicle_steps
+    orders = ([2, 0, 1], [1, 2, 0], [0, 1, 2], [2, 1, 0])
+    st_w, st_p = VehicleState(), VehicleState()
+    for k in range(400):
+        cmds = _varied_commands(whole, k)
+        whole.step(2000, cmds)
+        parts.begin_step(2000)
+        for i in orders[k % len(orders)]:
+            parts.step_vehicle(i, cmds[i])
+        assert parts.time_usec == 2000 * k  # the clock moves when the step is finished
+        parts.finish_step()
+        assert parts.time_usec == whole.time_usec
+        assert np.array_equal(parts.truth, whole.truth), k
+        for i in range(whole.n):
+            whole.write_state(i, st_w)
+            parts.write_state(i, st_p)
+            assert [getattr(st_p, f) for f in VehicleState.__slots__] == \
+                [getattr(st_w, f) for f in VehicleState.__slots__]
+    assert whole.fault is None and parts.fault is None
+    assert np.abs(whole.wind).max() > 0.0  # the wind was on
+
+
+def test_two_vehicles_hitting_the_ground_in_one_tick_name_the_first_in_any_step_order():
+    doc = _doc()
+    for v in doc["vehicle"]:
+        v["position_m"] = [0.0, 0.0, 30.0]  # both 30 m above the origin's terrain, side by side
+    doc["vehicle"] = doc["vehicle"][:2]
+    doc["formation"]["offsets_m"] = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    doc["graph"]["topologies"] = [[[0, 1], [1, 0]]]
+    doc["graph"]["initial"] = 0
+    doc["graph"]["switch_t_s"], doc["graph"]["switch_to"] = [], []
+    doc["disturbance"]["model"] = "none"
+    b = JSBSimBackend(scenario_from_dict(doc, "low2.toml"))
+    b.reset()
+    cmds = _trim_commands(b)
+    for c in cmds:
+        c.elevator, c.throttle = -0.5, 0.0  # nose down, the same for both
+    for _ in range(5000):
+        b.begin_step(2000)
+        b.step_vehicle(1, cmds[1])
+        b.step_vehicle(0, cmds[0])
+        b.finish_step()
+        if b.fault:
+            break
+    assert b.fault is not None and b.fault.startswith("vehicle 1: hit the ground at t = ")
+    assert f"t = {b.time_usec / 1e6:.3f} s" in b.fault  # the time at the end of the step

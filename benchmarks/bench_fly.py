@@ -3,6 +3,7 @@ targets: ≥ 10× at N = 3, ≥ 3× at N = 10).
 
     python3 benchmarks/bench_fly.py [--vehicles 3,10] [--seconds 30] [--controller proposed]
     python3 benchmarks/bench_fly.py --ab OLD_TREE [--rounds N] [--vehicles 3] [--seconds 30]
+    python3 benchmarks/bench_fly.py --firmware-processes n,2 [--rounds N] [--vehicles 10]
 
 For each N: the default scenario (jsbsim-b) with N vehicles — for N other than its own 3, the V
 formation on a complete graph that `formation timing --vehicles N` uses
@@ -16,7 +17,10 @@ analysis included) and its status.
 With `--ab OLD_TREE` (a checkout of an older commit, e.g. `git archive HEAD~1 | tar -x -C
 /tmp/old`) the flights alternate between that tree's code and this one's (old, new, old, …, old:
 `--rounds` new flights), and each new flight's ratios against the mean of the old flights beside
-it are printed: on a shared machine only same-run ratios compare. Asserts nothing.
+it are printed: on a shared machine only same-run ratios compare. With `--firmware-processes
+n,K,…` the flights of this tree alternate between those layouts (n: one firmware process per
+vehicle, `formation fly`'s default; K: `--firmware-processes K`), `--rounds` times, with each
+flight's real-time factor over the round's first layout's. Asserts nothing.
 """
 from __future__ import annotations
 
@@ -42,6 +46,7 @@ from tools.cli.cmd_timing import n_vehicle_scenario
 from tools.flight.fly import fly_scenario
 from tools.flight.scenario_toml import document, write_scenario_toml
 n, seconds, controller = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+layout = {} if sys.argv[4] == "n" else {"firmware_processes": int(sys.argv[4])}
 sc = n_vehicle_scenario(load_scenario("jsbsim-b"), n)
 raw = document(sc)
 raw["scenario"].update(duration_s=seconds, transient_s=min(seconds / 2, 30.0))
@@ -49,7 +54,8 @@ sc = scenario_from_dict(raw, sc.path)
 with tempfile.TemporaryDirectory() as tmp:
     path = write_scenario_toml(sc, Path(tmp) / f"jsbsim-b-n{n}.toml")
     t0 = time.monotonic()
-    res = fly_scenario(str(path), controller, Path(tmp) / "run", lockstep=True, progress=False)
+    res = fly_scenario(str(path), controller, Path(tmp) / "run", lockstep=True, progress=False,
+                       **layout)
     wall = time.monotonic() - t0
     status = json.loads((Path(tmp) / "run" / "status.json").read_text())
     sim = json.loads((Path(tmp) / "run" / "sim-summary.json").read_text())
@@ -59,9 +65,9 @@ print(json.dumps({"rtf": status.get("real_time_factor"), "sim_wall_s": sim["wall
 """
 
 
-def measure(tree: Path, n: int, seconds: float, controller: str) -> dict:
+def measure(tree: Path, n: int, seconds: float, controller: str, layout: str = "n") -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree))
-    out = subprocess.run([sys.executable, "-c", _ONE, str(n), str(seconds), controller],
+    out = subprocess.run([sys.executable, "-c", _ONE, str(n), str(seconds), controller, layout],
                          cwd=tree, env=env, capture_output=True, text=True, check=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     r["load"] = os.getloadavg()[0]
@@ -88,6 +94,17 @@ def ab(old: Path, n: int, seconds: float, controller: str, rounds: int) -> None:
               f"{wall_old / new['command_wall_s']:.2f}x")
 
 
+def layouts(n: int, seconds: float, controller: str, which: list[str], rounds: int) -> None:
+    for k in range(1, rounds + 1):
+        first = None
+        for lay in which:
+            r = measure(ROOT, n, seconds, controller, lay)
+            first = first or r
+            print(line(f"{lay:>2}p", n, seconds, r)
+                  + f"; round {k}: {r['rtf'] / first['rtf']:.2f}x of layout {which[0]}",
+                  flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vehicles", default="3,10")
@@ -95,10 +112,14 @@ def main() -> None:
     ap.add_argument("--controller", default="proposed")
     ap.add_argument("--ab", type=Path, default=None, metavar="OLD_TREE")
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--firmware-processes", default=None, metavar="n,K,…",
+                    help="alternate these layouts (n: one process per vehicle)")
     a = ap.parse_args()
     print(f"{platform.node()}: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f} at start")
     for n in (int(x) for x in a.vehicles.split(",")):
-        if a.ab is not None:
+        if a.firmware_processes is not None:
+            layouts(n, a.seconds, a.controller, a.firmware_processes.split(","), a.rounds)
+        elif a.ab is not None:
             ab(a.ab.resolve(), n, a.seconds, a.controller, a.rounds)
         else:
             print(line("", n, a.seconds, measure(ROOT, n, a.seconds, a.controller)))

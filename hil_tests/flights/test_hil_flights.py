@@ -18,6 +18,7 @@ change pass: a change that needs looser bounds is a change of behaviour, to be a
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -343,30 +344,30 @@ def test_stepping_each_vehicle_on_its_answer_flies_the_same_flight(tmp_path):
 
 
 @pytest.mark.timeout(600)
-def test_one_firmware_process_hosting_the_three_vehicles_flies_the_same_flight(procs, tmp_path):
-    """`formation firmware --sysid 1,2,3 --sim-ports-file`: the same lockstep flight as one process
-    per vehicle (`formation fly`), message for message; only the layout of the processes differs."""
-    from hil_tests.support.processes import formation_cmd, wait_for
-
+def test_firmware_processes_hosting_several_vehicles_fly_the_same_flight(tmp_path):
+    """`formation fly --firmware-processes 2`: vehicles 1 and 2 in one firmware process (`--sysid
+    1,2 --sim-ports-file`), vehicle 3 in another; the same lockstep flight as one process per
+    vehicle, message for message; only the layout of the processes differs."""
     a, c = tmp_path / "per-vehicle", tmp_path / "hosted"
     a.mkdir()
     c.mkdir()
     fly("paper-a", "proposed", a, {"scenario.duration_s": 2.0})
-    scenario = next(a.rglob("scenario.toml"))  # the very file that flight flew
-    ports = c / "ports.json"
-    sim = procs.start(formation_cmd("sim", "--scenario", str(scenario), "--lockstep",
-                                    "--base-port", "0", "--ports-file", str(ports),
-                                    "--tlog-dir", str(c), "--connect-timeout-s", "60"),
-                      name="sim")
-    wait_for(lambda: ports.exists() and ports.stat().st_size > 0, 60,
-             what="the simulator's ports file")
-    fw = procs.start(formation_cmd("firmware", "--sysid", "1,2,3", "--scenario", str(scenario),
-                                   "--sim-ports-file", str(ports), "--lockstep",
-                                   "--tlog-dir", str(c)), name="fw")
-    assert sim.wait(300) == 0, sim.describe() + "\n" + fw.describe()
-    fw.stop()
+    fly_mod = _fly_module()
+    overrides = {**FLIGHT["paper-a"], "controller.kind": "proposed", "scenario.duration_s": 2.0}
+    res = fly_mod.fly_scenario("paper-a", "proposed", c, lockstep=True, progress=False,
+                               overrides=overrides, firmware_processes=2)
+    assert _get(res, "ok", True), _get(res, "reason")
+    assert sorted(p.name for p in c.glob("firmware-*.json")) == ["firmware-1+2.json",
+                                                                 "firmware-3.json"]
+    status = json.loads((c / "status.json").read_text())
+    assert status["firmware_processes"] == 2
     pa, pc = _payloads(a), _payloads(c)
     assert pa and sorted(pa) == sorted(pc), (sorted(pa), sorted(pc))
     for key in pa:
         assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
         assert pa[key] == pc[key], f"{key}: the hosted flight's messages differ"
+    ma, mc = (json.loads((d / "metrics.json").read_text()) for d in (a, c))
+    assert mc["proposed"] == ma["proposed"]  # Table III
+    for sysid in ("1", "2", "3"):  # each vehicle's report found in its process's file
+        fw = mc["_fly"]["vehicles"][sysid]["firmware"]
+        assert fw is not None and fw["ticks"] > 500, (sysid, fw)

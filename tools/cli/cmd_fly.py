@@ -44,6 +44,10 @@ def add_parser(sub) -> None:
     p.add_argument("--timeout", default=None, metavar="S",
                    help="stop the flight after S seconds of wall time (default: no limit)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--firmware-processes", type=int, default=None, metavar="K",
+                   help="host the vehicles in K firmware processes (default: one per vehicle, "
+                        "as one autopilot per aircraft; the same flight either way; in lockstep "
+                        "on 2 cores K = 2 is faster at N = 10)")
     p.set_defaults(func=run)
 
 
@@ -71,7 +75,8 @@ def run(args) -> int:
         overrides["scenario.duration_s"] = args.duration
     res = fly_scenario(args.scenario, args.controller, args.run_dir, lockstep=not args.realtime,
                        gcs=args.gcs, progress=not args.no_progress, overrides=overrides,
-                       runs_root=args.out, timeout_s=timeout_s)
+                       runs_root=args.out, timeout_s=timeout_s,
+                       firmware_processes=args.firmware_processes)
     print(f"formation fly: {res.scenario_name} · {res.controller}: {res.status}"
           + (f" ({res.reason})" if res.reason else ""))
     if res.learning_law:

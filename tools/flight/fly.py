@@ -137,8 +137,12 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                  progress: bool = True, overrides: dict | None = None,
                  runs_root: str | Path = "runs", ready_timeout_s: float = 60.0,
                  stop_deadline_s: float = 5.0, analyse: bool = True,
-                 timeout_s: float | None = None) -> FlyResult:
+                 timeout_s: float | None = None,
+                 firmware_processes: int | None = None) -> FlyResult:
     """Fly `scenario` over real processes; see the module docstring. Never leaves a process.
+
+    `firmware_processes`: how many firmware processes host the vehicles (None: one per vehicle,
+    as one Pixhawk per aircraft; K: K processes of consecutive vehicles, `firmware_groups`).
 
     `timeout_s` bounds the wall time from the start of the simulator to the end of the flight:
     past it every process is stopped (as on any failure) and the result is "incomplete",
@@ -148,6 +152,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     if timeout_s is not None and not is_timeout_s(timeout_s):
         raise UserError(f"--timeout: expected a positive number of seconds, got {timeout_s!r}")
     sc = load_for_flight(scenario, controller, overrides)
+    groups = firmware_groups([v.sysid for v in sc.vehicles], firmware_processes)
     kind = sc.controller.kind
     if sc.n_ticks < 1:
         raise UserError(f"{sc.path}: field 'scenario.duration_s': expected at least one tick "
@@ -161,15 +166,15 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     status = {"status": "running", "reason": None, "scenario": sc.scenario.name,
               "controller": kind, "learning_law": law, "pacing": pacing,
               "backend": sc.scenario.backend,
-              "duration_s": sc.scenario.duration_s, "started_utc": utc_now(),
-              "pid": os.getpid()}
+              "duration_s": sc.scenario.duration_s, "firmware_processes": len(groups),
+              "started_utc": utc_now(), "pid": os.getpid()}
     _write_status(folder, status)
 
     wall0 = time.perf_counter()
     # The compiled core compiled, or loaded from numba's cache, once here before the firmwares
     # start: N processes with a cold cache would each compile it (11–19 s) at the same time.
     warm_up()
-    flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, progress=progress,
+    flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, groups, progress=progress,
                      ready_timeout_s=ready_timeout_s, stop_deadline_s=stop_deadline_s,
                      timeout_s=timeout_s)
     flight.run()
@@ -191,6 +196,26 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
         status.update({"timeout_s": timeout_s, "timed_out": flight.timed_out})
     _write_status(folder, status)
     return result
+
+
+def firmware_groups(sysids: list[int], processes: int | None) -> list[tuple[int, ...]]:
+    """The vehicles of each firmware process: one per vehicle (`processes` None), or `processes`
+    processes of consecutive vehicles, as even as they go (10 in 3: 4, 3, 3). Hosting several
+    vehicles in one process flies the same flight, message for message (test_hil_flights.py);
+    in lockstep on 2 cores, two processes fly N = 10 about 1.5x faster (docs/tools.md)."""
+    n = len(sysids)
+    if processes is None:
+        return [(s,) for s in sysids]
+    if isinstance(processes, bool) or not isinstance(processes, int) or not 1 <= processes <= n:
+        raise UserError(f"--firmware-processes: expected a whole number from 1 to the {n} "
+                        f"vehicles, got {processes!r}")
+    size, extra = divmod(n, processes)
+    out, k = [], 0
+    for g in range(processes):
+        m = size + (1 if g < extra else 0)
+        out.append(tuple(sysids[k:k + m]))
+        k += m
+    return out
 
 
 def _run_folder(sc, run_dir, runs_root) -> Path:
@@ -243,11 +268,12 @@ class _Flight:
     interrupted or timed-out flight: it sets `reason` (None: complete), `interrupted`,
     `timed_out`, and every process it started is stopped when it returns."""
 
-    def __init__(self, sc, folder: Path, scen_path: Path, pacing: str, gcs_urls: list[str], *,
-                 progress: bool, ready_timeout_s: float, stop_deadline_s: float,
-                 timeout_s: float | None) -> None:
+    def __init__(self, sc, folder: Path, scen_path: Path, pacing: str, gcs_urls: list[str],
+                 groups: list[tuple[int, ...]], *, progress: bool, ready_timeout_s: float,
+                 stop_deadline_s: float, timeout_s: float | None) -> None:
         self.sc, self.folder, self.scen_path, self.pacing = sc, folder, scen_path, pacing
         self.gcs_urls = gcs_urls
+        self.groups = groups
         self.progress = progress
         self.ready_timeout_s = ready_timeout_s
         self.timeout_s = timeout_s
@@ -315,22 +341,29 @@ class _Flight:
 
     def _start_firmwares(self, ports: dict) -> list:
         firmwares = []
-        for v in self.sc.vehicles:
-            port = ports.get(str(v.sysid))
-            if port is None:
-                raise ChildFailed("the simulator's ports file has no port for vehicle "
-                                  f"{v.sysid}")
-            fw_argv = [*_python(), "firmware", "--sysid", str(v.sysid),
-                       "--scenario", str(self.scen_path), "--sim", f"udpout:127.0.0.1:{port}",
-                       f"--{self.pacing}",
+        # The analysis reads every firmware-*.json of the folder: none may be left from an
+        # earlier flight into the same --run-dir with another layout.
+        for stale in self.folder.glob("firmware-*.json"):
+            stale.unlink()
+        for group in self.groups:
+            for sysid in group:
+                if ports.get(str(sysid)) is None:
+                    raise ChildFailed("the simulator's ports file has no port for vehicle "
+                                      f"{sysid}")
+            # One vehicle: its simulator port. Several: the ports file, where each finds its own.
+            sim = (["--sim", f"udpout:127.0.0.1:{ports[str(group[0])]}"] if len(group) == 1
+                   else ["--sim-ports-file", str(self.folder / PORTS_FILE)])
+            name = "firmware-" + "+".join(map(str, group))
+            fw_argv = [*_python(), "firmware", "--sysid", ",".join(map(str, group)),
+                       "--scenario", str(self.scen_path), *sim, f"--{self.pacing}",
                        # Never give up on the simulator: this supervisor stops the firmwares
                        # when it ends (and they die with the supervisor). A simulator starved of
                        # the CPU for 5.5 s on a loaded machine made two firmwares quit on their
                        # own 5 s idle exit, and the flight went on without them.
                        "--idle-exit-s", "0",
-                       "--report", str(self.folder / f"firmware-{v.sysid}.json"),
+                       "--report", str(self.folder / f"{name}.json"),
                        "--tlog-dir", str(self.folder)]
-            firmwares.append(self.sup.start(f"firmware-{v.sysid}", fw_argv))
+            firmwares.append(self.sup.start(name, fw_argv))
         return firmwares
 
     def _progress_bar(self):
@@ -517,9 +550,14 @@ def _process_summary(folder: Path, rec: FlightRecord) -> dict:
                                                        "backend")},
                  "vehicles": {}}
     sim_counters = (sim.get("counters") or {}).get("vehicles", {})
+    # One report per firmware process, keyed by the system ids it hosts (firmware-1.json, or
+    # firmware-1+2.json for a process hosting two)
+    reports: dict = {}
+    for path in sorted(folder.glob("firmware-*.json")):
+        reports.update(_read_json(path) or {})
     total_misses = 0
     for sysid in rec.sysids:
-        fw = (_read_json(folder / f"firmware-{sysid}.json") or {}).get(str(sysid))
+        fw = reports.get(str(sysid))
         v: dict = {"simulator_link": sim_counters.get(str(sysid)),
                    "tlog": rec.tlog_notes.get(str(sysid))}
         if fw is not None:

@@ -264,7 +264,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "retransmit_ms": Field("int", 15, lo=1, hi=60_000),
         # Lockstep: a vehicle is stepped as soon as its own answer to the tick is in, while the
         # others still compute (sitl/sim.py); false steps every vehicle when the tick is complete.
-        # The same flight bit for bit either way (hil_tests: test_sim_process.py).
+        # The same flight bit for bit either way (test_jsbsim.py, test_hil_flights.py).
         "early_step": Field("bool", True, doc="lockstep: step each vehicle as soon as its "
                             "answer is in (false: all when the tick is complete; same flight)"),
         # The kinematic backend's airspeed: 0 = model (1) exactly (V̇ = 0, the paper's); τ > 0 = a

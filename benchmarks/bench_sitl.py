@@ -106,10 +106,9 @@ def bench_raw(seconds: float) -> dict:
     cmds = [ActuatorCommand(s) for s in b.sysids]
     for i, c in enumerate(cmds):
         c.aileron, c.elevator, c.throttle, c.rudder = (float(x) for x in b.trim_cmd[i])
-    # One untimed step first: the disturbance's compiled kernel is loaded from numba's cache on
-    # its first call (~0.5 s), which the timed loop used to include (8 sim-s per wall-s for a
-    # step that costs ~64 µs of CPU per tick in steady state, 2026-12-17).
-    b.step(b.tick_us, cmds)
+    # reset loads the disturbance's compiled kernel from numba's cache (sitl/disturbance.py),
+    # so the timed loop holds no first-call load (it once did: 8 sim-s per wall-s for a step that
+    # costs ~64 µs of CPU per tick in steady state, 2026-12-17).
     b.reset()
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(ticks):

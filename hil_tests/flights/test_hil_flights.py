@@ -299,6 +299,14 @@ def _payloads(run_dir: Path) -> dict[tuple, list[bytes]]:
     return out
 
 
+def _assert_same_streams(pa: dict, pb: dict, differ: str) -> None:
+    """The two flights' `_payloads`: the same streams, each > 500 messages and equal."""
+    assert pa and sorted(pa) == sorted(pb), (sorted(pa), sorted(pb))
+    for key in pa:
+        assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
+        assert pa[key] == pb[key], f"{key}: {differ}"
+
+
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("scenario", ["paper-a", pytest.param("jsbsim-b", marks=pytest.mark.slow)])
 def test_lockstep_flight_is_bit_identical_twice(scenario, tmp_path):
@@ -330,11 +338,7 @@ def test_stepping_each_vehicle_on_its_answer_flies_the_same_flight(tmp_path):
     fly("jsbsim-b", "proposed", a, {"scenario.duration_s": 2.0})
     fly("jsbsim-b", "proposed", b, {"scenario.duration_s": 2.0, "sitl.early_step": False})
     assert "early_step = false" in next(b.rglob("scenario.toml")).read_text()
-    pa, pb = _payloads(a), _payloads(b)
-    assert pa and sorted(pa) == sorted(pb), (sorted(pa), sorted(pb))
-    for key in pa:
-        assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
-        assert pa[key] == pb[key], f"{key}: the messages differ"
+    _assert_same_streams(_payloads(a), _payloads(b), "the messages differ")
     ta, tb = np.load(next(a.rglob("truth.npz"))), np.load(next(b.rglob("truth.npz")))
     assert sorted(ta.files) == sorted(tb.files)
     arrays = [f for f in ta.files if f != "meta"]  # meta: the run's paths and wall-clock counters
@@ -361,11 +365,7 @@ def test_firmware_processes_hosting_several_vehicles_fly_the_same_flight(tmp_pat
                                                                  "firmware-3.json"]
     status = json.loads((c / "status.json").read_text())
     assert status["firmware_processes"] == 2
-    pa, pc = _payloads(a), _payloads(c)
-    assert pa and sorted(pa) == sorted(pc), (sorted(pa), sorted(pc))
-    for key in pa:
-        assert len(pa[key]) > 500, f"{key}: only {len(pa[key])} messages"
-        assert pa[key] == pc[key], f"{key}: the hosted flight's messages differ"
+    _assert_same_streams(_payloads(a), _payloads(c), "the hosted flight's messages differ")
     ma, mc = (json.loads((d / "metrics.json").read_text()) for d in (a, c))
     assert mc["proposed"] == ma["proposed"]  # Table III
     for sysid in ("1", "2", "3"):  # each vehicle's report found in its process's file

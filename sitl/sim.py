@@ -41,7 +41,6 @@ goes on.
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import math
@@ -58,6 +57,7 @@ import numpy as np
 
 from firmware_py.base.errors import UserError
 from firmware_py.base.structs import ActuatorCommand, VehicleState
+from firmware_py.base.timer_slack import set_timer_slack_ns
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link
 from sitl.backend import TRUTH_FIELDS, Backend
 from sitl.jsbsim_backend import JSBSimBackend
@@ -276,15 +276,6 @@ class SimResult:
     @property
     def realtime_factor(self) -> float:
         return (self.time_usec / 1e6) / self.wall_s if self.wall_s > 0 else 0.0
-
-
-def _set_timer_slack_ns(ns: int) -> None:
-    """Linux rounds sleeps up by the timer slack (50 µs by default); a real-time pacer wants
-    ~1 µs."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0)  # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        pass
 
 
 class Simulator:
@@ -589,7 +580,7 @@ class Simulator:
             if self.pacing == "lockstep":
                 status, reason, tick = self._run_lockstep()
             else:
-                _set_timer_slack_ns(1000)
+                set_timer_slack_ns(1000)
                 status, reason, tick = self._run_realtime()
         finally:
             self.flush_all()

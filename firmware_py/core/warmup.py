@@ -64,5 +64,18 @@ def warm_up() -> float:
     return time.perf_counter() - t0
 
 
+_warm = False
+
+
+def warm_up_once() -> float:
+    """`warm_up()` the first time in this process (a firmware loads the kernels before its
+    schedule starts: Host.prepare); 0.0 after that."""
+    global _warm
+    if _warm:
+        return 0.0
+    _warm = True
+    return warm_up()
+
+
 if __name__ == "__main__":
     print(f"compiled core ready in {warm_up():.2f} s")

@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from firmware_py.base.errors import UserError
+from firmware_py.core.warmup import warm_up_once
 from firmware_py.runtime.clock import MonotonicClock
 from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.scheduler import Scheduler
@@ -49,6 +50,20 @@ class Host:
                 for fd in port.fds():
                     self.sel.register(fd, selectors.EVENT_READ, loop)
 
+    def prepare(self) -> None:
+        """What start-up must finish before the first scheduled tick, so that none of it lands
+        inside one (each was a deadline miss at the start of every real-time firmware):
+
+        * the compiled core's kernels, loaded from numba's cache on their first call: the law's
+          step took 23–37 ms on its first call and the inner loop 4–7 ms (2026-12-17, idle);
+        * the start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects), collected and
+          frozen: that full collection takes ~85 ms here (57–113 ms measured in `formation
+          timing`), and done at tick 10 it was a hole of that length in the flight (in real
+          time a burst of skipped states and a failsafe at start). The freeze after
+          `freeze_after` ticks then only walks what the first ticks allocated."""
+        warm_up_once()
+        self.loops[0].gc.freeze()
+
     def _sim_time_done(self, duration_us: int | None) -> bool:
         if duration_us is None:
             return False
@@ -57,12 +72,7 @@ class Host:
     def run(self, duration_s: float | None = None, idle_exit_s: float | None = 5.0,
             connect_timeout_s: float | None = None, freeze_after: int = 10) -> None:
         duration_us = None if duration_s is None else int(round(duration_s * 1e6))
-        # The start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects) is collected and
-        # frozen before the first state: that full collection takes ~85 ms here, and done at tick
-        # 10 it was a hole of that length in the flight (in real time a burst of skipped states
-        # and a failsafe at start). The freeze after `freeze_after` ticks then only walks what
-        # the first ticks allocated.
-        self.loops[0].gc.freeze()
+        self.prepare()
         if self.pacing == "realtime":
             self._run_realtime(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
         else:
@@ -152,8 +162,9 @@ class Host:
 
 
 def set_realtime_priority(priority: int) -> None:
-    """SCHED_FIFO at `priority`, 50 µs timer slack and locked memory, so that the sleep to the
-    next deadline wakes on time on a busy machine; a refusal is a one-line UserError."""
+    """SCHED_FIFO at `priority` and locked memory, so that the sleep to the next deadline wakes
+    on time on a busy machine (the 1 µs timer slack is the clock's, for every pacing; Linux
+    ignores the slack of a real-time task anyway); a refusal is a one-line UserError."""
     import ctypes
 
     try:
@@ -162,8 +173,6 @@ def set_realtime_priority(priority: int) -> None:
         raise UserError(f"--rt-priority {priority}: cannot switch to SCHED_FIFO ({exc})") from None
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        # PR_SET_TIMERSLACK = 29: the kernel may otherwise delay a wake-up by 50 µs or more
-        libc.prctl(29, 50_000, 0, 0, 0)
         # mlockall(MCL_CURRENT | MCL_FUTURE): no page fault inside a tick (best effort)
         libc.mlockall(3)
     except (OSError, AttributeError):

@@ -1,30 +1,39 @@
 """Clocks: the only place the firmware reads time. Integer nanoseconds; tests inject `FakeClock`.
 
-`MonotonicClock` is `time.monotonic_ns` plus a sleep to an absolute deadline (coarse
-`time.sleep` to ~200 µs before, then a short spin, because Linux `nanosleep` wakes 50–100 µs late
-and a 2 ms tick cannot afford that on every deadline). `FakeClock` advances only when told to or
-when the loop sleeps, so a test drives the loop deterministically.
+`MonotonicClock` is `time.monotonic_ns` plus a sleep to an absolute deadline, with the thread's
+timer slack set to 1 µs: Linux wakes a sleeper up to its slack late (50 µs by default), and a
+2 ms tick cannot afford that on every deadline. `FakeClock` advances only when told to or when
+the loop sleeps, so a test drives the loop deterministically.
+
+The sleep used to end in a 200 µs spin (`time.sleep(0)` until the deadline) instead of the small
+slack. Four real-time loops on two cores (the simulator and three firmwares of `formation
+timing`) then spent 40 % of a core spinning, on the cores the others wake on (docs/firmware.md).
 """
 from __future__ import annotations
 
 import time
 
-# Sleep coarse until this close to the deadline, then spin (yielding) for the rest.
-SPIN_NS = 200_000
+from firmware_py.base.timer_slack import set_timer_slack_ns
+
+TIMER_SLACK_NS = 1_000
 
 
 class MonotonicClock:
     """The real clock."""
 
+    def __init__(self) -> None:
+        set_timer_slack_ns(TIMER_SLACK_NS)
+
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
+        # time.sleep never returns early; the loop only covers a sleep cut short by a signal
+        # whose handler returned (PEP 475 resumes it, but with the time already remaining)
         remaining = deadline_ns - time.monotonic_ns()
-        if remaining > SPIN_NS:
-            time.sleep((remaining - SPIN_NS) * 1e-9)
-        while time.monotonic_ns() < deadline_ns:
-            time.sleep(0)  # yield the core to the other processes while spinning
+        while remaining > 0:
+            time.sleep(remaining * 1e-9)
+            remaining = deadline_ns - time.monotonic_ns()
 
 
 class FakeClock:

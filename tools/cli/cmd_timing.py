@@ -149,6 +149,7 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
 
                 bar = tqdm(total=n_ticks, unit="tick", file=sys.stderr, dynamic_ncols=True,
                            leave=False, desc=f"timing {sc.n_vehicles} UAV, n={sc.esn.reservoir}")
+            host.prepare()  # as `Host.run` does: kernels loaded, start-up heap frozen
             _wait_first_state(loop, sup)
             _reset_measures(loop, clock)
             done = 0

@@ -121,3 +121,35 @@ def test_realtime_loop_sends_no_actuator_before_the_first_state():
     _run_realtime(loop, 20)
     assert not sim.of("actuator") and law.calls == 0
     assert sim.of("heartbeat")  # but it is heard
+
+
+def test_the_real_clock_asks_for_a_1_us_timer_slack_and_never_wakes_before_the_deadline():
+    """The real clock sleeps to each deadline with the thread's timer slack at 1 µs (the kernel's
+    default 50 µs is a late wake-up on every tick); it never returns before the deadline. Run in
+    a fresh process: the slack is the thread's (and inherited), and this one's is left alone."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from hil_tests.support.processes import REPO_ROOT
+
+    code = textwrap.dedent("""
+        import time
+        from pathlib import Path
+        from firmware_py.base.timer_slack import set_timer_slack_ns
+        from firmware_py.runtime.clock import TIMER_SLACK_NS, MonotonicClock
+        slack = Path("/proc/self/timerslack_ns")
+        assert set_timer_slack_ns(50_000)  # Linux's default (a child inherits its parent's)
+        assert int(slack.read_text()) == 50_000
+        clock = MonotonicClock()
+        assert int(slack.read_text()) == TIMER_SLACK_NS
+        for k in range(50):
+            deadline = clock.now_ns() + (k % 5) * 400_000  # 0 to 1.6 ms ahead
+            clock.sleep_until_ns(deadline)
+            assert time.monotonic_ns() >= deadline
+        clock.sleep_until_ns(clock.now_ns() - 1_000_000)  # a deadline passed: no sleep at all
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -30,6 +30,7 @@ from firmware_py.base.errors import UserError
 from firmware_py.core.warmup import warm_up_once
 from firmware_py.runtime.clock import MonotonicClock
 from firmware_py.runtime.mav_port import MavPort
+from firmware_py.runtime.phase import PhaseKeeper
 from firmware_py.runtime.scheduler import Scheduler
 from firmware_py.runtime.vehicle import STEP_REANSWER, STEP_TICK, STEP_TIMER, VehicleLoop
 from mavlink_bridge import open_link
@@ -45,6 +46,7 @@ class Host:
         self.stop = False
         self.stop_reason = ""
         self.sel = selectors.DefaultSelector()
+        self.phase = PhaseKeeper()  # real time: the schedule's phase against the states
         for loop in loops:
             for port in loop.ports:
                 for fd in port.fds():
@@ -133,6 +135,7 @@ class Host:
         if sched.ticks == freeze_after:
             loops[0].gc.freeze()
         loops[0].gc.maybe_collect(sched.slack_ns(), self.clock, loops[0].perf_gc)
+        self.phase.after_pass(loops, sched)
         sched.end_tick(sleep=True)
 
     def start_realtime(self) -> None:

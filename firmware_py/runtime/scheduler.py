@@ -22,6 +22,7 @@ class Scheduler:
         self.ticks = 0
         self.misses = 0
         self.skipped = 0
+        self.shifts = 0
         self.last_slack_ns = 0
 
     def start(self) -> None:
@@ -39,6 +40,12 @@ class Scheduler:
 
     def slack_ns(self) -> int:
         return self.next_deadline_ns - self.clock.now_ns()
+
+    def shift_ns(self, ns: int) -> None:
+        """Move every later deadline `ns` later (the current tick lasts that much longer; not a
+        miss). Real time only: the phase against the simulator's states (runtime/phase.py)."""
+        self.next_deadline_ns += int(ns)
+        self.shifts += 1
 
     def end_tick(self, sleep: bool = True) -> bool:
         """Account for the tick that just ended and (optionally) sleep to the next deadline.

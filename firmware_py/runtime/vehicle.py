@@ -204,6 +204,8 @@ class VehicleLoop:
                      "real time: ticks that ended after the next deadline")
         reg.register("skipped", lambda: self.scheduler.skipped,
                      "real time: deadlines skipped after a miss")
+        reg.register("schedule_shifts", lambda: self.scheduler.shifts,
+                     "real time: schedule moved half a tick off the states' arrival")
         reg.register_loop(self.count)
         nb, fs, st = self.neighbours, self.failsafe, self.store
         reg.register("neighbours_received", lambda: nb.received, "neighbour states received")

@@ -213,7 +213,8 @@ def _reset_measures(loop, clock) -> None:
     loop.count.compute_misses = 0
     sched = loop.scheduler
     sched.start()
-    sched.misses = sched.skipped = 0
+    sched.misses = sched.skipped = sched.shifts = 0
+    loop.count.held_ticks = loop.count.superseded_states = 0
     clock.n = 0
 
 
@@ -234,7 +235,9 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
             d = doc[str(v.sysid)]
             others[str(v.sysid)] = {k: d.get(k) for k in ("ticks", "misses", "deadline_misses",
                                                          "tick_p50_us", "tick_p99_us",
-                                                         "tick_p999_us", "tick_max_us")}
+                                                         "tick_p999_us", "tick_max_us",
+                                                         "held_ticks", "superseded_states",
+                                                         "schedule_shifts")}
         except (OSError, ValueError, KeyError):
             others[str(v.sysid)] = None
     cost = tick_cost(sc.esn, int(sc.esn.reservoir))
@@ -252,6 +255,10 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
         "deadline_misses": int(loop.scheduler.misses),
         "skipped_ticks": int(loop.scheduler.skipped),
         "compute_over_tick": int(loop.count.compute_misses),
+        # the schedule's phase against the simulator's states (runtime/phase.py)
+        "held_ticks": int(loop.count.held_ticks),
+        "superseded_states": int(loop.count.superseded_states),
+        "schedule_shifts": int(loop.scheduler.shifts),
         "budget_overruns": {name: stages[name]["overruns"] for name in STAGES},
         "start_jitter_us": {"p50": _pct(late_us, 50), "p99": _pct(late_us, 99),
                             "p99.9": _pct(late_us, 99.9),
@@ -292,6 +299,8 @@ def format_report(fig: dict) -> str:
     lines.append(f"deadline misses {fig['deadline_misses']} (skipped ticks "
                  f"{fig['skipped_ticks']}); budget overruns "
                  + ", ".join(f"{k} {v}" for k, v in fig["budget_overruns"].items()))
+    lines.append(f"states: held ticks {fig['held_ticks']}, superseded {fig['superseded_states']}, "
+                 f"schedule shifts {fig['schedule_shifts']} (the phase against the simulator's)")
     for sysid, o in fig["other_vehicles"].items():
         if o:
             lines.append(f"vehicle {sysid} (own process): deadline misses "

@@ -6,8 +6,7 @@ timer slack set to 1 µs: Linux wakes a sleeper up to its slack late (50 µs by 
 the loop sleeps, so a test drives the loop deterministically.
 
 The sleep used to end in a 200 µs spin (`time.sleep(0)` until the deadline) instead of the small
-slack. Four real-time loops on two cores (the simulator and three firmwares of `formation
-timing`) then spent 40 % of a core spinning, on the cores the others wake on (docs/firmware.md).
+slack: the same wake-up lateness, for twice the CPU per deadline (docs/firmware.md).
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ The firmware's grid and the real-time simulator's are both absolute on CLOCK_MON
 same period, so the phase between them is whatever the two starts gave, for the whole flight.
 When the states arrive about when the firmware wakes, the wake-up's jitter puts each one on
 either side of it: a tick with two states (the older `superseded`) and then one with none
-(`held`: the law waits a tick). Measured on the idle machine (docs/firmware.md): 11–21 % of the
+(`held`: the law waits a tick). Measured on the idle machine (docs/firmware.md): 11–36 % of the
 ticks of the vehicles that started so, 0.06–0.2 % of the others', with the most deadline misses.
 
 `PhaseKeeper` counts the ticks with either over a window; past a threshold it moves the shared

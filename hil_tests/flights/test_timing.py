@@ -88,6 +88,12 @@ def test_every_figure_is_there(timing) -> None:
     est = fig["pixhawk_fit"]["estimate"]
     assert est["mac"] > 0 and est["m7_us"] > 0 and fig["pixhawk_fit"]["lines"]
     assert fig["vehicles"] == 3 and set(fig["other_vehicles"]) == {"2", "3"}
+    for k in ("held_ticks", "superseded_states", "schedule_shifts"):
+        assert isinstance(fig[k], int) and fig[k] >= 0
+    sim = fig["simulator"]  # how late the simulator's states were: part of every figure
+    assert sim is not None, "the simulator's summary was not read"
+    assert sim["ticks"] >= fig["ticks"] and 0 <= sim["late_ticks"] <= sim["ticks"]
+    assert sim["late_threshold_us"] > 0 and sim["worst_late_us"] >= 0
 
 
 def test_exit_status_gates_on_every_vehicles_deadline_misses(timing) -> None:
@@ -156,6 +162,10 @@ def test_report_starts_and_ends_with_the_vehicles_that_missed(timing) -> None:
     assert text.splitlines()[-1] == verdict  # the last line a script reads
     assert "vehicle 2 (own process): deadline misses 5" in text
     assert exit_status(fig) == 1
+    sim = fig["simulator"]
+    assert f"simulator: {sim['late_ticks']} of {sim['ticks']} ticks woke more than" in text
+    fig["simulator"] = None  # the summary not read: said, not guessed
+    assert "simulator: no summary" in format_report(fig)
 
 
 def test_bad_arguments_are_one_line(tmp_path) -> None:

@@ -240,6 +240,7 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
                                                          "schedule_shifts")}
         except (OSError, ValueError, KeyError):
             others[str(v.sysid)] = None
+    simulator = _simulator_lateness(workdir / "sim-summary.json")
     cost = tick_cost(sc.esn, int(sc.esn.reservoir))
     return {
         "scenario": sc.scenario.name, "backend": backend or sc.scenario.backend,
@@ -266,7 +267,20 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
                             "samples": int(late_us.size)},
         "pixhawk_fit": {"estimate": cost, "lines": fit_lines(sc)},
         "other_vehicles": others,
+        "simulator": simulator,
     }
+
+
+def _simulator_lateness(path: Path) -> dict | None:
+    """How late the real-time simulator woke for its ticks (its summary; None when unread). Its
+    states are the loops' input: a late simulator is held ticks and jittered states in every
+    vehicle's figures (docs/firmware.md)."""
+    try:
+        rt = json.loads(path.read_text())["counters"]["realtime"]
+        return {k: rt[k] for k in ("ticks", "late_ticks", "late_threshold_us", "worst_late_us",
+                                   "mean_late_us")}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def format_report(fig: dict) -> str:
@@ -308,6 +322,14 @@ def format_report(fig: dict) -> str:
                          f"{o['tick_p99_us']:.1f} max {o['tick_max_us']:.1f} us")
         else:
             lines.append(f"vehicle {sysid} (own process): no report (its figures are unknown)")
+    sim = fig.get("simulator")
+    if sim:
+        share = 100.0 * sim["late_ticks"] / max(1, sim["ticks"])
+        lines.append(f"simulator: {sim['late_ticks']} of {sim['ticks']} ticks woke more than "
+                     f"{sim['late_threshold_us']:g} us late ({share:.2f} %), worst "
+                     f"{sim['worst_late_us']:.0f} us (its states are every vehicle's input)")
+    else:
+        lines.append("simulator: no summary (how late its states were is unknown)")
     lines.append("")
     lines.extend(fig["pixhawk_fit"]["lines"])
     lines.append(verdict_line(fig))

@@ -57,7 +57,7 @@ import numpy as np
 
 from firmware_py.base.errors import UserError
 from firmware_py.base.structs import ActuatorCommand, VehicleState
-from firmware_py.base.timer_slack import set_timer_slack_ns
+from firmware_py.base.timer_slack import TIMER_SLACK_NS, set_timer_slack_ns
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link
 from sitl.backend import TRUTH_FIELDS, Backend
 from sitl.jsbsim_backend import JSBSimBackend
@@ -580,7 +580,7 @@ class Simulator:
             if self.pacing == "lockstep":
                 status, reason, tick = self._run_lockstep()
             else:
-                set_timer_slack_ns(1000)
+                set_timer_slack_ns(TIMER_SLACK_NS)
                 status, reason, tick = self._run_realtime()
         finally:
             self.flush_all()

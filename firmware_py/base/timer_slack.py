@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 
 PR_SET_TIMERSLACK = 29
+TIMER_SLACK_NS = 1_000  # what the 2 ms loops ask for: the firmware's clock and the simulator
 
 
 def set_timer_slack_ns(ns: int) -> bool:

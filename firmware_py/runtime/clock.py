@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import time
 
-from firmware_py.base.timer_slack import set_timer_slack_ns
-
-TIMER_SLACK_NS = 1_000
+from firmware_py.base.timer_slack import TIMER_SLACK_NS, set_timer_slack_ns
 
 
 class MonotonicClock:

@@ -150,7 +150,7 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
                 bar = tqdm(total=n_ticks, unit="tick", file=sys.stderr, dynamic_ncols=True,
                            leave=False, desc=f"timing {sc.n_vehicles} UAV, n={sc.esn.reservoir}")
             host.prepare()  # as `Host.run` does: kernels loaded, start-up heap frozen
-            _wait_first_state(loop, sup)
+            _wait_first_state(host, sup)
             _reset_measures(loop, clock)
             done = 0
             while done < n_ticks:
@@ -192,10 +192,14 @@ def _start_others(sup, sc, scen_path: Path, workdir: Path, backend: str | None) 
     return ports
 
 
-def _wait_first_state(loop, sup, timeout_s: float = 60.0) -> None:
-    """Tick (heartbeats out) until the simulator sends states: that wait is not measured."""
+def _wait_first_state(host, sup, timeout_s: float = 60.0) -> None:
+    """Tick (heartbeats out) until the simulator sends states: that wait is not measured.
+    The schedule is started first, so that these ticks end on real deadlines (unstarted, the
+    first one ended "late" by the clock's whole reading, ~46 000 s, until the reset cleared it)."""
     from tools.flight.procs import ChildFailed
 
+    host.start_realtime()
+    (loop,) = host.loops
     t_wait = time.monotonic() + timeout_s
     while not loop.failsafe.have_state:
         loop.tick(None)

@@ -173,6 +173,7 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
 def _start_others(sup, sc, scen_path: Path, workdir: Path, backend: str | None) -> dict:
     """The real-time simulator and a firmware process for every vehicle but the first; the
     simulator's ports by system id."""
+    from tools.flight.fly import firmware_argv
     from tools.flight.procs import Ready
 
     ports_file = workdir / "ports.json"
@@ -185,10 +186,9 @@ def _start_others(sup, sc, scen_path: Path, workdir: Path, backend: str | None) 
     ports = sup.wait_ready(sim)["vehicles"]
     for v in sc.vehicles[1:]:
         sup.start(f"firmware-{v.sysid}",
-                  [sys.executable, "-m", "tools", "firmware", "--sysid", str(v.sysid),
-                   "--scenario", str(scen_path), "--realtime", "-q",
-                   "--sim", f"udpout:127.0.0.1:{ports[str(v.sysid)]}",
-                   "--report", str(workdir / f"firmware-{v.sysid}.json")])
+                  firmware_argv([v.sysid], scen_path,
+                                ["--sim", f"udpout:127.0.0.1:{ports[str(v.sysid)]}"], "realtime",
+                                workdir / f"firmware-{v.sysid}.json", "-q"))
     return ports
 
 

@@ -126,6 +126,16 @@ def _python() -> list[str]:
     return [sys.executable, "-m", "tools"]
 
 
+def firmware_argv(sysids, scen_path: Path, sim_args: list[str], pacing: str, report: Path,
+                  *extra: str) -> list[str]:
+    """The `formation firmware` command line of the vehicles `sysids` (one process), as
+    `formation fly` and `formation timing` start it: `sim_args` names the simulator's port(s),
+    `pacing` is "lockstep" or "realtime", `extra` any further options."""
+    return [*_python(), "firmware", "--sysid", ",".join(map(str, sysids)),
+            "--scenario", str(scen_path), *sim_args, f"--{pacing}", *extra,
+            "--report", str(report)]
+
+
 def is_timeout_s(v: Any) -> bool:
     """A usable wall-time limit: a finite number of seconds above zero (fly's and a campaign's)."""
     return (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
@@ -354,15 +364,13 @@ class _Flight:
             sim = (["--sim", f"udpout:127.0.0.1:{ports[str(group[0])]}"] if len(group) == 1
                    else ["--sim-ports-file", str(self.folder / PORTS_FILE)])
             name = "firmware-" + "+".join(map(str, group))
-            fw_argv = [*_python(), "firmware", "--sysid", ",".join(map(str, group)),
-                       "--scenario", str(self.scen_path), *sim, f"--{self.pacing}",
-                       # Never give up on the simulator: this supervisor stops the firmwares
-                       # when it ends (and they die with the supervisor). A simulator starved of
-                       # the CPU for 5.5 s on a loaded machine made two firmwares quit on their
-                       # own 5 s idle exit, and the flight went on without them.
-                       "--idle-exit-s", "0",
-                       "--report", str(self.folder / f"{name}.json"),
-                       "--tlog-dir", str(self.folder)]
+            # Never give up on the simulator (--idle-exit-s 0): this supervisor stops the
+            # firmwares when it ends (and they die with the supervisor). A simulator starved of
+            # the CPU for 5.5 s on a loaded machine made two firmwares quit on their own 5 s idle
+            # exit, and the flight went on without them.
+            fw_argv = firmware_argv(group, self.scen_path, sim, self.pacing,
+                                    self.folder / f"{name}.json", "--idle-exit-s", "0",
+                                    "--tlog-dir", str(self.folder))
             firmwares.append(self.sup.start(name, fw_argv))
         return firmwares
 

@@ -3,8 +3,9 @@ work at all, counting deadline misses by the firmware's rule.
 
 Run: PYTHONPATH=. python3 benchmarks/bench_wakeup_floor.py [--seconds S] [--loops K]
 
-Each of K processes (default 1) runs `Scheduler.end_tick(sleep=True)` on a `MonotonicClock`
-(1 µs timer slack) for S seconds (default 60) and nothing else: a tick of zero work. A tick then
+Each of K processes (default 1) runs `tools/flight/empty_loop.py` (what `formation timing
+--floor` runs beside its measurement): `Scheduler.end_tick(sleep=True)` on a `MonotonicClock`
+(1 µs timer slack) for S seconds (default 60) and nothing else, a tick of zero work. A tick then
 misses its deadline only when the sleep to the deadline before it woke more than one whole tick
 late. What this prints is the least `formation timing` can report on this machine: a firmware
 with a real tick misses at least these (plus what its work adds). The host's steal time over the
@@ -19,33 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 
-_ONE = r"""
-import json, sys
-import numpy as np
-from firmware_py.runtime.clock import MonotonicClock
-from firmware_py.runtime.scheduler import Scheduler
-seconds = float(sys.argv[1])
-clock = MonotonicClock()
-sched = Scheduler(clock, 2000)
-n = int(seconds * 500)
-late = np.empty(n, dtype=np.int64)
-sched.start()
-for k in range(n):
-    deadline = sched.next_deadline_ns - 2_000_000  # the start of the tick now beginning
-    late[k] = clock.now_ns() - deadline
-    sched.end_tick(sleep=True)
-print(json.dumps({"ticks": n, "misses": sched.misses, "skipped": sched.skipped,
-                  "late_p50_us": float(np.percentile(late, 50)) / 1e3,
-                  "late_p999_us": float(np.percentile(late, 99.9)) / 1e3,
-                  "late_max_us": float(late.max()) / 1e3,
-                  "late_over_1ms": int((late > 1_000_000).sum())}))
-"""
 
 
 def _steal() -> int:
@@ -73,11 +55,14 @@ def main() -> None:
     ap.add_argument("--loops", type=int, default=1, help="processes running the empty loop")
     args = ap.parse_args()
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    tmp = Path(tempfile.mkdtemp(prefix="wakeup-floor-"))
+    outs = [tmp / f"loop-{k}.json" for k in range(1, args.loops + 1)]
     steal0, kd0 = _steal(), _kdamond_ns()
-    procs = [subprocess.Popen([sys.executable, "-c", _ONE, str(args.seconds)], env=env,
-                              stdout=subprocess.PIPE, text=True) for _ in range(args.loops)]
+    procs = [subprocess.Popen([sys.executable, "-m", "tools.flight.empty_loop",
+                               str(args.seconds), str(out)], env=env, cwd=REPO) for out in outs]
     try:
-        outs = [p.communicate(timeout=args.seconds + 60)[0] for p in procs]
+        for p in procs:
+            p.wait(timeout=args.seconds + 60)
     finally:
         for p in procs:
             if p.poll() is None:
@@ -89,11 +74,13 @@ def main() -> None:
           f"{os.getloadavg()[0]:.2f} at the end, steal {steal} clock ticks over the run, "
           + (f"kdamond ran {kd_ms:.0f} ms" if kd0 else "no kdamond thread"))
     for k, out in enumerate(outs, 1):
-        r = json.loads(out.strip().splitlines()[-1])
-        print(f"  loop {k}: {r['misses']} deadline misses in {r['ticks']} ticks "
-              f"({r['skipped']} skipped); wake-up lateness p50 {r['late_p50_us']:.0f} us, "
-              f"p99.9 {r['late_p999_us']:.0f} us, max {r['late_max_us']:.0f} us; "
+        r = json.loads(out.read_text())
+        late = r["late_us"]
+        print(f"  loop {k}: {r['deadline_misses']} deadline misses in {r['ticks']} ticks "
+              f"({r['skipped_ticks']} skipped); wake-up lateness p50 {late['p50']:.0f} us, "
+              f"p99.9 {late['p99.9']:.0f} us, max {late['max']:.0f} us; "
               f"{r['late_over_1ms']} later than 1 ms")
+    shutil.rmtree(tmp)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ SECONDS = 5.0
 def timing_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("timing") / "runs"
     cp = run_formation(["timing", "--seconds", str(SECONDS), "--json", "--no-progress",
-                        "--out", str(runs)], timeout_s=240)
+                        "--floor", "--out", str(runs)], timeout_s=240)
     assert "Traceback" not in cp.stderr, cp.stderr
     return cp, json.loads(cp.stdout), runs
 
@@ -94,6 +94,11 @@ def test_every_figure_is_there(timing) -> None:
     assert sim is not None, "the simulator's summary was not read"
     assert sim["ticks"] >= fig["ticks"] and 0 <= sim["late_ticks"] <= sim["ticks"]
     assert sim["late_threshold_us"] > 0 and sim["worst_late_us"] >= 0
+    # --floor: the empty loop ran over the same window, as many ticks as the measured vehicle
+    e = fig["empty_loop"]
+    assert fig["floor"] is True and e is not None, "the empty loop's figures were not read"
+    assert e["ticks"] == fig["ticks"] and 0 <= e["deadline_misses"] <= e["ticks"]
+    assert 0 <= e["late_us"]["p50"] <= e["late_us"]["p99.9"] <= e["late_us"]["max"]
 
 
 def test_exit_status_gates_on_every_vehicles_deadline_misses(timing) -> None:
@@ -166,6 +171,18 @@ def test_report_starts_and_ends_with_the_vehicles_that_missed(timing) -> None:
     assert f"simulator: {sim['late_ticks']} of {sim['ticks']} ticks woke more than" in text
     fig["simulator"] = None  # the summary not read: said, not guessed
     assert "simulator: no summary" in format_report(fig)
+    # the empty loop's line, and the exit status unchanged by what it missed
+    e = fig["empty_loop"]
+    e["deadline_misses"] = 7
+    assert (f"empty 2 ms loop beside (--floor, no work): deadline misses 7 of {e['ticks']} "
+            "ticks") in format_report(fig)
+    assert exit_status(fig) == 1
+    fig["other_vehicles"]["2"]["deadline_misses"] = 0
+    assert exit_status(fig) == 0  # the floor is reported, not gated on
+    fig["empty_loop"] = None  # asked for, but no figures: said
+    assert "empty 2 ms loop beside (--floor): no figures" in format_report(fig)
+    fig["floor"] = False  # not asked for: no line
+    assert "empty 2 ms loop" not in format_report(fig)
 
 
 def test_bad_arguments_are_one_line(tmp_path) -> None:

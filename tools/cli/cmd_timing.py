@@ -1,7 +1,7 @@
 """`formation timing`: run the firmware loop for real, in real time, against the simulator.
 
     formation timing [SCENARIO] [--vehicles N] [--reservoir R] [--seconds S] [--backend B]
-                     [--json [PATH]] [--out DIR | --run-dir DIR] [--no-progress]
+                     [--floor] [--json [PATH]] [--out DIR | --run-dir DIR] [--no-progress]
 
 The simulator (`formation sim --realtime`) and the firmwares of vehicles 2..N run as processes;
 vehicle 1's firmware loop runs in this process, on the real monotonic clock and a real MAVLink
@@ -13,7 +13,9 @@ perf counters can be read tick by tick. After S seconds of flight it prints:
 - deadline misses (ticks that ended after the next tick's deadline), skipped ticks, budget
   overruns per stage;
 - the jitter of each tick's start against its absolute deadline (how late the wake-up was);
-- the Pixhawk fit estimate (MAC per tick, time on a 216 MHz Cortex-M7, RAM) of the reservoir.
+- the Pixhawk fit estimate (MAC per tick, time on a 216 MHz Cortex-M7, RAM) of the reservoir;
+- with `--floor`, what an empty 2 ms loop (no work) missed over the same window in its own
+  process: the machine's floor, reported beside the vehicles' figures, not gated on.
 
 `--json` writes the same figures (to stdout, or to PATH). Exit status 1 when any vehicle missed
 a deadline — vehicle 1 in this process, or vehicles 2..N in theirs (from their reports) — or
@@ -33,6 +35,8 @@ the run folder, which holds the logs anyway.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -42,6 +46,8 @@ import numpy as np
 from firmware_py.base.errors import UserError
 
 HIST_EDGES_US = (0, 100, 200, 300, 500, 750, 1000, 1500, 2000, 3000, 5000, 10_000)
+EMPTY_LOOP_FILE = "empty-loop.json"
+EMPTY_LOOP_GRACE_S = 30.0  # the empty loop ends a little after the measured window
 
 
 def add_parser(sub) -> None:
@@ -61,6 +67,10 @@ def add_parser(sub) -> None:
                    help="simulator backend (default: the scenario's)")
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                    help="write the figures as JSON (to stdout, or to PATH)")
+    p.add_argument("--floor", action="store_true",
+                   help="also run an empty 2 ms loop (the firmware's scheduler and clock, no "
+                        "work) in its own process over the same window, and report what it "
+                        "missed: the machine's floor (it does not change the exit status)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default="runs", metavar="DIR",
                    help="where run folders are created (default: runs)")
@@ -120,9 +130,11 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else 0.0
 
 
-def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir: Path) -> dict:
+def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir: Path,
+            floor: bool = False) -> dict:
     """Fly `sc` in real time (a simulator and N − 1 firmware processes) with the first vehicle's
-    loop in this process, on a clock that records each tick's start lateness; its figures."""
+    loop in this process, on a clock that records each tick's start lateness; its figures.
+    `floor`: an empty 2 ms loop runs in its own process over the same window (EMPTY_LOOP_FILE)."""
     from firmware_py.runtime.app import Host
     from firmware_py.runtime.mav_port import MavPort
     from firmware_py.runtime.vehicle import VehicleLoop
@@ -137,9 +149,12 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
     first = sc.vehicles[0].sysid
     link = None
     bar = None
+    empty = None
     try:
         with signals_as_interrupt():
             ports = _start_others(sup, sc, scen_path, workdir, backend)
+            if floor:
+                empty = _start_empty_loop(sup, seconds, workdir)
             link = open_link(f"udpout:127.0.0.1:{ports[str(first)]}", sysid=first, compid=1)
             loop = VehicleLoop(sc, first, clock, sim_port=MavPort(link, first, "sim"),
                                pacing="realtime", log=lambda text: None)
@@ -152,6 +167,8 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
             host.prepare()  # as `Host.run` does: kernels loaded, start-up heap frozen
             _wait_first_state(host, sup)
             _reset_measures(loop, clock)
+            if empty is not None:
+                os.kill(empty.pid, signal.SIGUSR1)  # its window starts with the measured one
             done = 0
             while done < n_ticks:
                 step = min(250, n_ticks - done)
@@ -161,13 +178,37 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
                 if bar is not None:
                     bar.update(step)
                 sup.check()
+            if empty is not None:
+                sup.wait_for(empty, timeout_s=EMPTY_LOOP_GRACE_S)
     finally:
         if bar is not None:
             bar.close()
         sup.stop_all()
         if link is not None:
             link.close()
-    return _figures(sc, seconds, backend, loop, clock, workdir)
+    fig = _figures(sc, seconds, backend, loop, clock, workdir)
+    fig["floor"] = floor
+    fig["empty_loop"] = _read_empty_loop(workdir / EMPTY_LOOP_FILE) if floor else None
+    return fig
+
+
+def _start_empty_loop(sup, seconds: float, workdir: Path):
+    """The empty loop, started and waiting for its SIGUSR1 (tools/flight/empty_loop.py)."""
+    from tools.flight.procs import Ready
+
+    child = sup.start("empty-loop", [sys.executable, "-m", "tools.flight.empty_loop",
+                                     str(seconds), str(workdir / EMPTY_LOOP_FILE),
+                                     "--on-signal"],
+                      ready=Ready(first_line=True, timeout_s=60))
+    sup.wait_ready(child)
+    return child
+
+
+def _read_empty_loop(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _start_others(sup, sc, scen_path: Path, workdir: Path, backend: str | None) -> dict:
@@ -334,6 +375,14 @@ def format_report(fig: dict) -> str:
                      f"{sim['worst_late_us']:.0f} us (its states are every vehicle's input)")
     else:
         lines.append("simulator: no summary (how late its states were is unknown)")
+    e = fig.get("empty_loop")
+    if e is not None:
+        lines.append(f"empty 2 ms loop beside (--floor, no work): deadline misses "
+                     f"{e['deadline_misses']} of {e['ticks']} ticks, wake-up p99.9 "
+                     f"{e['late_us']['p99.9']:.0f} max {e['late_us']['max']:.0f} us late "
+                     f"(the machine's floor in this run)")
+    elif fig.get("floor"):
+        lines.append("empty 2 ms loop beside (--floor): no figures (it did not finish)")
     lines.append("")
     lines.extend(fig["pixhawk_fit"]["lines"])
     lines.append(verdict_line(fig))
@@ -424,7 +473,7 @@ def run(args) -> int:
                    backend=args.backend or sc.scenario.backend, vehicles=sc.n_vehicles,
                    reservoir=int(sc.esn.reservoir), seconds=args.seconds) as st:
         fig = measure(sc, args.seconds, backend=args.backend, progress=not args.no_progress,
-                      workdir=folder.path)
+                      workdir=folder.path, floor=args.floor)
         missed, unknown = deadline_gate(fig)
         fig["deadline_missed_by"], fig["no_figures_from"] = missed, unknown
         text = json.dumps(fig, indent=1)

@@ -1,0 +1,79 @@
+"""The empty 2 ms loop of `formation timing --floor`: its count of misses on a fake clock, and
+its command line (bad arguments, the start on SIGUSR1) as a real process."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from firmware_py.runtime.clock import FakeClock
+from tools.flight.empty_loop import run_empty_loop
+
+
+class _OversleepingClock(FakeClock):
+    """Wakes on time but for one sleep, which ends `late_us` after its deadline."""
+
+    def __init__(self, late_at: int, late_us: int) -> None:
+        super().__init__()
+        self.late_at, self.late_us = late_at, late_us
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        super().sleep_until_ns(deadline_ns)
+        if self.sleeps == self.late_at:
+            self.advance_us(self.late_us)
+
+
+def test_an_empty_loop_on_time_misses_nothing() -> None:
+    fig = run_empty_loop(1.0, FakeClock())
+    assert (fig["ticks"], fig["deadline_misses"], fig["skipped_ticks"]) == (500, 0, 0)
+    assert fig["late_us"] == {"p50": 0.0, "p99.9": 0.0, "max": 0.0}
+
+
+def test_one_sleep_5_ms_late_is_one_miss_and_its_skipped_ticks() -> None:
+    fig = run_empty_loop(1.0, _OversleepingClock(late_at=100, late_us=5000))
+    # woken 5 ms late: that tick ends 3 ms after the next deadline (a miss), and the windows it
+    # slept through are skipped; the tick after starts 1 ms into its window
+    assert fig["deadline_misses"] == 1 and fig["skipped_ticks"] == 1
+    assert fig["late_us"]["max"] == 5000.0 and fig["late_over_1ms"] == 1
+
+
+def _run(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools.flight.empty_loop", *args],
+                          capture_output=True, text=True, timeout=timeout_s)
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    ([], "usage: python3 -m tools.flight.empty_loop SECONDS OUT.json"),
+    (["x", "out.json"], "SECONDS 'x': expected a number of seconds in (0, 3600]"),
+    (["0", "out.json"], "SECONDS '0': expected"),
+    (["nan", "out.json"], "SECONDS 'nan': expected"),
+    (["1", "/no/such/folder/out.json"], "its folder does not exist"),
+])
+def test_bad_arguments_are_one_line(args, says) -> None:
+    cp = _run(*args)
+    assert cp.returncode == 2
+    assert says in cp.stderr and len(cp.stderr.strip().splitlines()) == 1, cp.stderr
+
+
+@pytest.mark.timeout(120)
+def test_it_starts_on_sigusr1_and_writes_its_figures(tmp_path) -> None:
+    out = tmp_path / "empty.json"
+    proc = subprocess.Popen([sys.executable, "-m", "tools.flight.empty_loop", "0.2", str(out),
+                             "--on-signal"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+        assert not out.exists()  # nothing runs before the signal
+        proc.send_signal(signal.SIGUSR1)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    fig = json.loads(out.read_text())
+    assert fig["ticks"] == 100 and fig["tick_us"] == 2000
+    assert 0 <= fig["deadline_misses"] <= fig["ticks"]

@@ -179,7 +179,10 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
                     bar.update(step)
                 sup.check()
             if empty is not None:
-                sup.wait_for(empty, timeout_s=EMPTY_LOOP_GRACE_S)
+                try:
+                    sup.wait_for(empty, timeout_s=EMPTY_LOOP_GRACE_S)
+                except TimeoutError:
+                    pass  # stopped below; its figures are then reported as missing
     finally:
         if bar is not None:
             bar.close()
@@ -196,6 +199,8 @@ def _start_empty_loop(sup, seconds: float, workdir: Path):
     """The empty loop, started and waiting for its SIGUSR1 (tools/flight/empty_loop.py)."""
     from tools.flight.procs import Ready
 
+    # a file left by an earlier run into the same --run-dir must not stand in for this one's
+    (workdir / EMPTY_LOOP_FILE).unlink(missing_ok=True)
     child = sup.start("empty-loop", [sys.executable, "-m", "tools.flight.empty_loop",
                                      str(seconds), str(workdir / EMPTY_LOOP_FILE),
                                      "--on-signal"],

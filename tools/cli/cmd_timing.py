@@ -179,10 +179,7 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
                     bar.update(step)
                 sup.check()
             if empty is not None:
-                try:
-                    sup.wait_for(empty, timeout_s=EMPTY_LOOP_GRACE_S)
-                except TimeoutError:
-                    pass  # stopped below; its figures are then reported as missing
+                _finish_empty_loop(sup, empty)
     finally:
         if bar is not None:
             bar.close()
@@ -207,6 +204,15 @@ def _start_empty_loop(sup, seconds: float, workdir: Path):
                       ready=Ready(first_line=True, timeout_s=60))
     sup.wait_ready(child)
     return child
+
+
+def _finish_empty_loop(sup, child) -> None:
+    """Give the empty loop the moment it needs to end its window; one that does not is stopped
+    with the others, and its figures are then reported missing (no traceback, no wait)."""
+    try:
+        sup.wait_for(child, timeout_s=EMPTY_LOOP_GRACE_S)
+    except TimeoutError:
+        pass
 
 
 def _read_empty_loop(path: Path) -> dict | None:

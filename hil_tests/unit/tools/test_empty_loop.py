@@ -77,3 +77,39 @@ def test_it_starts_on_sigusr1_and_writes_its_figures(tmp_path) -> None:
     fig = json.loads(out.read_text())
     assert fig["ticks"] == 100 and fig["tick_us"] == 2000
     assert 0 <= fig["deadline_misses"] <= fig["ticks"]
+
+
+class _FakeSup:
+    """The supervisor calls `formation timing` makes for the empty loop."""
+
+    def __init__(self, wait_raises: bool = False) -> None:
+        self.argv, self.wait_raises = None, wait_raises
+
+    def start(self, name, argv, ready=None):
+        self.argv = argv
+        return object()
+
+    def wait_ready(self, child):
+        return "ready"
+
+    def wait_for(self, child, timeout_s=None):
+        if self.wait_raises:
+            raise TimeoutError("empty-loop still running")
+        return 0
+
+
+def test_timing_removes_a_stale_empty_loop_file_before_it_starts_one(tmp_path) -> None:
+    from tools.cli.cmd_timing import EMPTY_LOOP_FILE, _read_empty_loop, _start_empty_loop
+
+    stale = tmp_path / EMPTY_LOOP_FILE
+    stale.write_text('{"ticks": 1, "deadline_misses": 0}\n')  # an earlier run's, same folder
+    sup = _FakeSup()
+    _start_empty_loop(sup, 5.0, tmp_path)
+    assert not stale.exists() and _read_empty_loop(stale) is None
+    assert sup.argv[-4:] == ["tools.flight.empty_loop", "5.0", str(stale), "--on-signal"]
+
+
+def test_an_empty_loop_that_does_not_end_is_left_to_the_stop(tmp_path) -> None:
+    from tools.cli.cmd_timing import _finish_empty_loop
+
+    _finish_empty_loop(_FakeSup(wait_raises=True), object())  # no exception: figures missing

@@ -105,7 +105,8 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
                         f"{run_timeout_s!r}")
     timeout_s = run_timeout_s if run_timeout_s is not None else plan.run_timeout_s
     tasks = [RunTask(r, plan.scenario_doc, plan.scenario_where, plan.stack,
-                     _sitl_run_dir(plan, out, r), runner, timeout_s) for r in todo]
+                     _sitl_run_dir(plan, out, r), runner, timeout_s, plan.firmware_processes)
+             for r in todo]
 
     bar = None
     if progress and tasks:

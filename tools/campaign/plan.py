@@ -29,7 +29,8 @@ SPEC_COPY = "spec.toml"
 SCENARIO_COPY = "scenario.toml"
 
 STACKS = ("kinematic", "sitl")
-CAMPAIGN_FIELDS = ("name", "description", "scenario", "controllers", "stack", "run_timeout_s")
+CAMPAIGN_FIELDS = ("name", "description", "scenario", "controllers", "stack", "run_timeout_s",
+                   "firmware_processes")
 SPEC_SECTIONS = ("campaign", "overrides", "axes")
 
 # Convenience axis names -> what they set. `seed` moves every random source of the scenario that
@@ -77,6 +78,9 @@ class Plan:
     # Wall-clock limit of one run (None: no limit). Not part of what a run computes, so not in
     # run_id: `--run-timeout` may change it on resume without changing the plan.
     run_timeout_s: float | None = None
+    # stack = sitl: how many firmware processes host a run's vehicles (`formation fly
+    # --firmware-processes`; None: one per vehicle). The same flight either way, so not in run_id.
+    firmware_processes: int | None = None
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description (campaign.json): what the report needs besides the rows."""
@@ -90,6 +94,7 @@ class Plan:
             "overrides": _jsonable(self.fixed),
             "axes": [{"name": a.name, "values": _jsonable(list(a.values))} for a in self.axes],
             "run_timeout_s": self.run_timeout_s,
+            "firmware_processes": self.firmware_processes,
             "n_runs": len(self.runs),
             "runs": [{"index": r.index, "run_id": r.run_id, "controller": r.controller,
                       "point": _jsonable(r.point)} for r in self.runs],
@@ -278,7 +283,7 @@ def load_plan(spec_path: str | os.PathLike, *, scenario_file: str | os.PathLike 
 
     plan = Plan(spec_path, camp["name"], camp["description"], camp["stack"],
                 tuple(camp["controllers"]), scenario_where, scen_text, scen_doc, sha, fixed,
-                tuple(axes), tuple(runs), camp["run_timeout_s"])
+                tuple(axes), tuple(runs), camp["run_timeout_s"], camp["firmware_processes"])
     if check:
         check_plan(plan)
     return plan
@@ -328,11 +333,28 @@ def _campaign_section(where: str, camp: Any, default_name: str) -> dict:
             raise field_error(where, "campaign.run_timeout_s", "a positive number of seconds",
                               run_timeout_s)
         run_timeout_s = float(run_timeout_s)
+    processes = _firmware_processes(where, stack, camp.get("firmware_processes"))
     scen_name = camp.get("scenario")
     if not isinstance(scen_name, str) or not scen_name:
         raise field_error(where, "campaign.scenario", "a scenario name or path", scen_name)
     return {"name": name, "description": description, "stack": stack,
-            "controllers": controllers, "run_timeout_s": run_timeout_s, "scenario": scen_name}
+            "controllers": controllers, "run_timeout_s": run_timeout_s,
+            "firmware_processes": processes, "scenario": scen_name}
+
+
+def _firmware_processes(where: str, stack: str, processes: Any) -> int | None:
+    """`campaign.firmware_processes`: None, or a whole number ≥ 1 for a sitl campaign (its upper
+    bound, the scenario's vehicles, is checked with the runs' scenarios in `check_plan`)."""
+    if processes is None:
+        return None
+    if stack != "sitl":
+        raise field_error(where, "campaign.firmware_processes",
+                          'nothing (it is for stack = "sitl", whose firmwares are processes)',
+                          processes)
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise field_error(where, "campaign.firmware_processes", "a whole number of 1 or more",
+                          processes)
+    return processes
 
 
 def _scenario_path(spec_path: Path, scen_name: str) -> Path:
@@ -436,11 +458,15 @@ def check_plan(plan: Plan) -> None:
             continue
         seen.add(key)
         try:
-            build_scenario(plan.scenario_doc, plan.scenario_where, run.overrides,
-                           run.vehicle_overrides)
+            sc = build_scenario(plan.scenario_doc, plan.scenario_where, run.overrides,
+                                run.vehicle_overrides)
         except ScenarioError as exc:
             shown = ", ".join(f"{k} = {json.dumps(_jsonable(v))}" for k, v in run.point.items())
             at = f" (at {shown})" if shown else ""
             raise UserError(f"{plan.spec_path}{at}: {exc}") from None
+        k = plan.firmware_processes
+        if k is not None and k > sc.n_vehicles:
+            raise field_error(str(plan.spec_path), "campaign.firmware_processes",
+                              f"at most the scenario's {sc.n_vehicles} vehicles", k)
 
 

@@ -26,6 +26,7 @@ class RunTask:
     # (scenario, controller, run_dir[, deadline_s=]) -> result; None = the stack's
     runner: Callable | None = None
     timeout_s: float | None = None  # wall-clock limit of the run (None: none)
+    firmware_processes: int | None = None  # stack = sitl: processes hosting the vehicles
 
 
 def kinematic_runner() -> Callable:
@@ -62,13 +63,16 @@ def learning_figures(scenario, res) -> dict[str, float]:
             "gamma_on_limit": float((gam >= lim.gamma_max_rad * (1 - 1e-6)).mean())}
 
 
-def sitl_runner() -> Callable:
+def sitl_runner(firmware_processes: int | None = None) -> Callable:
     """The full SITL stack in lockstep, one run folder per run, through `formation fly`'s
     `tools.flight.fly.fly_scenario(scenario, controller, run_dir, lockstep=True)`: simulator and one
-    firmware process per vehicle over real loopback sockets, stopped when the flight ends."""
+    firmware process per vehicle (or `firmware_processes` processes hosting them) over real
+    loopback sockets, stopped when the flight ends."""
 
     def run(scenario, controller, run_dir, deadline_s=None, _fly=fly):
         kw = {}
+        if firmware_processes is not None:
+            kw["firmware_processes"] = firmware_processes
         if deadline_s is not None:
             # What is left of the run's limit (fly counts from the simulator's start).
             kw["timeout_s"] = max(deadline_s - time.monotonic(), 1e-3)
@@ -130,7 +134,8 @@ def execute_run(task: RunTask) -> dict[str, Any]:
                                   run.vehicle_overrides)
         runner = task.runner
         if runner is None:
-            runner = sitl_runner() if task.stack == "sitl" else kinematic_runner()
+            runner = (sitl_runner(task.firmware_processes) if task.stack == "sitl"
+                      else kinematic_runner())
         if task.run_dir is not None:
             Path(task.run_dir).mkdir(parents=True, exist_ok=True)
         if deadline_s is None:

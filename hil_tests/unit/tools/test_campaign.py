@@ -174,6 +174,15 @@ MALFORMED = [
     (BASE.replace(f'scenario = "{SCENARIO}"', 'scenario = "no-such-scenario"'),
      "campaign.scenario"),
     (BASE.replace('name = "t"', 'name = "t"\nstack = "hardware"'), "campaign.stack"),
+    # the vehicles' firmware processes: for a sitl campaign only, 1 to the scenario's vehicles
+    (BASE.replace('name = "t"', 'name = "t"\nfirmware_processes = 2'),
+     "campaign.firmware_processes"),
+    (BASE.replace('name = "t"', 'name = "t"\nstack = "sitl"\nfirmware_processes = 0'),
+     "campaign.firmware_processes"),
+    (BASE.replace('name = "t"', 'name = "t"\nstack = "sitl"\nfirmware_processes = true'),
+     "campaign.firmware_processes"),
+    (BASE.replace('name = "t"', 'name = "t"\nstack = "sitl"\nfirmware_processes = 4'),
+     "at most the scenario's 3 vehicles"),
     (BASE + "[axes\n", "not valid TOML"),
 ]
 

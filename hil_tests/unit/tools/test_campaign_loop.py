@@ -164,3 +164,28 @@ def test_sitl_stack_flies_each_run_in_its_own_folder(tmp_path):
     assert set(row["metrics"]) == {"1", "2", "3"}
     iae = row["metrics"]["1"]["x"]["iae"]
     assert isinstance(iae, float) and 0.0 < iae < 1e4
+
+
+def test_sitl_stack_hosts_the_vehicles_in_the_processes_the_spec_names(tmp_path):
+    """`firmware_processes = 2`: each run flown as `formation fly --firmware-processes 2` (two
+    processes of consecutive vehicles), the same flight as one process per vehicle."""
+    import json
+
+    rows = {}
+    for k, extra in (("each", ""), ("two", "firmware_processes = 2\n")):
+        spec = tmp_path / f"sitl-{k}.toml"
+        spec.write_text(SITL_SPEC.replace('stack = "sitl"\n', 'stack = "sitl"\n' + extra))
+        out = tmp_path / k
+        campaign.run_campaign(campaign.load_plan(spec), out, workers=1, progress=False)
+        (row,) = campaign.read_rows(out / campaign.RESULTS_NAME)
+        assert row["status"] == "ok", row["reason"]
+        (folder,) = (out / "runs").iterdir()
+        status = json.loads((folder / "status.json").read_text())
+        rows[k] = (row, status, sorted(p.name for p in folder.glob("firmware-*.json")))
+    assert rows["each"][1]["firmware_processes"] == 3
+    assert rows["each"][2] == ["firmware-1.json", "firmware-2.json", "firmware-3.json"]
+    assert rows["two"][1]["firmware_processes"] == 2
+    assert rows["two"][2] == ["firmware-1+2.json", "firmware-3.json"]
+    # the layout is not part of what a run computes: same run id, same Table III
+    assert rows["two"][0]["run_id"] == rows["each"][0]["run_id"]
+    assert rows["two"][0]["metrics"] == rows["each"][0]["metrics"]

@@ -7,12 +7,13 @@ Each of K processes (default 1) runs `tools/flight/empty_loop.py` (what `formati
 --floor` runs beside its measurement): `Scheduler.end_tick(sleep=True)` on a `MonotonicClock`
 (1 µs timer slack) for S seconds (default 60) and nothing else, a tick of zero work. A tick then
 misses its deadline only when the sleep to the deadline before it woke more than one whole tick
-late. What this prints is the least `formation timing` can report on this machine: a firmware
-with a real tick misses at least these (plus what its work adds). The host's steal time over the
-run is printed beside (the `steal` column of /proc/stat, in the kernel's clock ticks), and so is
-the CPU of any `kdamond` kernel thread (DAMON, the kernel's memory-access monitor): on the
-development VM it runs ~1.2 ms every 0.512 s and 3–7 ms every 5.12 s, and a sleeper whose CPU it
-holds wakes that much late (docs/firmware.md, "The machine's own floor").
+late. What this prints is what the machine does to a 2 ms loop that runs alone with no work.
+Beside a running stack (`formation timing --floor`) the same loop missed fewer (busy cores wake
+sooner on the development VM) and the vehicles more (their own contention). The host's steal
+time over the run is printed beside (the `steal` column of /proc/stat, in the kernel's clock
+ticks), and so is the CPU of any `kdamond` kernel thread (DAMON, the kernel's memory-access
+monitor): on the development VM it runs ~1.2 ms every 0.512 s and 3.3–4.1 ms every 5.12 s, and a
+sleeper whose CPU it holds wakes that much late (docs/firmware.md, "The machine's own floor").
 Figures only, no asserts.
 """
 from __future__ import annotations
@@ -27,7 +28,6 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-
 
 
 def _steal() -> int:

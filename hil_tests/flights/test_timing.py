@@ -97,7 +97,8 @@ def test_every_figure_is_there(timing) -> None:
     # --floor: the empty loop ran over the same window, as many ticks as the measured vehicle
     e = fig["empty_loop"]
     assert fig["floor"] is True and e is not None, "the empty loop's figures were not read"
-    assert e["ticks"] == fig["ticks"] and 0 <= e["deadline_misses"] <= e["ticks"]
+    assert e["ticks"] == fig["ticks"] and e["tick_us"] == fig["tick_us"]
+    assert 0 <= e["deadline_misses"] <= e["ticks"]
     assert 0 <= e["late_us"]["p50"] <= e["late_us"]["p99.9"] <= e["late_us"]["max"]
 
 

@@ -14,8 +14,9 @@ perf counters can be read tick by tick. After S seconds of flight it prints:
   overruns per stage;
 - the jitter of each tick's start against its absolute deadline (how late the wake-up was);
 - the Pixhawk fit estimate (MAC per tick, time on a 216 MHz Cortex-M7, RAM) of the reservoir;
-- with `--floor`, what an empty 2 ms loop (no work) missed over the same window in its own
-  process: the machine's floor, reported beside the vehicles' figures, not gated on.
+- with `--floor`, what an empty loop (no work, on the scenario's tick) missed over the same
+  window in its own process: the machine's floor, reported beside the vehicles' figures, not
+  gated on.
 
 `--json` writes the same figures (to stdout, or to PATH). Exit status 1 when any vehicle missed
 a deadline — vehicle 1 in this process, or vehicles 2..N in theirs (from their reports) — or
@@ -68,9 +69,10 @@ def add_parser(sub) -> None:
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                    help="write the figures as JSON (to stdout, or to PATH)")
     p.add_argument("--floor", action="store_true",
-                   help="also run an empty 2 ms loop (the firmware's scheduler and clock, no "
-                        "work) in its own process over the same window, and report what it "
-                        "missed: the machine's floor (it does not change the exit status)")
+                   help="also run an empty loop on the scenario's tick (the firmware's "
+                        "scheduler and clock, no work) in its own process over the same "
+                        "window, and report what it missed: the machine's floor (it does not "
+                        "change the exit status)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default="runs", metavar="DIR",
                    help="where run folders are created (default: runs)")
@@ -134,7 +136,8 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
             floor: bool = False) -> dict:
     """Fly `sc` in real time (a simulator and N − 1 firmware processes) with the first vehicle's
     loop in this process, on a clock that records each tick's start lateness; its figures.
-    `floor`: an empty 2 ms loop runs in its own process over the same window (EMPTY_LOOP_FILE)."""
+    `floor`: an empty loop on the same tick runs in its own process over the same window
+    (EMPTY_LOOP_FILE)."""
     from firmware_py.runtime.app import Host
     from firmware_py.runtime.mav_port import MavPort
     from firmware_py.runtime.vehicle import VehicleLoop
@@ -154,7 +157,7 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
         with signals_as_interrupt():
             ports = _start_others(sup, sc, scen_path, workdir, backend)
             if floor:
-                empty = _start_empty_loop(sup, seconds, workdir)
+                empty = _start_empty_loop(sup, seconds, sc.scenario.tick_us, workdir)
             link = open_link(f"udpout:127.0.0.1:{ports[str(first)]}", sysid=first, compid=1)
             loop = VehicleLoop(sc, first, clock, sim_port=MavPort(link, first, "sim"),
                                pacing="realtime", log=lambda text: None)
@@ -186,21 +189,19 @@ def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir:
         sup.stop_all()
         if link is not None:
             link.close()
-    fig = _figures(sc, seconds, backend, loop, clock, workdir)
-    fig["floor"] = floor
-    fig["empty_loop"] = _read_empty_loop(workdir / EMPTY_LOOP_FILE) if floor else None
-    return fig
+    return _figures(sc, seconds, backend, loop, clock, workdir, floor)
 
 
-def _start_empty_loop(sup, seconds: float, workdir: Path):
-    """The empty loop, started and waiting for its SIGUSR1 (tools/flight/empty_loop.py)."""
+def _start_empty_loop(sup, seconds: float, tick_us: int, workdir: Path):
+    """The empty loop on the scenario's tick, started and waiting for its SIGUSR1
+    (tools/flight/empty_loop.py)."""
     from tools.flight.procs import Ready
 
     # a file left by an earlier run into the same --run-dir must not stand in for this one's
     (workdir / EMPTY_LOOP_FILE).unlink(missing_ok=True)
     child = sup.start("empty-loop", [sys.executable, "-m", "tools.flight.empty_loop",
                                      str(seconds), str(workdir / EMPTY_LOOP_FILE),
-                                     "--on-signal"],
+                                     str(tick_us), "--on-signal"],
                       ready=Ready(first_line=True, timeout_s=60))
     sup.wait_ready(child)
     return child
@@ -274,7 +275,8 @@ def _reset_measures(loop, clock) -> None:
     clock.n = 0
 
 
-def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path) -> dict:
+def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path,
+             floor: bool = False) -> dict:
     from firmware_py.runtime.app import perf_dict
     from firmware_py.runtime.vehicle import STAGES
     from tools.analysis.pixhawk_fit import fit_lines, tick_cost
@@ -324,6 +326,8 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
         "pixhawk_fit": {"estimate": cost, "lines": fit_lines(sc)},
         "other_vehicles": others,
         "simulator": simulator,
+        "floor": floor,
+        "empty_loop": _read_empty_loop(workdir / EMPTY_LOOP_FILE) if floor else None,
     }
 
 
@@ -388,12 +392,13 @@ def format_report(fig: dict) -> str:
         lines.append("simulator: no summary (how late its states were is unknown)")
     e = fig.get("empty_loop")
     if e is not None:
-        lines.append(f"empty 2 ms loop beside (--floor, no work): deadline misses "
-                     f"{e['deadline_misses']} of {e['ticks']} ticks, wake-up p99.9 "
+        lines.append(f"empty {e['tick_us'] / 1000:g} ms loop beside (--floor, no work): "
+                     f"deadline misses {e['deadline_misses']} of {e['ticks']} ticks, wake-up p99.9 "
                      f"{e['late_us']['p99.9']:.0f} max {e['late_us']['max']:.0f} us late "
                      f"(the machine's floor in this run)")
     elif fig.get("floor"):
-        lines.append("empty 2 ms loop beside (--floor): no figures (it did not finish)")
+        lines.append(f"empty {fig['tick_us'] / 1000:g} ms loop beside (--floor): no figures "
+                     "(it did not finish)")
     lines.append("")
     lines.extend(fig["pixhawk_fit"]["lines"])
     lines.append(verdict_line(fig))

@@ -1,14 +1,15 @@
 """An empty 2 ms loop: the firmware's scheduler and clock with no work, as a control beside a
 timing run (`formation timing --floor`, `benchmarks/bench_wakeup_floor.py`).
 
-    python3 -m tools.flight.empty_loop SECONDS OUT.json [--on-signal]
+    python3 -m tools.flight.empty_loop SECONDS OUT.json [TICK_US] [--on-signal]
 
-A tick of zero work misses its deadline only when the sleep before it woke more than a whole
-tick late, so what this loop misses is what the machine does to any 2 ms loop (cyclictest's
-question, counted by the firmware's own rule). It writes its figures to OUT.json when its
-SECONDS are over; a bad argument is a one-line error and exit status 2. With `--on-signal` it
-starts, prints "ready" and waits (up to START_WAIT_S) for SIGUSR1 before the first tick, so that
-a parent can line its window up with a measurement of its own.
+A tick (TICK_US, default the firmware's 2000 µs) of zero work misses its deadline only when the
+sleep before it woke more than a whole tick late, so what this loop misses is what the machine
+does to any loop of that period (cyclictest's question, counted by the firmware's own rule).
+It writes its figures to OUT.json when its SECONDS are over; a bad argument is a one-line error
+and exit status 2. With `--on-signal` it starts, prints "ready" and waits (up to START_WAIT_S)
+for SIGUSR1 before the first tick, so that a parent can line its window up with a measurement
+of its own.
 """
 from __future__ import annotations
 
@@ -52,22 +53,29 @@ def _pct(a: np.ndarray, q: float) -> float:
 
 
 def main(argv: list[str]) -> int:
-    on_signal = argv[2:] == ["--on-signal"]
-    if len(argv) != 2 and not on_signal:
-        print("usage: python3 -m tools.flight.empty_loop SECONDS OUT.json [--on-signal]",
-              file=sys.stderr)
+    pos = [a for a in argv if a != "--on-signal"]
+    on_signal = len(pos) < len(argv)
+    if len(argv) - len(pos) > 1 or not 2 <= len(pos) <= 3:
+        print("usage: python3 -m tools.flight.empty_loop SECONDS OUT.json [TICK_US] "
+              "[--on-signal]", file=sys.stderr)
         return 2
     try:
-        seconds = float(argv[0])
+        seconds = float(pos[0])
     except ValueError:
         seconds = float("nan")
     if not 0 < seconds <= MAX_SECONDS:
-        print(f"empty_loop: SECONDS {argv[0]!r}: expected a number of seconds in "
+        print(f"empty_loop: SECONDS {pos[0]!r}: expected a number of seconds in "
               f"(0, {MAX_SECONDS:g}]", file=sys.stderr)
         return 2
-    out = Path(argv[1])
+    out = Path(pos[1])
     if not out.parent.is_dir():
-        print(f"empty_loop: OUT.json {argv[1]!r}: its folder does not exist", file=sys.stderr)
+        print(f"empty_loop: OUT.json {pos[1]!r}: its folder does not exist", file=sys.stderr)
+        return 2
+    tick_text = pos[2] if len(pos) == 3 else str(TICK_US)
+    tick_us = int(tick_text) if tick_text.isdigit() else 0
+    if tick_us < 1:
+        print(f"empty_loop: TICK_US {tick_text!r}: expected a whole number of µs, 1 or more",
+              file=sys.stderr)
         return 2
     if on_signal:
         # blocked before "ready" is printed: a SIGUSR1 sent after it cannot kill the process
@@ -76,7 +84,7 @@ def main(argv: list[str]) -> int:
         if signal.sigtimedwait({signal.SIGUSR1}, START_WAIT_S) is None:
             print(f"empty_loop: no SIGUSR1 within {START_WAIT_S:g} s", file=sys.stderr)
             return 2
-    fig = run_empty_loop(seconds)
+    fig = run_empty_loop(seconds, tick_us=tick_us)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(fig) + "\n")
     tmp.replace(out)  # whole or absent: the reader never sees half a file

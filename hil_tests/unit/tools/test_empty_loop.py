@@ -33,6 +33,11 @@ def test_an_empty_loop_on_time_misses_nothing() -> None:
     assert fig["late_us"] == {"p50": 0.0, "p99.9": 0.0, "max": 0.0}
 
 
+def test_the_loop_runs_on_the_tick_it_is_given() -> None:
+    fig = run_empty_loop(1.0, FakeClock(), tick_us=4000)  # a scenario's 4 ms tick
+    assert (fig["ticks"], fig["tick_us"], fig["deadline_misses"]) == (250, 4000, 0)
+
+
 def test_one_sleep_5_ms_late_is_one_miss_and_its_skipped_ticks() -> None:
     fig = run_empty_loop(1.0, _OversleepingClock(late_at=100, late_us=5000))
     # woken 5 ms late: that tick ends 3 ms after the next deadline (a miss), and the windows it
@@ -52,6 +57,10 @@ def _run(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
     (["0", "out.json"], "SECONDS '0': expected"),
     (["nan", "out.json"], "SECONDS 'nan': expected"),
     (["1", "/no/such/folder/out.json"], "its folder does not exist"),
+    (["1", "out.json", "0"], "TICK_US '0': expected a whole number of µs, 1 or more"),
+    (["1", "out.json", "2.5"], "TICK_US '2.5': expected"),
+    (["1", "out.json", "2000", "9"], "usage: python3 -m tools.flight.empty_loop"),
+    (["1", "out.json", "--on-signal", "--on-signal"], "usage: python3 -m tools.flight.empty_loop"),
 ])
 def test_bad_arguments_are_one_line(args, says) -> None:
     cp = _run(*args)
@@ -104,9 +113,10 @@ def test_timing_removes_a_stale_empty_loop_file_before_it_starts_one(tmp_path) -
     stale = tmp_path / EMPTY_LOOP_FILE
     stale.write_text('{"ticks": 1, "deadline_misses": 0}\n')  # an earlier run's, same folder
     sup = _FakeSup()
-    _start_empty_loop(sup, 5.0, tmp_path)
+    _start_empty_loop(sup, 5.0, 4000, tmp_path)
     assert not stale.exists() and _read_empty_loop(stale) is None
-    assert sup.argv[-4:] == ["tools.flight.empty_loop", "5.0", str(stale), "--on-signal"]
+    # on the scenario's tick, not the default one
+    assert sup.argv[-5:] == ["tools.flight.empty_loop", "5.0", str(stale), "4000", "--on-signal"]
 
 
 def test_an_empty_loop_that_does_not_end_is_left_to_the_stop(tmp_path) -> None:

@@ -64,11 +64,8 @@ class Disturbance:
         # Preallocated: one block of unit normal samples and the deterministic part.
         self._block = np.empty((self.block_samples, self.n_vehicles, 3))
         self._block_index = -1
-
-    def reset(self) -> None:
-        self._block_index = -1
-        # Load the compiled kernel here, before the flight, not in its first step: from numba's
-        # cache that takes 1-1.6 s of CPU in a fresh process (its typing registry), and a
+        # Load the compiled kernel here, once, before the flight, not in its first step: from
+        # numba's cache that takes 1-1.6 s of CPU in a fresh process (its typing registry), and a
         # lockstep simulator stalled that long on its first tick made every firmware report
         # "failsafe: no state for 200 ms" at t = 0 of every flight. Same argument types as
         # eval_into's call; the result is thrown away.
@@ -76,6 +73,9 @@ class Disturbance:
             scratch = np.zeros((self.n_vehicles, 3))
             wind_into(scratch, np.zeros((self.n_vehicles, 3)), self.noise_std_m_s,
                       self.omega_rad_s, self.phase_rad, self.amplitude_m_s, 0.0)
+
+    def reset(self) -> None:
+        self._block_index = -1
 
     def _load_block(self, b: int) -> None:
         # A generator per block, seeded by (seed, block): sample k depends only on (seed, k).

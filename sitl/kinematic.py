@@ -53,6 +53,11 @@ class KinematicFleet:
         # the commands held since the last step (the last good one of each vehicle)
         self._phi = np.zeros(self.n)
         self._gamma_c = np.zeros(self.n)
+        # The compiled step loaded now, once, not in the flight's first tick (disturbance.py's
+        # constructor says why), on scratch copies of the same types: the fleet is not moved.
+        n = self.n
+        kinematic_step(self._initial.copy(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                       np.zeros((n, 3)), 1e-3, self.kappa_1_s)
         self.reset()
 
     def reset(self) -> None:
@@ -61,11 +66,6 @@ class KinematicFleet:
         self._gamma_c[...] = self._initial[:, 4]
         self.time_usec = 0
         self.rejected_commands = 0
-        # The compiled step loaded now, not in the flight's first tick (disturbance.py's reset
-        # says why), on scratch copies of the same types: the fleet is not moved.
-        n = self.n
-        kinematic_step(self._initial.copy(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
-                       np.zeros((n, 3)), 1e-3, self.kappa_1_s)
 
     def step(self, dt_us: int, phi_c: np.ndarray, gamma_c: np.ndarray, wind: np.ndarray) -> None:
         """Advance every vehicle by dt_us with φ_c[N], γ_c[N] (rad) and wind[N, 3] (m/s) held."""

@@ -107,8 +107,10 @@ class Host:
             self.sel.select(tick_s)
             now = clock.now_ns()
             for k, l in enumerate(loops):
+                # the receive path is the tick's: its rx stage and its time start here
+                polled_ns = clock.now_ns()
                 l.poll()
-                step = l.lockstep_step(timer_due=now - last[k] >= tick_ns)
+                step = l.lockstep_step(timer_due=now - last[k] >= tick_ns, polled_ns=polled_ns)
                 if step == STEP_TICK:
                     last[k] = clock.now_ns()
                     if not frozen and l.ticks >= freeze_after:

@@ -363,18 +363,22 @@ class VehicleLoop:
         for p in self.ports:
             p.poll(self)
 
-    def tick(self, time_usec: int | None = None, timer: bool = False) -> None:
+    def tick(self, time_usec: int | None = None, timer: bool = False,
+             polled_ns: int | None = None) -> None:
         """One tick. `time_usec`: the tick's time (lockstep: the state's); None in real time,
         where it is the newest state's time (the answer must name the state it used).
         `timer=True` (lockstep, no state this tick_us): only inputs, failsafe and GCS, plus the
         failsafe command when in failsafe; the law does not step on a state it already used.
+        `polled_ns`: the clock's reading before the driver polled this tick's inputs itself (the
+        lockstep host polls, then ticks), so that the rx stage and the tick count that receive
+        path as they do when the tick polls (real time); None: the tick's own start.
 
         The stages run in this order, each timed into its PerfCounter: rx, law, inner, tx, gcs."""
         clock = self.clock
         pr, pl, pi, pt, pg = self._stage_perf
         # each stage's time is recorded from the clock readings the tick takes anyway
         # (PerfCounter.record(t_end - t_begin): what begin/end would compute, two calls fewer)
-        t0 = clock.now_ns()
+        t0 = clock.now_ns() if polled_ns is None else polled_ns
         new_state = self._rx_stage(t0 // 1000)
         if new_state and timer:
             # A state that arrived between the host's poll and this timer tick's own poll: answer
@@ -540,19 +544,21 @@ class VehicleLoop:
             if new_state and not self.intake.bad:
                 self.intake.answered(cmd.time_usec)
 
-    def lockstep_step(self, timer_due: bool) -> int:
+    def lockstep_step(self, timer_due: bool, polled_ns: int | None = None) -> int:
         """What a lockstep driver does with this loop once its inputs are polled (the firmware
         process's Host, the replay): a new state is ticked on; a re-sent state of the tick
         already answered gets the cached answer; otherwise, when `timer_due` (no state for a
-        tick's worth of time), a timer tick (failsafe, GCS). Returns which (STEP_*)."""
+        tick's worth of time), a timer tick (failsafe, GCS). `polled_ns`: when the driver began
+        that poll (`tick`). Returns which (STEP_*)."""
         if self.intake.have_new_state:
-            self.tick(self.intake.pending.time_usec)
+            self.tick(self.intake.pending.time_usec, polled_ns=polled_ns)
             return STEP_TICK
         if self.intake.resend_pending:
             self.reanswer()
             return STEP_REANSWER
         if timer_due:
-            self.tick(self.state.time_usec if self.failsafe.have_state else 0, timer=True)
+            self.tick(self.state.time_usec if self.failsafe.have_state else 0, timer=True,
+                      polled_ns=polled_ns)
             return STEP_TIMER
         return STEP_NONE
 

@@ -128,10 +128,6 @@ class JitterClock:
             self.n += 1
 
 
-def _pct(a: np.ndarray, q: float) -> float:
-    return float(np.percentile(a, q)) if a.size else 0.0
-
-
 def measure(sc, seconds: float, *, backend: str | None, progress: bool, workdir: Path,
             floor: bool = False) -> dict:
     """Fly `sc` in real time (a simulator and N − 1 firmware processes) with the first vehicle's
@@ -280,6 +276,7 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
     from firmware_py.runtime.app import perf_dict
     from firmware_py.runtime.vehicle import STAGES
     from tools.analysis.pixhawk_fit import fit_lines, tick_cost
+    from tools.flight.empty_loop import percentile
 
     pt = loop.perf_tick
     samples_us = pt.samples_ns() / 1e3
@@ -306,8 +303,8 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
         "seconds": seconds, "tick_us": sc.scenario.tick_us, "ticks": loop.ticks,
         "measured_vehicle": sc.vehicles[0].sysid,
         "stages": {name: stages[name] for name in (*STAGES, "tick", "gc")},
-        "tick_compute_us": {"p50": _pct(samples_us, 50), "p99": _pct(samples_us, 99),
-                            "p99.9": _pct(samples_us, 99.9),
+        "tick_compute_us": {"p50": percentile(samples_us, 50), "p99": percentile(samples_us, 99),
+                            "p99.9": percentile(samples_us, 99.9),
                             "max": float(samples_us.max()) if samples_us.size else 0.0,
                             "mean": float(samples_us.mean()) if samples_us.size else 0.0},
         "histogram_us": {"edges": list(HIST_EDGES_US) + ["inf"], "counts": counts.tolist()},
@@ -319,8 +316,8 @@ def _figures(sc, seconds: float, backend: str | None, loop, clock, workdir: Path
         "superseded_states": int(loop.count.superseded_states),
         "schedule_shifts": int(loop.scheduler.shifts),
         "budget_overruns": {name: stages[name]["overruns"] for name in STAGES},
-        "start_jitter_us": {"p50": _pct(late_us, 50), "p99": _pct(late_us, 99),
-                            "p99.9": _pct(late_us, 99.9),
+        "start_jitter_us": {"p50": percentile(late_us, 50), "p99": percentile(late_us, 99),
+                            "p99.9": percentile(late_us, 99.9),
                             "max": float(late_us.max()) if late_us.size else 0.0,
                             "samples": int(late_us.size)},
         "pixhawk_fit": {"estimate": cost, "lines": fit_lines(sc)},

@@ -43,12 +43,14 @@ def run_empty_loop(seconds: float, clock=None, tick_us: int = TICK_US) -> dict:
     late_us = late_ns / 1e3
     return {"ticks": n, "tick_us": tick_us, "deadline_misses": int(sched.misses),
             "skipped_ticks": int(sched.skipped),
-            "late_us": {"p50": _pct(late_us, 50), "p99.9": _pct(late_us, 99.9),
+            "late_us": {"p50": percentile(late_us, 50), "p99.9": percentile(late_us, 99.9),
                         "max": float(late_us.max()) if n else 0.0},
             "late_over_1ms": int((late_ns > 1_000_000).sum())}
 
 
-def _pct(a: np.ndarray, q: float) -> float:
+def percentile(a: np.ndarray, q: float) -> float:
+    """The q-th percentile of the samples `a`; 0.0 when there are none (a window without ticks).
+    `formation timing` reports its own figures with it too."""
     return float(np.percentile(a, q)) if a.size else 0.0
 
 

@@ -105,11 +105,12 @@ def test_plain_dict_section_is_accepted():
     np.testing.assert_array_equal(a, b)
 
 
-def test_reset_loads_the_compiled_kernels_so_the_first_step_does_not_stall():
+def test_construction_loads_the_compiled_kernels_so_the_first_step_does_not_stall():
     """In a fresh process the first call of a cached numba kernel takes 1-1.6 s (its typing
     registry); in a lockstep flight's first step that put every firmware in failsafe at t = 0.
-    `reset` loads the wind of (64) and model (1); the flight's own calls then add no signature
-    (an added one would be a second load, or a compile, in the flight)."""
+    Constructing the wind of (64) and model (1) loads their kernels, once; a reset and the
+    flight's own calls then add no signature (an added one would be a second load, or a
+    compile, in the flight)."""
     import subprocess
     import sys
     import textwrap
@@ -124,15 +125,15 @@ def test_reset_loads_the_compiled_kernels_so_the_first_step_does_not_stall():
         from firmware_py.base.structs import ActuatorCommand
         assert not dist.wind_into.signatures and not kin.kinematic_step.signatures
         d = dist.Disturbance(load_scenario("jsbsim-b").disturbance, 3)
-        d.reset()
         loaded = list(dist.wind_into.signatures)
-        assert loaded, "reset did not load the wind kernel"
+        assert loaded, "the constructor did not load the wind kernel"
+        d.reset()
         d.eval_into(2000, np.zeros((3, 3)))
         assert list(dist.wind_into.signatures) == loaded
         b = KinematicBackend(load_scenario("paper-b"))
-        b.reset()
         loaded = list(kin.kinematic_step.signatures)
-        assert loaded, "reset did not load model (1)'s step"
+        assert loaded, "the constructor did not load model (1)'s step"
+        b.reset()
         b.step(2000, [ActuatorCommand(s) for s in b.sysids])
         assert list(kin.kinematic_step.signatures) == loaded
         print("ok")

@@ -24,6 +24,7 @@ import os
 import selectors
 import signal
 import sys
+import time
 from pathlib import Path
 
 from firmware_py.base.errors import UserError
@@ -47,6 +48,7 @@ class Host:
         self.stop_reason = ""
         self.sel = selectors.DefaultSelector()
         self.phase = PhaseKeeper()  # real time: the schedule's phase against the states
+        self.cpu_s = 0.0  # CPU time of `run`'s loops (set when it returns)
         for loop in loops:
             for port in loop.ports:
                 for fd in port.fds():
@@ -75,10 +77,16 @@ class Host:
             connect_timeout_s: float | None = None, freeze_after: int = 10) -> None:
         duration_us = None if duration_s is None else int(round(duration_s * 1e6))
         self.prepare()
-        if self.pacing == "realtime":
-            self._run_realtime(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
-        else:
-            self._run_lockstep(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
+        # The process's CPU over its loops, start-up excluded: what its vehicles' ticks cost
+        # whatever the machine's load (`formation fly` reports it per vehicle and tick).
+        cpu0_s = time.process_time()
+        try:
+            if self.pacing == "realtime":
+                self._run_realtime(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
+            else:
+                self._run_lockstep(duration_us, idle_exit_s, connect_timeout_s, freeze_after)
+        finally:
+            self.cpu_s = time.process_time() - cpu0_s
 
     def _idle(self, now_ns: int, start_ns: int, idle_exit_s, connect_timeout_s) -> bool:
         had = [l for l in self.loops if l.failsafe.have_state]
@@ -236,6 +244,8 @@ def run_firmware(scenario, sysids, *, sim_url=None, sim_ports_file=None, gcs_url
         # reservoir, 3.1 s at load 10, and a supervisor's SIGTERM 5 s after SIGINT killed the
         # firmware there; they are counted from the block sizes now, but the order stays.)
         report = {str(l.sysid): perf_dict(l) for l in loops}
+        for d in report.values():  # the hosting process's, shared by the vehicles it hosts
+            d["process_cpu_s"] = host.cpu_s
         for link in links:
             link.close()
         if report_path is not None:

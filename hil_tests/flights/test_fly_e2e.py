@@ -54,6 +54,19 @@ def test_short_flight_leaves_a_complete_run_folder(flight) -> None:
     assert rtf == pytest.approx(sim["time_usec"] / 1e6 / sim["wall_s"], abs=1e-3)
     assert f"real-time factor {rtf:g}×" in cp.stdout
     assert f"real-time factor {rtf}×" in (run / "table.txt").read_text()
+    # and its cost, load-independent: CPU per vehicle and tick of each side
+    cpu = status["cpu_us_per_vehicle_tick"]
+    ticks = sim["ticks"]
+    assert cpu["simulator"] == pytest.approx(sim["cpu_s"] / (ticks * 3) * 1e6, abs=0.1)
+    reports = [json.loads((run / f"firmware-{s}.json").read_text())[str(s)] for s in (1, 2, 3)]
+    assert cpu["firmware"] == pytest.approx(
+        sum(r["process_cpu_s"] for r in reports) / sum(r["ticks"] for r in reports) * 1e6,
+        abs=0.1)
+    assert 0 < cpu["simulator"] < 20_000 and 0 < cpu["firmware"] < 20_000
+    assert (f"CPU per vehicle and tick: simulator {cpu['simulator']:.0f} µs, firmware "
+            f"{cpu['firmware']:.0f} µs") in cp.stdout
+    assert (f"CPU per vehicle and tick (µs): simulator {cpu['simulator']}, firmware "
+            f"{cpu['firmware']}") in (run / "table.txt").read_text()
     for sysid in (1, 2, 3):
         assert (run / f"sim-vehicle{sysid}.tlog").stat().st_size > 0
         assert (run / f"firmware{sysid}_sim.tlog").stat().st_size > 0

@@ -55,6 +55,10 @@ def _fmt(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
 
 
+def _fmt_us(x) -> str:
+    return "n/a" if x is None else f"{x:.0f} µs"
+
+
 def run(args) -> int:
     from firmware_py.base.errors import UserError
     from tools.flight.fly import fly_scenario
@@ -99,6 +103,10 @@ def run(args) -> int:
     if res.real_time_factor is not None:
         print(f"  real-time factor {res.real_time_factor:g}× (simulated s per wall s of the "
               "simulator's run; status.json real_time_factor)")
+    cpu = res.cpu_us_per_vehicle_tick or {}
+    if cpu.get("simulator") is not None or cpu.get("firmware") is not None:
+        print(f"  CPU per vehicle and tick: simulator {_fmt_us(cpu.get('simulator'))}, "
+              f"firmware {_fmt_us(cpu.get('firmware'))} (status.json cpu_us_per_vehicle_tick)")
     print(f"run folder: {res.run_dir}")
     if res.interrupted:
         return 130

@@ -78,6 +78,9 @@ class FlyResult:
     metrics: dict | None = None  # Table III of the flight ({sysid: {axis: {...}}})
     summary: dict = field(default_factory=dict)  # deadline misses, counters, wall time
     real_time_factor: float | None = None  # simulated s / simulator wall s
+    # CPU µs per vehicle and tick of each side ({"simulator": µs, "firmware": µs}; a side
+    # without its reports is None): what the flight costs whatever the machine's load
+    cpu_us_per_vehicle_tick: dict | None = None
     # the formation's shape error (tools/analysis/shape.py), beside Table III
     shape: dict | None = None
     interrupted: bool = False
@@ -202,6 +205,9 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     sim_summary = _read_json(folder / "sim-summary.json") or {}
     result.real_time_factor = sim_summary.get("real_time_factor")
     status["real_time_factor"] = result.real_time_factor
+    result.cpu_us_per_vehicle_tick = cpu_per_vehicle_tick(folder, sim_summary,
+                                                          len(sc.vehicles))
+    status["cpu_us_per_vehicle_tick"] = result.cpu_us_per_vehicle_tick
     if timeout_s is not None:
         status.update({"timeout_s": timeout_s, "timed_out": flight.timed_out})
     _write_status(folder, status)
@@ -543,6 +549,26 @@ def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, int]:
     return m.as_dict(rec.sysids), used
 
 
+def cpu_per_vehicle_tick(folder: Path, sim_summary: dict, n_vehicles: int) -> dict:
+    """CPU µs per vehicle and tick: the simulator's (its run's CPU over ticks × vehicles) and the
+    firmwares' (each process's CPU over its loops, start-up excluded, over the ticks of the
+    vehicles it hosts, pooled). A side whose figures are missing is None."""
+    sim_us = None
+    cpu, ticks = sim_summary.get("cpu_s"), sim_summary.get("ticks")
+    if isinstance(cpu, (int, float)) and isinstance(ticks, int) and ticks > 0:
+        sim_us = round(cpu / (ticks * n_vehicles) * 1e6, 1)
+    fw_cpu = fw_ticks = 0
+    for path in sorted(folder.glob("firmware-*.json")):
+        loops = list((_read_json(path) or {}).values())
+        cpus = [d.get("process_cpu_s") for d in loops if isinstance(d, dict)]
+        if not loops or not all(isinstance(c, (int, float)) for c in cpus):
+            continue
+        fw_cpu += cpus[0]  # one process: the same figure in each vehicle it hosts
+        fw_ticks += sum(int(d.get("ticks") or 0) for d in loops)
+    fw_us = round(fw_cpu / fw_ticks * 1e6, 1) if fw_ticks else None
+    return {"simulator": sim_us, "firmware": fw_us}
+
+
 def _read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -581,6 +607,7 @@ def _process_summary(folder: Path, rec: FlightRecord) -> dict:
             v["firmware"] = None
         out["vehicles"][str(sysid)] = v
     out["deadline_misses_total"] = total_misses
+    out["cpu_us_per_vehicle_tick"] = cpu_per_vehicle_tick(folder, sim, len(rec.sysids))
     if "realtime" in (sim.get("counters") or {}):
         out["simulator"]["realtime"] = sim["counters"]["realtime"]
     return out
@@ -699,8 +726,11 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     table = format_table({kind: doc[kind]}, title=title)
     tick_us = sc.scenario.tick_us
     rtf = procs["simulator"].get("real_time_factor")
+    cpu = procs["cpu_us_per_vehicle_tick"]
     lines = [table, "", format_shape(kind, doc["_shape"][kind], sc.scenario.transient_s), "",
              f"real-time factor {rtf}× (simulated s per simulator wall s)",
+             f"CPU per vehicle and tick (µs): simulator {cpu['simulator']}, "
+             f"firmware {cpu['firmware']}",
              f"deadline misses (all firmwares): {procs['deadline_misses_total']}"]
     for sysid, v in procs["vehicles"].items():
         link = v.get("simulator_link") or {}

@@ -11,7 +11,8 @@ formation on a complete graph that `formation timing --vehicles N` uses
 `tools.flight.fly.fly_scenario` (the simulator and N firmware processes over loopback sockets,
 as `formation fly` does), in a fresh process. Prints, per flight, the simulator's real-time
 factor (simulated s over the wall s from its start to its last state; status.json
-`real_time_factor`), the simulator's CPU, the wall time of the whole command (start-up and
+`real_time_factor`), the simulator's CPU, the CPU per vehicle and tick of each side (status.json
+`cpu_us_per_vehicle_tick`), the wall time of the whole command (start-up and
 analysis included) and its status.
 
 With `--ab OLD_TREE` (a checkout of an older commit, e.g. `git archive HEAD~1 | tar -x -C
@@ -61,7 +62,7 @@ with tempfile.TemporaryDirectory() as tmp:
     sim = json.loads((Path(tmp) / "run" / "sim-summary.json").read_text())
 print(json.dumps({"rtf": status.get("real_time_factor"), "sim_wall_s": sim["wall_s"],
                   "sim_cpu_s": sim["cpu_s"], "command_wall_s": wall, "status": res.status,
-                  "reason": res.reason}))
+                  "reason": res.reason, "cpu_us": status.get("cpu_us_per_vehicle_tick")}))
 """
 
 
@@ -75,8 +76,12 @@ def measure(tree: Path, n: int, seconds: float, controller: str, layout: str = "
 
 
 def line(tag: str, n: int, seconds: float, r: dict) -> str:
+    cpu = r.get("cpu_us") or {}  # an older tree's status.json has no CPU per vehicle-tick
+    per_tick = (f"CPU per vehicle-tick simulator {cpu.get('simulator')} / firmware "
+                f"{cpu.get('firmware')} µs; " if cpu else "")
     return (f"{tag:>4} N = {n:2d}: real-time factor {r['rtf']}× over {seconds:g} s flown "
-            f"(simulator {r['sim_wall_s']:.1f} s wall, {r['sim_cpu_s']:.1f} s CPU); the command "
+            f"(simulator {r['sim_wall_s']:.1f} s wall, {r['sim_cpu_s']:.1f} s CPU); {per_tick}"
+            "the command "
             f"{r['command_wall_s']:.1f} s wall; {r['status']}"
             f"{'' if r['reason'] is None else ' (' + r['reason'] + ')'}; load {r['load']:.2f}")
 

@@ -194,7 +194,8 @@ def _reexecute(args, log, sysid: int, sc, overrides: dict, doc: dict,
     _emit(lines, f"formation replay: {rep.states_fed} states of vehicle {sysid} fed "
                  f"({rep.timer_ticks} timer ticks, {rep.reanswers} re-answers) in "
                  f"{rep.wall_s:.2f} s: {rep.flown_s:g} s of flight, real-time factor "
-                 f"{rep.real_time_factor:.1f}×")
+                 f"{rep.real_time_factor:.1f}× ({rep.cpu_s:.2f} s CPU, "
+                 f"{rep.cpu_us_per_state:.0f} µs per state)")
     table = comparison_table(rep)
     if overrides:
         _emit(lines, "with " + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ":")
@@ -208,6 +209,7 @@ def _reexecute(args, log, sysid: int, sc, overrides: dict, doc: dict,
     doc.update({"sysid": sysid, "states_fed": rep.states_fed, "exact": rep.exact,
                 "flown_s": rep.flown_s, "wall_s": round(rep.wall_s, 3),
                 "real_time_factor": round(rep.real_time_factor, 3),
+                "cpu_s": round(rep.cpu_s, 3), "cpu_us_per_state": round(rep.cpu_us_per_state, 1),
                 "first_diff": rep.first_diff, "logged": len(rep.logged),
                 "replayed": len(rep.replayed), "verdict": rep.verdict(),
                 "overrides": overrides, "tracking_error": tracking_metrics(rep),

@@ -331,6 +331,7 @@ class ReplayReport:
     replayed_nbr: list = field(default_factory=list)
     first_diff: int | None = None  # index into logged/replayed
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # this process's CPU over the same re-execution (load-independent)
     first_state_usec: int = -1  # time_usec of the first and last states fed
     last_state_usec: int = -1
     loop_errors: int = 0
@@ -347,6 +348,11 @@ class ReplayReport:
     def real_time_factor(self) -> float:
         """Simulated seconds re-executed per wall second."""
         return self.flown_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def cpu_us_per_state(self) -> float:
+        """CPU µs per state fed: one firmware tick with its received frames, as re-executed."""
+        return self.cpu_s / self.states_fed * 1e6 if self.states_fed else 0.0
 
     @property
     def compared(self) -> int:
@@ -416,6 +422,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
                        gc_mode="never", log=lambda text: None)
     loop.start()
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     ns = NeighbourState()
     pending_sor = None
     last_state_usec = None
@@ -482,6 +489,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     finally:
         link.close()
     rep.wall_s = time.perf_counter() - wall0
+    rep.cpu_s = time.process_time() - cpu0
     rep.realtime = bool(rep.logged) and not any(k[1] & 1 for k in rep.logged)
     rep.replayed = link.actuators
     rep.replayed_nbr = link.neighbours

@@ -423,6 +423,15 @@ def test_reexecution_run_folder_holds_the_logged_and_new_outputs(flown, tmp_path
     assert doc["flown_s"] == pytest.approx((t_states[-1] - t_states[0]) / 1e6, abs=0.01)
     assert doc["real_time_factor"] == pytest.approx(doc["flown_s"] / doc["wall_s"], rel=1e-2)
     assert f"real-time factor {doc['real_time_factor']:.1f}×" in cp.stdout
+    # and its CPU, which the machine's load does not change as it does the factor
+    assert 0 < doc["cpu_s"] <= doc["wall_s"] * 1.05 + 0.01
+    per_state_us = doc["cpu_s"] / doc["states_fed"] * 1e6
+    rounding_us = 0.0005 / doc["states_fed"] * 1e6 + 0.05  # cpu_s to 1 ms, the figure to 0.1
+    assert doc["cpu_us_per_state"] == pytest.approx(per_state_us, abs=rounding_us)
+    printed = re.search(r"\(([\d.]+) s CPU, (\d+) µs per state\)", cp.stdout)
+    assert printed, cp.stdout
+    assert float(printed[1]) == pytest.approx(doc["cpu_s"], abs=0.006)
+    assert float(printed[2]) == pytest.approx(doc["cpu_us_per_state"], abs=0.6)
     table = (folder / "table.txt").read_text()
     assert table.startswith(cp.stdout.split("run folder:")[0])  # what was printed, then
     assert "logged mean" in table and "IAE" in table  # the comparison

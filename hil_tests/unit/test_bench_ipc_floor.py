@@ -27,7 +27,8 @@ def test_it_flies_each_layout_and_work_and_prints_a_factor():
         assert float(rtf.rstrip("×")) > 0
         sim_us, fw_us = (float(x) for x in cpu.split(" / "))
         assert sim_us > 0 and fw_us > 0
-    # the work is spent: 20 µs of simulator work per vehicle costs at least that much CPU
+    # the work is spent: 20 µs of simulator busy-wait per vehicle shows in its CPU (at least
+    # 15 µs of it: a busy-wait descheduled in part counts less CPU than wall time)
     assert float(rows[2].split(" | ")[3].split(" / ")[0]) >= 15
 
 

@@ -308,12 +308,13 @@ def test_replay_reproduces_a_retransmitted_state_and_its_re_answer(flown, tmp_pa
 # ----------------------------------------------------------------------------------------------
 
 def _without_wall_times(stdout: str) -> str:
-    """stdout with the wall-clock figures and the run folder (which differ between any two runs)
-    masked."""
+    """stdout with the wall-clock and CPU figures and the run folder (which differ between any
+    two runs) masked."""
     import re
 
     out = re.sub(r"in \d+\.\d+ s", "in _ s", stdout)
     out = re.sub(r"real-time factor \d+\.\d+×", "real-time factor _×", out)
+    out = re.sub(r"\(\d+\.\d+ s CPU, \d+ µs per state\)", "(_ s CPU, _ µs per state)", out)
     out = re.sub(r"(?m)^run folder: .*$", "run folder: _", out)
     return re.sub(r"worst lateness \d+\.\d+ ms", "worst lateness _ ms", out)
 

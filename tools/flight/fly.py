@@ -205,8 +205,8 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     sim_summary = _read_json(folder / "sim-summary.json") or {}
     result.real_time_factor = sim_summary.get("real_time_factor")
     status["real_time_factor"] = result.real_time_factor
-    result.cpu_us_per_vehicle_tick = cpu_per_vehicle_tick(folder, sim_summary,
-                                                          len(sc.vehicles))
+    result.cpu_us_per_vehicle_tick = cpu_per_vehicle_tick(
+        sim_summary, firmware_reports(folder), len(sc.vehicles))
     status["cpu_us_per_vehicle_tick"] = result.cpu_us_per_vehicle_tick
     if timeout_s is not None:
         status.update({"timeout_s": timeout_s, "timed_out": flight.timed_out})
@@ -549,17 +549,25 @@ def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, int]:
     return m.as_dict(rec.sysids), used
 
 
-def cpu_per_vehicle_tick(folder: Path, sim_summary: dict, n_vehicles: int) -> dict:
+def firmware_reports(folder: Path) -> list[dict]:
+    """One report per firmware process, each keyed by the system ids it hosts (firmware-1.json,
+    or firmware-1+2.json for a process hosting two); an unreadable one is {}."""
+    return [_read_json(path) or {} for path in sorted(folder.glob("firmware-*.json"))]
+
+
+def cpu_per_vehicle_tick(sim_summary: dict, process_reports: list[dict],
+                         n_vehicles: int) -> dict:
     """CPU µs per vehicle and tick: the simulator's (its run's CPU over ticks × vehicles) and the
     firmwares' (each process's CPU over its loops, start-up excluded, over the ticks of the
-    vehicles it hosts, pooled). A side whose figures are missing is None."""
+    vehicles it hosts, pooled; `process_reports` as `firmware_reports` reads them). A side whose
+    figures are missing is None."""
     sim_us = None
     cpu, ticks = sim_summary.get("cpu_s"), sim_summary.get("ticks")
     if isinstance(cpu, (int, float)) and isinstance(ticks, int) and ticks > 0:
         sim_us = round(cpu / (ticks * n_vehicles) * 1e6, 1)
     fw_cpu = fw_ticks = 0
-    for path in sorted(folder.glob("firmware-*.json")):
-        loops = list((_read_json(path) or {}).values())
+    for report in process_reports:
+        loops = list(report.values())
         cpus = [d.get("process_cpu_s") for d in loops if isinstance(d, dict)]
         if not loops or not all(isinstance(c, (int, float)) for c in cpus):
             continue
@@ -584,11 +592,10 @@ def _process_summary(folder: Path, rec: FlightRecord) -> dict:
                                                        "backend")},
                  "vehicles": {}}
     sim_counters = (sim.get("counters") or {}).get("vehicles", {})
-    # One report per firmware process, keyed by the system ids it hosts (firmware-1.json, or
-    # firmware-1+2.json for a process hosting two)
+    per_process = firmware_reports(folder)
     reports: dict = {}
-    for path in sorted(folder.glob("firmware-*.json")):
-        reports.update(_read_json(path) or {})
+    for r in per_process:
+        reports.update(r)
     total_misses = 0
     for sysid in rec.sysids:
         fw = reports.get(str(sysid))
@@ -607,7 +614,7 @@ def _process_summary(folder: Path, rec: FlightRecord) -> dict:
             v["firmware"] = None
         out["vehicles"][str(sysid)] = v
     out["deadline_misses_total"] = total_misses
-    out["cpu_us_per_vehicle_tick"] = cpu_per_vehicle_tick(folder, sim, len(rec.sysids))
+    out["cpu_us_per_vehicle_tick"] = cpu_per_vehicle_tick(sim, per_process, len(rec.sysids))
     if "realtime" in (sim.get("counters") or {}):
         out["simulator"]["realtime"] = sim["counters"]["realtime"]
     return out

@@ -1,5 +1,6 @@
-"""An empty 2 ms loop: the firmware's scheduler and clock with no work, as a control beside a
-timing run (`formation timing --floor`, `benchmarks/bench_wakeup_floor.py`).
+"""An empty loop on the firmware's tick (2 ms unless told another): its scheduler and clock with no
+work, as a control beside a timing run (`formation timing --floor`,
+`benchmarks/bench_wakeup_floor.py`).
 
     python3 -m tools.flight.empty_loop SECONDS OUT.json [TICK_US] [--on-signal]
 

@@ -101,6 +101,10 @@ GAMMA_C_LIMIT_RAD = math.pi / 2
 AIRSPEED_MAX_M_S = 600.0
 
 _F32 = struct.Struct("<f")
+# The smallest magnitude a float32 cast rounds to infinity (2^128 − 2^103: halfway between FLT_MAX
+# and 2^128, which round-half-even sends up). struct's "f" refuses a finite value at or beyond it
+# (OverflowError); a C autopilot's cast to float gives ±inf.
+F32_OVERFLOW = 2.0**128 - 2.0**103
 
 # Wire-order packers (field order = pymavlink's unpacker format of each message).
 _HSQ = mavlink.MAVLink_hil_state_quaternion_message.unpacker  # <Q4ffffiiihhhHHhhh
@@ -129,6 +133,12 @@ DROP_INCOMPLETE = "incomplete"
 def f32(x: float) -> float:
     """The float32 value `x` becomes on the wire (for tests and for precision reasoning)."""
     return _F32.unpack(_F32.pack(x))[0]
+
+
+def wire_f32(x: float) -> float:
+    """`x` as a C cast to float puts it on the wire: ±inf beyond float32's range, else itself
+    (struct then rounds it as the cast does)."""
+    return math.copysign(math.inf, x) if abs(x) >= F32_OVERFLOW else x
 
 
 def _clamp_int(x: float, lo: int, hi: int) -> int:
@@ -204,21 +214,37 @@ def actuator_payloads(a: ActuatorCommand) -> tuple:
 
 
 def neighbour_payload(n: NeighbourState) -> bytes:
+    """The NBR payload. A value float32 cannot hold (a law running away while still finite in
+    float64) goes on the wire as ±inf, as a C autopilot's cast sends it, like a NaN: the
+    receivers drop the message as non-finite (counted there), never the sender's tick."""
     e, f, ed, fd = n.e_m, n.ftilde_m_s, n.edot_m_s, n.ftilde_dot_m_s2
     th = n.theta_rad
-    th_hi = f32(th) if math.isfinite(th) else th
-    th_lo = th - th_hi if math.isfinite(th) else 0.0
-    return _NBR_HEAD.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
-                          e[0], e[1], e[2], f[0], f[1], f[2], ed[0], ed[1], ed[2], fd[0], fd[1],
-                          fd[2], th_hi, float(n.topology), 1.0 if n.valid else 0.0, th_lo)
+    try:
+        th_hi = f32(th) if math.isfinite(th) else th
+        th_lo = th - th_hi if math.isfinite(th) else 0.0
+        return _NBR_HEAD.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
+                              e[0], e[1], e[2], f[0], f[1], f[2], ed[0], ed[1], ed[2], fd[0],
+                              fd[1], fd[2], th_hi, float(n.topology), 1.0 if n.valid else 0.0,
+                              th_lo)
+    except OverflowError:
+        th_hi = wire_f32(th)
+        th_lo = th - th_hi if math.isfinite(th_hi) else 0.0
+        return _NBR_HEAD.pack(n.time_usec, NBR_LAYOUT_VERSION, NBR_NAME,
+                              *map(wire_f32, (*e, *f, *ed, *fd)), th_hi, float(n.topology),
+                              1.0 if n.valid else 0.0, th_lo)
 
 
 def telemetry_payload(t: FormationTelemetry) -> bytes:
+    """The FORM payload; a value float32 cannot hold (‖Ŵ3‖ of a running-away law) is sent as
+    ±inf, as `neighbour_payload` does."""
     e, f = t.e_m, t.ftilde_m_s
-    return _FORM_HEAD.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME,
-                           e[0], e[1], e[2], f[0], f[1], f[2], t.w3_norm, t.e_h,
-                           float(t.gamma_op), t.ff_share, float(t.controller),
-                           1.0 if t.failsafe else 0.0)
+    values = (e[0], e[1], e[2], f[0], f[1], f[2], t.w3_norm, t.e_h, float(t.gamma_op),
+              t.ff_share, float(t.controller), 1.0 if t.failsafe else 0.0)
+    try:
+        return _FORM_HEAD.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME, *values)
+    except OverflowError:
+        return _FORM_HEAD.pack(t.time_usec, FORM_LAYOUT_VERSION, FORM_NAME,
+                               *map(wire_f32, values))
 
 
 def _msg_from_payload(cls, payload: bytes):

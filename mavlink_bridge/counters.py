@@ -7,7 +7,9 @@ __all__ = ["Counters", "DROP_REASONS", "TX_DROP_REASONS"]
 
 DROP_REASONS = ("bad_signature", "unknown_sender", codec.DROP_OUT_OF_RANGE,
                 codec.DROP_NON_FINITE, codec.DROP_BAD_LAYOUT, codec.DROP_INCOMPLETE)
-TX_DROP_REASONS = ("no_peer", "non_finite", "send_error", "backlog_full")
+# out_of_range: a finite value float32 cannot hold (|x| ≥ codec.F32_OVERFLOW) in a state or an
+# actuator command, refused as a non-finite one is
+TX_DROP_REASONS = ("no_peer", "non_finite", "out_of_range", "send_error", "backlog_full")
 
 
 class Counters:

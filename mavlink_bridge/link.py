@@ -224,7 +224,11 @@ class Link:
         if not _state_finite(s):
             self.counters.tx_dropped["non_finite"] += 1
             return False
-        lpnc, hsq = codec.state_payloads_head(s)  # the zero tails would be trimmed anyway
+        try:
+            lpnc, hsq = codec.state_payloads_head(s)  # the zero tails would be trimmed anyway
+        except OverflowError:  # finite, but beyond float32: no state to stand for it
+            self.counters.tx_dropped["out_of_range"] += 1
+            return False
         self._queue(self._frame(codec.MSG_LOCAL_POSITION_NED_COV, lpnc),
                     codec.MSG_LOCAL_POSITION_NED_COV, False)
         self._queue(self._frame(codec.MSG_HIL_STATE_QUATERNION, hsq),
@@ -236,7 +240,11 @@ class Link:
                        a.airspeed_c_m_s):
             self.counters.tx_dropped["non_finite"] += 1
             return False
-        sor, hac = codec.actuator_payloads(a)
+        try:
+            sor, hac = codec.actuator_payloads(a)
+        except OverflowError:  # finite, but beyond float32: refused as a non-finite one is
+            self.counters.tx_dropped["out_of_range"] += 1
+            return False
         self._queue(self._frame(codec.MSG_SERVO_OUTPUT_RAW, sor), codec.MSG_SERVO_OUTPUT_RAW, False)
         self._queue(self._frame(codec.MSG_HIL_ACTUATOR_CONTROLS, hac),
                     codec.MSG_HIL_ACTUATOR_CONTROLS, flush)

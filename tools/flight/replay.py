@@ -256,7 +256,10 @@ class ReplayLink:
     # outputs
     def send_actuator(self, a, flush=True) -> bool:
         # the key of the encoded payloads, unpacked as the receiver does (no pymavlink objects)
-        sor, hac = codec.actuator_payloads(a)
+        try:
+            sor, hac = codec.actuator_payloads(a)
+        except OverflowError:  # beyond float32: the flight's link refused it too (out_of_range)
+            return False
         self.actuators.append(wire_actuator_key(_HAC_UNPACK(hac), _SOR_UNPACK(sor)))
         return True
 

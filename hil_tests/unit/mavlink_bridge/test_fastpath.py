@@ -361,8 +361,8 @@ def test_non_finite_state_is_not_sent_and_huge_finite_is():
         s.x_m, s.y_m = math.inf, -math.inf
         assert not link.send_state(s) and link.counters.tx_dropped["non_finite"] == 2
         s.x_m, s.y_m, s.lat_deg = 1e308, 1e308, 1.0  # the sum overflows; every value is finite
-        with pytest.raises(OverflowError):  # float32 cannot carry it: refused by struct, as before
-            link.send_state(s)
+        # float32 cannot carry it: refused and counted (it raised out of the send before)
+        assert not link.send_state(s) and link.counters.tx_dropped["out_of_range"] == 1
         s.x_m, s.y_m = 3e38, 3e38
         assert link.send_state(s) and out
     finally:

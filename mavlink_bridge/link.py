@@ -236,15 +236,11 @@ class Link:
         return True
 
     def send_actuator(self, a: ActuatorCommand, *, flush=True) -> bool:
-        if not _finite(a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
-                       a.airspeed_c_m_s):
-            self.counters.tx_dropped["non_finite"] += 1
+        payloads = actuator_wire(a)
+        if type(payloads) is str:
+            self.counters.tx_dropped[payloads] += 1
             return False
-        try:
-            sor, hac = codec.actuator_payloads(a)
-        except OverflowError:  # finite, but beyond float32: refused as a non-finite one is
-            self.counters.tx_dropped["out_of_range"] += 1
-            return False
+        sor, hac = payloads
         self._queue(self._frame(codec.MSG_SERVO_OUTPUT_RAW, sor), codec.MSG_SERVO_OUTPUT_RAW, False)
         self._queue(self._frame(codec.MSG_HIL_ACTUATOR_CONTROLS, hac),
                     codec.MSG_HIL_ACTUATOR_CONTROLS, flush)
@@ -329,6 +325,19 @@ def _state_finite(s) -> bool:
     check."""
     v = _state_floats(s)
     return math.isfinite(sum(v)) or all(map(math.isfinite, v))
+
+
+def actuator_wire(a: ActuatorCommand):
+    """The (SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS) payloads a link sends for `a`, or the
+    `tx_dropped` reason it refuses it for: `non_finite` (a NaN or ±inf command), `out_of_range`
+    (a finite value float32 cannot hold). The replay's link decides with it too."""
+    if not _finite(a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
+                   a.airspeed_c_m_s):
+        return "non_finite"
+    try:
+        return codec.actuator_payloads(a)
+    except OverflowError:
+        return "out_of_range"
 
 
 def _finite(*xs) -> bool:

@@ -50,6 +50,7 @@ from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.vehicle import STEP_REANSWER, VehicleLoop
 from firmware_py.scenario import load_scenario, parse_override
 from mavlink_bridge import codec, dialect, open_link, read_tlog
+from mavlink_bridge.link import actuator_wire
 from tools.analysis.metrics import AXES, TrackingMetrics
 from tools.flight.scenario_toml import rebuild
 
@@ -256,10 +257,10 @@ class ReplayLink:
     # outputs
     def send_actuator(self, a, flush=True) -> bool:
         # the key of the encoded payloads, unpacked as the receiver does (no pymavlink objects)
-        try:
-            sor, hac = codec.actuator_payloads(a)
-        except OverflowError:  # beyond float32: the flight's link refused it too (out_of_range)
+        payloads = actuator_wire(a)
+        if type(payloads) is str:  # refused (non-finite, beyond float32), as the flight's link did
             return False
+        sor, hac = payloads
         self.actuators.append(wire_actuator_key(_HAC_UNPACK(hac), _SOR_UNPACK(sor)))
         return True
 

@@ -96,3 +96,22 @@ def test_a_form_beyond_float32_goes_as_inf_and_its_receiver_drops_it(pair):
     assert tx.send_telemetry(t) is True
     assert _received(rx, lambda ln: ln.counters.msgs_in >= 1) == []
     assert rx.counters.dropped["non_finite"] == 1
+
+
+@pytest.mark.parametrize("value", [math.nan, BEYOND])
+def test_the_replays_link_refuses_the_commands_the_flights_link_refused(value):
+    """A re-execution compares its answers with the flight's sent ones: a command the flight's
+    link refused (never logged) must not appear among the replay's either."""
+    from tools.flight.replay import ReplayLink
+
+    a = ActuatorCommand(1)
+    a.time_usec, a.throttle = 2000, 0.5
+    link = ReplayLink(1)
+    try:
+        assert link.send_actuator(a) is True and len(link.actuators) == 1
+        a.gamma_c_rad = value
+        assert link.send_actuator(a) is False and len(link.actuators) == 1
+        with open_link("udpin:127.0.0.1:0", sysid=1, compid=1) as flight:
+            assert flight.send_actuator(a) is False
+    finally:
+        link.close()

@@ -21,11 +21,14 @@ if str(REPO_ROOT) not in sys.path:
 
 @pytest.fixture(scope="session")
 def _compiled_core_warm():
-    """The compiled core compiled (or loaded) once in this process, before any test starts a
-    firmware: the processes then load numba's cache instead of each compiling (~15 s)."""
+    """The compiled core and the receive path's datagram scan compiled (or loaded) once in this
+    process, before any test starts a firmware or a simulator: the processes then load numba's
+    cache instead of each compiling (~15 s and ~5 s)."""
     from firmware_py.core.warmup import warm_up
+    from mavlink_bridge import rx_kernel
 
     warm_up()
+    rx_kernel.warm_up()
 
 
 @pytest.fixture

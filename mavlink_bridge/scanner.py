@@ -13,6 +13,8 @@ from __future__ import annotations
 import hashlib
 import struct
 
+import numpy as np
+
 from firmware_py.base.structs import (
     ActuatorCommand,
     FormationTelemetry,
@@ -20,7 +22,7 @@ from firmware_py.base.structs import (
     VehicleState,
 )
 
-from . import codec
+from . import codec, rx_kernel
 from .counters import Counters
 from .frames import (
     CRC_EXTRA,
@@ -74,6 +76,12 @@ class FrameScanner:
         # the fast receive path for the per-tick messages (off: every message through
         # pymavlink's classes; the tests compare both). Never used on a signing link.
         self.fast_rx = True
+        # a datagram's frames found and the per-tick ones checked by the compiled scan
+        # (rx_kernel.py; off: the Python path below, which it reproduces; the tests compare both)
+        self.rx_kernel = True
+        self._scan = rx_kernel.shared_scan()
+        self._view_src = None  # the receive buffer whose uint8 view is cached in _view
+        self._view = None
 
     def begin(self, handler) -> None:
         self._sink = handler
@@ -106,6 +114,9 @@ class FrameScanner:
         c = self.counters
         c.datagrams_in += 1
         c.bytes_in += n
+        if self.rx_kernel and self._key is None and n <= rx_kernel.MAX_BYTES:
+            self._ingest_compiled(buf, n)
+            return
         i = 0
         while i < n:
             b = buf[i]
@@ -216,6 +227,14 @@ class FrameScanner:
         if self._key is not None and not self._signature_ok(frame, signed, sysid, compid):
             c.dropped["bad_signature"] += 1
             return
+        self._sequence(sysid, compid, seq)
+        if msgid in FAST_UNPACK and self.fast_rx and self._key is None:
+            self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
+            return
+        self._slow_frame(frame, hdr, plen, msgid, seq, sysid, compid, incompat)
+
+    def _sequence(self, sysid, compid, seq) -> None:
+        """Count the messages missing from this sender's sequence numbers."""
         key = (sysid << 8) | compid
         last = self._last_seq.get(key)
         if last is not None and seq != last:  # the same seq again is a duplicate, not a loss
@@ -223,13 +242,14 @@ class FrameScanner:
             if gap:
                 peers = self.peer_sysids
                 if peers is None or sysid in peers:
-                    c.seq_gaps += gap
+                    self.counters.seq_gaps += gap
                 else:
-                    c.seq_gaps_forwarded += gap
+                    self.counters.seq_gaps_forwarded += gap
         self._last_seq[key] = seq
-        if msgid in FAST_UNPACK and self.fast_rx and self._key is None:
-            self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
-            return
+
+    def _slow_frame(self, frame, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
+        """A message through pymavlink's classes (any id the fast path does not decode)."""
+        c = self.counters
         try:
             msg = decode_frame(frame, hdr, plen, msgid, seq, sysid, compid,
                                incompat if hdr == HDR_V2 else 0, 0)
@@ -245,6 +265,106 @@ class FrameScanner:
         if self._tlog is not None:
             self._tlog.write(frame)
         self._typed(msg, msgid, sysid)
+
+    def _ingest_compiled(self, buf, n) -> None:
+        """`ingest_datagram` through the compiled scan (rx_kernel.py): its framing counts and the
+        frames it found, each admitted as `_checked` does (sender, sequence), a per-tick message
+        it accepted delivered by `_deliver_compiled`, every other frame through `_fast_frame` or
+        `_slow_frame` as before."""
+        sc = self._scan
+        if buf is not self._view_src:
+            self._view = np.frombuffer(buf, dtype=np.uint8)
+            self._view_src = buf
+        k = rx_kernel.scan_datagram(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts,
+                                    sc.pay, sc.bounds)
+        c = self.counters
+        pe, jb, tr, un, ce = sc.counts.tolist()
+        if pe or jb or tr or un or ce:
+            c.parse_errors += pe
+            c.junk_bytes += jb
+            c.truncated += tr
+            c.unknown_msgid += un
+            c.crc_errors += ce
+        if not k:
+            return
+        # read out before any handler runs: the buffers are shared by every link
+        recs, ivs, vs = sc.rec[:k].tolist(), sc.iv[:k].tolist(), sc.v[:k].tolist()
+        allowed = self.allowed_sysids
+        for (i, flen, hdr, plen, msgid, seq, sysid, compid, incompat, kind), iv, v in zip(
+                recs, ivs, vs):
+            frame = buf[i:i + flen]
+            if allowed is not None and sysid not in allowed:
+                c.dropped["unknown_sender"] += 1
+                continue
+            self._sequence(sysid, compid, seq)
+            if kind != rx_kernel.KIND_OTHER:
+                self._deliver_compiled(kind, frame, hdr, plen, msgid, seq, sysid, compid,
+                                       incompat, iv, v)
+            elif msgid in FAST_UNPACK and self.fast_rx:  # refused, FORM, another name
+                self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
+            else:
+                self._slow_frame(frame, hdr, plen, msgid, seq, sysid, compid, incompat)
+
+    def _deliver_compiled(self, kind, frame, hdr, plen, msgid, seq, sysid, compid, incompat, iv,
+                          v) -> None:
+        """A per-tick message the compiled scan accepted: counted, logged, written into the
+        sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
+        results, without its unpack and checks)."""
+        c = self.counters
+        c.msgs_in += 1
+        name = NAMES[msgid]
+        c.in_by_type[name] = c.in_by_type.get(name, 0) + 1
+        if self._tlog is not None:
+            self._tlog.write(frame)
+        mname = obj = None
+        if kind == rx_kernel.KIND_NBR:
+            mname = "NBR"
+            obj = self.neighbours.get(sysid)
+            if obj is None:
+                obj = self.neighbours[sysid] = NeighbourState(sysid)
+            obj.sysid = sysid
+            obj.time_usec = iv[0]
+            obj.e_m[:] = v[0:3]
+            obj.ftilde_m_s[:] = v[3:6]
+            obj.edot_m_s[:] = v[6:9]
+            obj.ftilde_dot_m_s2[:] = v[9:12]
+            obj.theta_rad = v[12]
+            obj.topology = iv[1]
+            obj.valid = iv[2] == 1
+        elif kind == rx_kernel.KIND_HSQ:
+            obj = self.states.get(sysid)
+            if obj is None:
+                obj = self.states[sysid] = VehicleState(sysid)
+                obj.time_usec = -1
+            if iv[0] != obj.time_usec:  # its float channel did not come first
+                c.dropped[codec.DROP_INCOMPLETE] += 1
+                return
+            (obj.rollspeed_rad_s, obj.pitchspeed_rad_s, obj.yawspeed_rad_s, obj.lat_deg,
+             obj.lon_deg, obj.alt_m) = v[:6]
+        elif kind == rx_kernel.KIND_LPNC:
+            st = self.states.get(sysid)
+            if st is None:
+                st = self.states[sysid] = VehicleState(sysid)
+            st.time_usec = iv[0]
+            (st.x_m, st.y_m, st.z_m, st.vx_m_s, st.vy_m_s, st.vz_m_s, st.gamma_rad,
+             st.airspeed_m_s, st.roll_rad, st.pitch_rad, st.yaw_rad) = v[:11]
+            st.sysid = iv[1]
+        else:
+            a = self.actuators.get(sysid)
+            if a is None:
+                a = self.actuators[sysid] = ActuatorCommand(sysid)
+            if kind == rx_kernel.KIND_HAC:
+                a.sysid = sysid
+                a.time_usec = iv[0]
+                a.lockstep = iv[1] == 1
+                a.armed = iv[2] == 1
+                (a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
+                 a.airspeed_c_m_s) = v[:7]
+                obj = a
+            else:  # KIND_SOR
+                a.pwm_us[:] = iv[1:9]
+        self._n_delivered += 1
+        self._sink(FastMessage(frame, hdr, plen, msgid, seq, sysid, compid, incompat, mname), obj)
 
     def _fast_frame(self, buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:  # noqa: C901, PLR0915 -- per-frame receive path; not split yet
         """The per-tick messages (FAST_UNPACK): one precompiled unpack of the payload's fields that

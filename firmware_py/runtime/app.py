@@ -34,7 +34,7 @@ from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.phase import PhaseKeeper
 from firmware_py.runtime.scheduler import Scheduler
 from firmware_py.runtime.vehicle import STEP_REANSWER, STEP_TICK, STEP_TIMER, VehicleLoop
-from mavlink_bridge import open_link
+from mavlink_bridge import open_link, rx_kernel
 
 MAV_COMP_ID_AUTOPILOT1 = 1
 
@@ -60,12 +60,14 @@ class Host:
 
         * the compiled core's kernels, loaded from numba's cache on their first call: the law's
           step took 23–37 ms on its first call and the inner loop 4–7 ms (2026-12-17, idle);
+          the receive path's datagram scan (mavlink_bridge/rx_kernel.py) likewise;
         * the start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects), collected and
           frozen: that full collection takes ~85 ms here (57–113 ms measured in `formation
           timing`), and done at tick 10 it was a hole of that length in the flight (in real
           time a burst of skipped states and a failsafe at start). The freeze after
           `freeze_after` ticks then only walks what the first ticks allocated."""
         warm_up_once()
+        rx_kernel.warm_up_once()
         self.loops[0].gc.freeze()
 
     def _sim_time_done(self, duration_us: int | None) -> bool:

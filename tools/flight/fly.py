@@ -45,7 +45,7 @@ from firmware_py.core.offsets import FormationOffsets
 from firmware_py.core.paths import make_path
 from firmware_py.core.warmup import warm_up
 from firmware_py.scenario import CONTROLLERS, Scenario, learning_law, load_scenario
-from mavlink_bridge import codec, open_link, read_tlog
+from mavlink_bridge import codec, open_link, read_tlog, rx_kernel
 from tools.analysis import plots
 from tools.analysis.acmi import COLORS, AcmiObject, export_tracks
 from tools.analysis.metrics import TrackingMetrics, format_table
@@ -185,8 +185,10 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     wall0 = time.perf_counter()
     # The compiled core compiled, or loaded from numba's cache, once here before the firmwares
-    # start: N processes with a cold cache would each compile it (11–19 s) at the same time.
+    # start: N processes with a cold cache would each compile it (11–19 s) at the same time;
+    # the receive path's datagram scan too (5 s cold).
     warm_up()
+    rx_kernel.warm_up()
     flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, groups, progress=progress,
                      ready_timeout_s=ready_timeout_s, stop_deadline_s=stop_deadline_s,
                      timeout_s=timeout_s)

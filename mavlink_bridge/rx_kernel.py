@@ -293,6 +293,12 @@ class Scan:
                                 codec.PWM_MIN_US, codec.PWM_MAX_US], dtype=np.float64)
 
 
+def byte_view(buf) -> np.ndarray:
+    """The receive buffer (a bytearray) as the uint8 array the kernel reads, sharing its memory
+    (the buffer then cannot be resized, which a datagram link's never is)."""
+    return np.frombuffer(buf, dtype=np.uint8)
+
+
 _scan = None
 
 

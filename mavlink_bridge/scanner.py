@@ -13,8 +13,6 @@ from __future__ import annotations
 import hashlib
 import struct
 
-import numpy as np
-
 from firmware_py.base.structs import (
     ActuatorCommand,
     FormationTelemetry,
@@ -22,7 +20,7 @@ from firmware_py.base.structs import (
     VehicleState,
 )
 
-from . import codec, rx_kernel
+from . import codec
 from .counters import Counters
 from .frames import (
     CRC_EXTRA,
@@ -53,6 +51,22 @@ def _discard(msg, obj) -> None:
     """The handler of a `feed` given none."""
 
 
+_rk = None
+
+
+def _rx_kernel():
+    """rx_kernel.py, imported on the first datagram (it imports numba: ~0.2 s, which a process
+    that only sends or reads tlogs does not pay). Loading its kernel from numba's cache takes
+    ~0.1–0.5 s more on that first call, so a loop that must not stall calls
+    `rx_kernel.warm_up_once()` before it starts (Host.prepare and run_sim do)."""
+    global _rk
+    if _rk is None:
+        from . import rx_kernel
+
+        _rk = rx_kernel
+    return _rk
+
+
 class FrameScanner:
     """Checks, counts and delivers the frames of one link's received bytes."""
 
@@ -79,7 +93,6 @@ class FrameScanner:
         # a datagram's frames found and the per-tick ones checked by the compiled scan
         # (rx_kernel.py; off: the Python path below, which it reproduces; the tests compare both)
         self.rx_kernel = True
-        self._scan = rx_kernel.shared_scan()
         self._view_src = None  # the receive buffer whose uint8 view is cached in _view
         self._view = None
 
@@ -114,8 +127,7 @@ class FrameScanner:
         c = self.counters
         c.datagrams_in += 1
         c.bytes_in += n
-        if self.rx_kernel and self._key is None and n <= rx_kernel.MAX_BYTES:
-            self._ingest_compiled(buf, n)
+        if self.rx_kernel and self._key is None and self._ingest_compiled(buf, n):
             return
         i = 0
         while i < n:
@@ -249,34 +261,32 @@ class FrameScanner:
 
     def _slow_frame(self, frame, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
         """A message through pymavlink's classes (any id the fast path does not decode)."""
-        c = self.counters
         try:
             msg = decode_frame(frame, hdr, plen, msgid, seq, sysid, compid,
                                incompat if hdr == HDR_V2 else 0, 0)
         except Exception:  # pymavlink refusing a frame we passed (e.g. a bad string field)
-            c.parse_errors += 1
+            self.counters.parse_errors += 1
             return
         if self._key is not None:  # verified above (pymavlink's decoder here holds no key)
             msg._signed = True
             msg._link_id = frame[-13]
-        c.msgs_in += 1
-        name = NAMES[msgid]
-        c.in_by_type[name] = c.in_by_type.get(name, 0) + 1
-        if self._tlog is not None:
-            self._tlog.write(frame)
+        self._count_in(msgid, frame)
         self._typed(msg, msgid, sysid)
 
-    def _ingest_compiled(self, buf, n) -> None:
+    def _ingest_compiled(self, buf, n) -> bool:
         """`ingest_datagram` through the compiled scan (rx_kernel.py): its framing counts and the
         frames it found, each admitted as `_checked` does (sender, sequence), a per-tick message
         it accepted delivered by `_deliver_compiled`, every other frame through `_fast_frame` or
-        `_slow_frame` as before."""
-        sc = self._scan
+        `_slow_frame` as before. False (nothing done): a datagram too large for its buffers."""
+        rk = _rx_kernel()
+        if n > rk.MAX_BYTES:
+            return False
+        sc = rk.shared_scan()
         if buf is not self._view_src:
-            self._view = np.frombuffer(buf, dtype=np.uint8)
+            self._view = rk.byte_view(buf)
             self._view_src = buf
-        k = rx_kernel.scan_datagram(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts,
-                                    sc.pay, sc.bounds)
+        k = rk.scan_datagram(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts, sc.pay,
+                             sc.bounds)
         c = self.counters
         pe, jb, tr, un, ce = sc.counts.tolist()
         if pe or jb or tr or un or ce:
@@ -286,7 +296,7 @@ class FrameScanner:
             c.unknown_msgid += un
             c.crc_errors += ce
         if not k:
-            return
+            return True
         # read out before any handler runs: the buffers are shared by every link
         recs, ivs, vs = sc.rec[:k].tolist(), sc.iv[:k].tolist(), sc.v[:k].tolist()
         allowed = self.allowed_sysids
@@ -297,27 +307,33 @@ class FrameScanner:
                 c.dropped["unknown_sender"] += 1
                 continue
             self._sequence(sysid, compid, seq)
-            if kind != rx_kernel.KIND_OTHER:
+            if kind != rk.KIND_OTHER:
                 self._deliver_compiled(kind, frame, hdr, plen, msgid, seq, sysid, compid,
                                        incompat, iv, v)
             elif msgid in FAST_UNPACK and self.fast_rx:  # refused, FORM, another name
                 self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
             else:
                 self._slow_frame(frame, hdr, plen, msgid, seq, sysid, compid, incompat)
+        return True
 
-    def _deliver_compiled(self, kind, frame, hdr, plen, msgid, seq, sysid, compid, incompat, iv,
-                          v) -> None:
-        """A per-tick message the compiled scan accepted: counted, logged, written into the
-        sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
-        results, without its unpack and checks)."""
+    def _count_in(self, msgid, frame) -> None:
+        """An intact message from an admitted sender: counted by name and logged, whether or not
+        its typed checks then drop it."""
         c = self.counters
         c.msgs_in += 1
         name = NAMES[msgid]
         c.in_by_type[name] = c.in_by_type.get(name, 0) + 1
         if self._tlog is not None:
             self._tlog.write(frame)
+
+    def _deliver_compiled(self, kind, frame, hdr, plen, msgid, seq, sysid, compid, incompat, iv,
+                          v) -> None:
+        """A per-tick message the compiled scan accepted: counted, logged, written into the
+        sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
+        results, without its unpack and checks)."""
+        self._count_in(msgid, frame)
         mname = obj = None
-        if kind == rx_kernel.KIND_NBR:
+        if kind == _rk.KIND_NBR:
             mname = "NBR"
             obj = self.neighbours.get(sysid)
             if obj is None:
@@ -331,17 +347,17 @@ class FrameScanner:
             obj.theta_rad = v[12]
             obj.topology = iv[1]
             obj.valid = iv[2] == 1
-        elif kind == rx_kernel.KIND_HSQ:
+        elif kind == _rk.KIND_HSQ:
             obj = self.states.get(sysid)
             if obj is None:
                 obj = self.states[sysid] = VehicleState(sysid)
                 obj.time_usec = -1
             if iv[0] != obj.time_usec:  # its float channel did not come first
-                c.dropped[codec.DROP_INCOMPLETE] += 1
+                self.counters.dropped[codec.DROP_INCOMPLETE] += 1
                 return
             (obj.rollspeed_rad_s, obj.pitchspeed_rad_s, obj.yawspeed_rad_s, obj.lat_deg,
              obj.lon_deg, obj.alt_m) = v[:6]
-        elif kind == rx_kernel.KIND_LPNC:
+        elif kind == _rk.KIND_LPNC:
             st = self.states.get(sysid)
             if st is None:
                 st = self.states[sysid] = VehicleState(sysid)
@@ -353,7 +369,7 @@ class FrameScanner:
             a = self.actuators.get(sysid)
             if a is None:
                 a = self.actuators[sysid] = ActuatorCommand(sysid)
-            if kind == rx_kernel.KIND_HAC:
+            if kind == _rk.KIND_HAC:
                 a.sysid = sysid
                 a.time_usec = iv[0]
                 a.lockstep = iv[1] == 1
@@ -379,12 +395,7 @@ class FrameScanner:
             # fewer per message than through bytes(); unpack reads either)
             t = unpack(buf[p0:p0 + plen] + ZERO_PAD[size - plen])
         # `frame` is the copy _one_frame already made (the handler's FastMessage keeps it)
-        c = self.counters
-        c.msgs_in += 1
-        name = NAMES[msgid]
-        c.in_by_type[name] = c.in_by_type.get(name, 0) + 1
-        if self._tlog is not None:
-            self._tlog.write(frame)
+        self._count_in(msgid, frame)
         obj = mname = None
         if msgid == 115:  # HIL_STATE_QUATERNION
             st = self.states.get(sysid)
@@ -433,7 +444,7 @@ class FrameScanner:
             else:
                 mname = name10.split(b"\x00", 1)[0].decode("ascii", errors="replace")
         if reason is not None:
-            c.dropped[reason] += 1
+            self.counters.dropped[reason] += 1
             return
         self._n_delivered += 1
         self._sink(FastMessage(frame, hdr, plen, msgid, seq, sysid, compid, incompat, mname), obj)

@@ -43,7 +43,11 @@ def main(argv=None) -> int:  # noqa: C901, PLR0915 -- the fake simulator's whole
     args = ap.parse_args(argv)
 
     from firmware_py.base.structs import ActuatorCommand, NeighbourState
-    from mavlink_bridge import open_link
+    from mavlink_bridge import open_link, rx_kernel
+
+    # as a firmware's Host.prepare: the receive path's compiled scan loaded before the first
+    # state (loaded on it, it held the first answers ~0.5 s, past the simulator's retransmission)
+    rx_kernel.warm_up_once()
 
     t_end = time.monotonic() + args.wait_s
     while True:

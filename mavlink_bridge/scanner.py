@@ -277,7 +277,10 @@ class FrameScanner:
         """`ingest_datagram` through the compiled scan (rx_kernel.py): its framing counts and the
         frames it found, each admitted as `_checked` does (sender, sequence), a per-tick message
         it accepted delivered by `_deliver_compiled`, every other frame through `_fast_frame` or
-        `_slow_frame` as before. False (nothing done): a datagram too large for its buffers."""
+        `_slow_frame` as before. False (nothing done): a datagram too large for its buffers.
+        The datagram's framing refusals are counted before its frames are handed over (the
+        Python path counts each where it meets it): only a handler reading the link's counters
+        in the middle of a datagram could tell."""
         rk = _rx_kernel()
         if n > rk.MAX_BYTES:
             return False

@@ -15,6 +15,17 @@ def drain(link, pred, timeout_s=3.0):
     return out
 
 
+def drain_pairs(link, pred, timeout_s=5.0, sink=None):
+    """`drain`, keeping each message with its struct: `(msg, struct_or_None)` pairs, appended to
+    `sink` when given (a test that drains a link more than once into one list)."""
+    out = [] if sink is None else sink
+    deadline = time.monotonic() + timeout_s
+    while not pred(out) and time.monotonic() < deadline:
+        link.wait(0.05)
+        link.poll(lambda m, s: out.append((m, s)))
+    return out
+
+
 def count_waiting_datagrams(sock, buf: bytearray, counts: dict) -> None:
     """Read every datagram waiting on the non-blocking UDP socket `sock` into `buf` and count
     each under its message's name (one MAVLink 2 frame per datagram: the id at bytes 7–9)."""

@@ -188,7 +188,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     # start: N processes with a cold cache would each compile it (11–19 s) at the same time;
     # the receive path's datagram scan too (5 s cold).
     warm_up()
-    rx_kernel.warm_up()
+    rx_kernel.warm_up_once()
     flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, groups, progress=progress,
                      ready_timeout_s=ready_timeout_s, stop_deadline_s=stop_deadline_s,
                      timeout_s=timeout_s)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 
 import pytest
 
@@ -15,27 +14,10 @@ from firmware_py.base.structs import (
     NeighbourState,
     VehicleState,
 )
+from hil_tests.support.bridge_helpers import drain_pairs
 from mavlink_bridge import codec, open_link
 
 BEYOND = 1e39  # finite in float64, beyond float32's 3.4e38
-
-
-@pytest.fixture
-def pair():
-    rx = open_link("udpin:127.0.0.1:0", sysid=250, compid=1)
-    tx = open_link(f"udpout:127.0.0.1:{rx.local_port}", sysid=2, compid=1)
-    yield rx, tx
-    rx.close()
-    tx.close()
-
-
-def _received(rx, pred, timeout_s=5.0) -> list:
-    out: list = []
-    deadline = time.monotonic() + timeout_s
-    while not pred(rx) and time.monotonic() < deadline:
-        rx.wait(0.05)
-        rx.poll(lambda m, s: out.append((m, s)))
-    return out
 
 
 def test_the_overflow_bound_is_where_struct_refuses_and_a_cast_gives_inf():
@@ -81,11 +63,11 @@ def test_an_nbr_beyond_float32_goes_as_inf_and_its_receiver_drops_it(pair, what)
     else:
         ns.ftilde_m_s[1] = BEYOND
     assert tx.send_neighbour(ns) is True
-    got = _received(rx, lambda ln: ln.counters.msgs_in >= 1)
+    got = drain_pairs(rx, lambda out: rx.counters.msgs_in >= 1)
     assert got == [] and rx.counters.dropped["non_finite"] == 1
     ns.theta_rad, ns.ftilde_m_s[1] = 1.25, 0.5  # the next one, in range, arrives
     tx.send_neighbour(ns)
-    got = _received(rx, lambda ln: ln.counters.msgs_in >= 2)
+    got = drain_pairs(rx, lambda out: rx.counters.msgs_in >= 2)
     assert [o.ftilde_m_s[1] for _, o in got] == [0.5]
 
 
@@ -94,7 +76,7 @@ def test_a_form_beyond_float32_goes_as_inf_and_its_receiver_drops_it(pair):
     t = FormationTelemetry(2)
     t.w3_norm = BEYOND  # ‖Ŵ3‖ of a law running away, still finite in float64
     assert tx.send_telemetry(t) is True
-    assert _received(rx, lambda ln: ln.counters.msgs_in >= 1) == []
+    assert drain_pairs(rx, lambda out: rx.counters.msgs_in >= 1) == []
     assert rx.counters.dropped["non_finite"] == 1
 
 

@@ -9,28 +9,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from firmware_py.base.errors import UserError
 from firmware_py.base.structs import NeighbourState, VehicleState
+from hil_tests.support.bridge_helpers import drain_pairs
 from mavlink_bridge import open_link
 from mavlink_bridge.codec import encode_neighbour
-
-
-def _drain_until(link, pred, timeout_s=5.0, sink=None):
-    out = [] if sink is None else sink
-    deadline = time.monotonic() + timeout_s
-    while not pred(out):
-        if time.monotonic() > deadline:
-            break
-        link.wait(0.05)
-        link.poll(lambda m, s: out.append((m, s)))
-    return out
-
-
-@pytest.fixture
-def pair():
-    a = open_link("udpin:127.0.0.1:0", sysid=250, compid=1)
-    b = open_link(f"udpout:127.0.0.1:{a.local_port}", sysid=1, compid=1)
-    yield a, b
-    a.close()
-    b.close()
 
 
 def test_port_zero_binds_a_free_port_and_context_manager_closes():
@@ -75,7 +56,7 @@ def test_two_links_exchange_10000_messages_none_lost(pair):
     """Paced in bursts of 100 (what a lockstep tick exchange looks like), both directions."""
     a, b = pair
     b.send_heartbeat()  # so that the udpin side knows where to answer
-    _drain_until(a, lambda out: len(out) >= 1)
+    drain_pairs(a, lambda out: len(out) >= 1)
     n_total, burst = 10_000, 100
     got_a, got_b = [], []
     nb = NeighbourState(1)
@@ -87,8 +68,8 @@ def test_two_links_exchange_10000_messages_none_lost(pair):
             st.time_usec = j
             st.airspeed_m_s = 20.0
             a.send_state(st)  # two frames, one datagram
-        _drain_until(a, lambda out, k=k: len(out) >= k + burst, sink=got_a)
-        _drain_until(b, lambda out, k=k: len(out) >= 2 * (k + burst), sink=got_b)
+        drain_pairs(a, lambda out, k=k: len(out) >= k + burst, sink=got_a)
+        drain_pairs(b, lambda out, k=k: len(out) >= 2 * (k + burst), sink=got_b)
     times_a = [m.time_usec for m, s in got_a if m.get_type() == "DEBUG_FLOAT_ARRAY"]
     assert times_a == list(range(n_total))
     states = [m.time_usec for m, s in got_b if s is not None]  # s is the reused buffer
@@ -109,14 +90,14 @@ def test_udpin_replies_to_the_peer_last_heard():
         p1._transport.peer = ("127.0.0.1", srv.local_port)
         p2._transport.peer = ("127.0.0.1", srv.local_port)
         p1.send(msg)
-        _drain_until(srv, lambda o: len(o) >= 1)
+        drain_pairs(srv, lambda o: len(o) >= 1)
         srv.send_heartbeat()
-        assert len(_drain_until(p1, lambda o: len(o) >= 1)) == 1
+        assert len(drain_pairs(p1, lambda o: len(o) >= 1)) == 1
         p2.send(msg)
-        _drain_until(srv, lambda o: len(o) >= 1)
+        drain_pairs(srv, lambda o: len(o) >= 1)
         assert srv.peer == ("127.0.0.1", p2.local_port)
         srv.send_heartbeat()
-        assert len(_drain_until(p2, lambda o: len(o) >= 1)) == 1
+        assert len(drain_pairs(p2, lambda o: len(o) >= 1)) == 1
         assert p1.recv_all() == []
         s1.close()
 
@@ -128,10 +109,10 @@ def test_tcp_and_tcpin_carry_messages_both_ways():
                 n = NeighbourState(3)
                 n.time_usec = i
                 cli.send_neighbour(n)
-            got = _drain_until(srv, lambda o: len(o) >= 50)
+            got = drain_pairs(srv, lambda o: len(o) >= 50)
             assert [m.time_usec for m, _ in got] == list(range(50))
             srv.send_heartbeat()
-            assert _drain_until(cli, lambda o: len(o) >= 1)[0][0].get_type() == "HEARTBEAT"
+            assert drain_pairs(cli, lambda o: len(o) >= 1)[0][0].get_type() == "HEARTBEAT"
             assert srv.counters.rejected() == 0
 
 
@@ -146,7 +127,7 @@ def test_tcp_stream_resyncs_after_garbage_and_split_frames():
         for i in range(0, len(data), 3):  # frames split across reads
             raw.send(data[i:i + 3])
             time.sleep(0.001)
-        got = _drain_until(srv, lambda o: len(o) >= 1)
+        got = drain_pairs(srv, lambda o: len(o) >= 1)
         assert len(got) == 1 and got[0][0].get_srcSystem() == 9
         assert srv.counters.crc_errors == 1
         raw.close()
@@ -158,7 +139,7 @@ def test_serial_link_over_a_pty():
         with open_link(f"serial:{os.ttyname(slave)}:57600", sysid=1, compid=1) as link:
             mav = mavlink.MAVLink(None, 5, 1)
             os.write(master, mavlink.MAVLink_heartbeat_message(1, 1, 0, 0, 4, 3).pack(mav))
-            got = _drain_until(link, lambda o: len(o) >= 1)
+            got = drain_pairs(link, lambda o: len(o) >= 1)
             assert got[0][0].get_srcSystem() == 5
             link.send_heartbeat()
             time.sleep(0.05)
@@ -188,7 +169,7 @@ def test_each_kind_of_bad_input_is_dropped_counted_and_the_next_good_message_com
             tx.sendto(bad, dst)
             t[0] += 1
             tx.sendto(_good_nbr(mav, t[0]), dst)
-            got = _drain_until(rx, lambda o: len(o) >= 1, timeout_s=2.0)
+            got = drain_pairs(rx, lambda o: len(o) >= 1, timeout_s=2.0)
             assert len(got) == 1 and got[0][1].time_usec == t[0]
             return rx.counters
 
@@ -221,7 +202,7 @@ def test_each_kind_of_bad_input_is_dropped_counted_and_the_next_good_message_com
         # a valid frame ahead of garbage in one datagram is kept, the garbage counted
         t[0] += 1
         tx.sendto(_good_nbr(mav, t[0]) + b"\x01\x02\x03", dst)
-        got = _drain_until(rx, lambda o: len(o) >= 1, timeout_s=2.0)
+        got = drain_pairs(rx, lambda o: len(o) >= 1, timeout_s=2.0)
         assert got[0][1].time_usec == t[0] and rx.counters.parse_errors == 2
         tx.close()
 
@@ -291,7 +272,7 @@ def test_hold_coalesces_into_one_datagram(pair):
         for _ in range(5):
             b.send_heartbeat()
     assert b.counters.datagrams_out == 1 and b.counters.msgs_out == 5
-    got = _drain_until(a, lambda o: len(o) >= 5)
+    got = drain_pairs(a, lambda o: len(o) >= 5)
     assert len(got) == 5 and a.counters.datagrams_in == 1
 
 

@@ -7,6 +7,7 @@ import time
 
 from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.vehicle import VehicleLoop
+from hil_tests.support.bridge_helpers import drain
 from hil_tests.support.runtime_fakes import (
     FakeClock,
     StandInLaw,
@@ -22,13 +23,6 @@ class RunawayLaw(StandInLaw):
         row[...] = 1e39
 
 
-def _wait(link, pred, out, timeout_s=5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred() and time.monotonic() < deadline:
-        link.wait(0.05)
-        link.poll(lambda m, s: out.append(m.get_type()))
-
-
 def test_a_row_beyond_float32_is_sent_as_inf_and_the_tick_answers():
     clock = FakeClock()
     sim = open_link("udpin:127.0.0.1:0", sysid=250, compid=51)
@@ -38,9 +32,8 @@ def test_a_row_beyond_float32_is_sent_as_inf_and_the_tick_answers():
                            pacing="lockstep", gc_mode="never", controller=RunawayLaw(clock),
                            controller_out=StandInOutput(), log=lambda text: None)
         loop.start()
-        got: list = []
         fw.send_heartbeat()  # the simulator's udpin link answers the peer it heard
-        _wait(sim, lambda: "HEARTBEAT" in got, got)
+        drain(sim, lambda out: any(m.get_type() == "HEARTBEAT" for m in out), 5.0)
         sim.send_state(state(1, 0))
         deadline = time.monotonic() + 5.0
         while not loop.intake.have_new_state and time.monotonic() < deadline:
@@ -48,7 +41,8 @@ def test_a_row_beyond_float32_is_sent_as_inf_and_the_tick_answers():
             loop.poll()
         loop.lockstep_step(timer_due=False)
         assert loop.ticks == 1 and loop.count.errors == 0
-        _wait(sim, lambda: "HIL_ACTUATOR_CONTROLS" in got, got)
+        got = [m.get_type() for m in drain(
+            sim, lambda out: any(m.get_type() == "HIL_ACTUATOR_CONTROLS" for m in out), 5.0)]
         assert "HIL_ACTUATOR_CONTROLS" in got and "DEBUG_FLOAT_ARRAY" not in got
         assert sim.counters.in_by_type.get("DEBUG_FLOAT_ARRAY") == 1
         assert sim.counters.dropped["non_finite"] == 1

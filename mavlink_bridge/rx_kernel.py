@@ -31,7 +31,8 @@ from numba import njit
 from .frames import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
 from .tlog_scan import EXTRA, KNOWN, _x25
 
-__all__ = ["MAX_BYTES", "Scan", "scan_datagram"]
+__all__ = ["MAX_BYTES", "Scan", "byte_view", "scan_datagram", "shared_scan", "warm_up",
+           "warm_up_once"]
 
 MAX_BYTES = 16384  # a larger datagram goes through the Python path (loopback sends ≤ 8 KiB)
 MAX_FRAMES = MAX_BYTES // (HDR_V1 + 2) + 1  # every frame at least a MAVLink 1 header and CRC

@@ -304,13 +304,18 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
     # (the victim itself may get one when another vehicle is late after it is back, at load:
     # that it gets none while it is silent is test_sim_process.py's, with a responder)
     # The keepalive copies and the re-answers are in the firmware's log: its replay re-answers
-    # them unstepped too, and every logged actuator message is reproduced exactly.
+    # them unstepped too, as many times as the firmware did, and every logged actuator message
+    # is reproduced exactly. The firmware may answer fewer copies than the simulator sent: the
+    # last copy of the wait and the next tick's state can arrive in one drain, and the newer
+    # state supersedes the re-answer (intake.take); so the bound is on the firmware's own count.
     from tools.flight.replay import read_log, reexecute
 
+    fw_reanswers = flight.report(keeper)["reanswers"]
     rep = reexecute(read_log(folder / f"firmware{keeper}_sim.tlog"), keeper, sc)
-    print(f"replay of firmware {keeper}: {rep.reanswers} re-answers; {rep.verdict()}")
-    assert rep.exact and rep.reanswers >= v[str(keeper)]["keepalives"], (rep.verdict(),
-                                                                         rep.reanswers)
+    print(f"replay of firmware {keeper}: {rep.reanswers} re-answers (the firmware's: "
+          f"{fw_reanswers}); {rep.verdict()}")
+    assert 5 <= fw_reanswers <= v[str(keeper)]["keepalives"], (fw_reanswers, v[str(keeper)])
+    assert rep.exact and rep.reanswers == fw_reanswers, (rep.verdict(), rep.reanswers)
 
 
 # ------------------------------------------------------------------------------------------

@@ -271,3 +271,21 @@ def test_simulator_gate_takes_a_dropped_vehicle_back_on_its_answer_to_the_previo
     g.begin(8000)
     assert g.waiting == 2  # from the next tick on it is waited for again
     assert g.answer(1, 8000) and g.answer(0, 8000) and g.complete
+
+
+def test_a_re_sent_state_and_the_next_one_in_one_drain_get_one_answer_the_new_ones():
+    """The simulator's last keepalive copy of a wait and the next tick's state can reach the
+    firmware in one drain: the newer state supersedes the re-answer, so the firmware answers
+    fewer copies than the simulator counted as sent (test_hil_faults' stopped-firmware test)."""
+    from firmware_py.runtime.vehicle import STEP_TICK
+
+    loop, clock, sim, law, _ = make_loop()
+    feed_tick(loop, sim, clock, 5)
+    n_answers = len(sim.of("actuator"))
+    sim.push_state(state(1, 5 * 2000))  # the keepalive copy of the tick answered
+    sim.push_state(state(1, 6 * 2000))  # the next tick's state, in the same drain
+    loop.poll()
+    assert loop.lockstep_step(timer_due=False) == STEP_TICK
+    assert not loop.resend_pending and loop.count.reanswers == 0
+    assert loop.count.duplicate_states == 1 and law.calls == 2
+    assert [t for t, *_ in sim.of("actuator")[n_answers:]] == [12_000]

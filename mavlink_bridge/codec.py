@@ -203,10 +203,14 @@ def state_payloads(s: VehicleState) -> tuple:
 
 
 def actuator_payloads(a: ActuatorCommand) -> tuple:
-    """(SERVO_OUTPUT_RAW payload, HIL_ACTUATOR_CONTROLS payload), wire order."""
-    p = a.pwm_us
-    sor = _SOR_HEAD.pack(a.time_usec & 0xFFFFFFFF,
-                         *[min(max(round(v), 0), 65535) for v in p[:8]]) + _SOR_TAIL
+    """(SERVO_OUTPUT_RAW payload, HIL_ACTUATOR_CONTROLS payload), wire order.
+
+    The servo outputs are rounded (ties to even) and held in uint16's range. The caller has
+    checked that they are finite (round() of a NaN raises ValueError)."""
+    pwm = list(map(round, a.pwm_us[:8]))
+    if min(pwm) < 0 or max(pwm) > 65535:  # rare: clamp only then (the per-tick send path)
+        pwm = [min(max(v, 0), 65535) for v in pwm]
+    sor = _SOR_HEAD.pack(a.time_usec & 0xFFFFFFFF, *pwm) + _SOR_TAIL
     hac = _HAC.pack(a.time_usec, FLAG_LOCKSTEP if a.lockstep else 0,
                     a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
                     a.airspeed_c_m_s, *_CTRL_ZEROS, MODE_HIL | (MODE_ARMED if a.armed else 0))

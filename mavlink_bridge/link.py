@@ -327,24 +327,25 @@ def _state_finite(s) -> bool:
     return math.isfinite(sum(v)) or all(map(math.isfinite, v))
 
 
+_command_floats = operator.attrgetter("aileron", "elevator", "throttle", "rudder", "phi_c_rad",
+                                      "gamma_c_rad", "airspeed_c_m_s")
+
+
 def actuator_wire(a: ActuatorCommand):
     """The (SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS) payloads a link sends for `a`, or the
-    `tx_dropped` reason it refuses it for: `non_finite` (a NaN or ±inf command), `out_of_range`
-    (a finite value float32 cannot hold). The replay's link decides with it too."""
-    if not _finite(a.aileron, a.elevator, a.throttle, a.rudder, a.phi_c_rad, a.gamma_c_rad,
-                   a.airspeed_c_m_s):
-        return "non_finite"
+    `tx_dropped` reason it refuses it for: `non_finite` (a NaN or ±inf command or servo output),
+    `out_of_range` (a finite value float32, or the servo outputs' integers, cannot hold). The
+    replay's link decides with it too."""
     try:
+        v = _command_floats(a)
+        pwm = a.pwm_us[:8]
+        # one C-level pass, as _state_finite: a finite sum means every term is finite
+        if not (math.isfinite(sum(v) + sum(pwm))
+                or (all(map(math.isfinite, v)) and all(map(math.isfinite, pwm)))):
+            return "non_finite"
         return codec.actuator_payloads(a)
-    except OverflowError:
+    except OverflowError:  # beyond float32, or an integer beyond a double
         return "out_of_range"
-
-
-def _finite(*xs) -> bool:
-    for x in xs:
-        if x != x or x in (float("inf"), float("-inf")):
-            return False
-    return True
 
 
 def open_link(url, *, sysid, compid, tlog_path=None, signing_key=None, allowed_sysids=None,

@@ -103,4 +103,6 @@ def scan(data: bytes, msgid: int, sysid: int | None = None):
                                  -1 if sysid is None else int(sysid), ts, off)
     if not clean:
         return None
-    return int(records), ts[:kept], off[:kept]
+    # the walk builds the big-endian timestamp in an int64: its uint64 view is the reader's value
+    # (a damaged timestamp at or past 2⁶³ read as negative before 2026-12-18)
+    return int(records), ts[:kept].view(np.uint64), off[:kept]

@@ -142,6 +142,25 @@ def test_iter_msgid_yields_what_the_full_reader_filters(tmp_path, written, damag
     assert any(len(list(read_tlog(p).iter_msgid(350, 1))) >= 200 for p in written)
 
 
+def test_iter_msgid_reads_a_timestamp_past_2_63_as_the_full_reader_does(tmp_path):
+    """A timestamp is an unsigned 64-bit big-endian number: one at or past 2⁶³ (a damaged or
+    foreign log's) is read by the compiled scan as the full reader reads it (it came out
+    negative before 2026-12-18); such a file is clean (neither checks times)."""
+    from pymavlink.dialects.v20 import common as v2
+
+    from mavlink_bridge import tlog_scan
+
+    mav = v2.MAVLink(None, srcSystem=1, srcComponent=1)
+    path = tmp_path / "high-ts.tlog"
+    with TlogWriter(path) as w:
+        for k, t_us in enumerate((5, 2**63 - 1, 2**63, 2**64 - 1)):
+            w.write(v2.MAVLink_servo_output_raw_message(k, 0, *([1500] * 8)).pack(mav), t_us)
+    want = [t for t, _ in read_tlog(path, lazy=True)]
+    assert tlog_scan.scan(path.read_bytes(), 36) is not None  # the compiled scan reads it
+    assert [t for t, _ in read_tlog(path).iter_msgid(36)] == want == [5, 2**63 - 1, 2**63,
+                                                                        2**64 - 1]
+
+
 def test_iter_msgid_of_a_real_ardupilot_log_falls_back_to_the_full_reader():
     """ArduPilot's log holds messages of its own dialect: the scan hands it to the full reader,
     which counts them, and the records of the id are those the full reader finds."""

@@ -319,12 +319,16 @@ class Link:
 _state_floats = operator.attrgetter(*VehicleState.__slots__[2:])
 
 
-def _state_finite(s) -> bool:
-    """`s.is_finite()` in one C-level pass: NaN and ±Inf propagate through a sum; a finite
+def _all_finite(values) -> bool:
+    """Every value finite, in one C-level pass: NaN and ±Inf propagate through a sum; a finite
     sum means every term is finite, and only a non-finite one (or an overflow) needs the full
-    check."""
-    v = _state_floats(s)
-    return math.isfinite(sum(v)) or all(map(math.isfinite, v))
+    check. OverflowError for an integer no double holds."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
+
+
+def _state_finite(s) -> bool:
+    """`s.is_finite()` (the send path's check)."""
+    return _all_finite(_state_floats(s))
 
 
 _command_floats = operator.attrgetter("aileron", "elevator", "throttle", "rudder", "phi_c_rad",
@@ -337,11 +341,7 @@ def actuator_wire(a: ActuatorCommand):
     `out_of_range` (a finite value float32, or the servo outputs' integers, cannot hold). The
     replay's link decides with it too."""
     try:
-        v = _command_floats(a)
-        pwm = a.pwm_us[:8]
-        # one C-level pass, as _state_finite: a finite sum means every term is finite
-        if not (math.isfinite(sum(v) + sum(pwm))
-                or (all(map(math.isfinite, v)) and all(map(math.isfinite, pwm)))):
+        if not (_all_finite(_command_floats(a)) and _all_finite(a.pwm_us[:8])):
             return "non_finite"
         return codec.actuator_payloads(a)
     except OverflowError:  # beyond float32, or an integer beyond a double

@@ -6,7 +6,26 @@ read against the two old ones beside it.
 """
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
+
+
+def run_in_tree(tree: Path, snippet: str, *args: str, timeout_s: float | None = None) -> dict:
+    """Run `snippet` (Python source that prints one JSON line last) in a fresh process whose
+    code is `tree`'s (its PYTHONPATH and working directory), with `args` as sys.argv[1:];
+    returns that line's object. A failed run ends the benchmark with its last stderr line."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    r = subprocess.run([sys.executable, "-c", snippet, *map(str, args)], cwd=tree, env=env,
+                       capture_output=True, text=True, timeout=timeout_s,
+                       stdin=subprocess.DEVNULL)
+    if r.returncode != 0:
+        raise SystemExit(f"{Path(sys.argv[0]).name}: the measurement in {tree} failed: "
+                         f"{(r.stderr.strip().splitlines() or ['?'])[-1]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def alternate(measure_old: Callable[[], dict], measure_new: Callable[[], dict], rounds: int,

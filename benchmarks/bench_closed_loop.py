@@ -15,11 +15,10 @@ same-run ratios compare.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
-import sys
 from pathlib import Path
+
+from ab_rounds import run_in_tree  # benchmarks/ab_rounds.py, beside this script
 
 HERE = Path(__file__).resolve().parents[1]
 KINDS = ("proposed", "backstepping", "dob")
@@ -44,11 +43,7 @@ print(json.dumps(out))
 
 
 def _run(tree: Path, a) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    proc = subprocess.run([sys.executable, "-c", _ONE, a.scenario, str(a.seconds),
-                           str(a.reservoir), *KINDS], cwd=tree, env=env, check=True,
-                          capture_output=True, text=True)
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_in_tree(tree, _ONE, a.scenario, a.seconds, a.reservoir, *KINDS)
 
 
 def main() -> None:

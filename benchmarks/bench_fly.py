@@ -26,14 +26,11 @@ flight's real-time factor over the round's first layout's. Asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import subprocess
-import sys
 from pathlib import Path
 
-from ab_rounds import alternate  # benchmarks/ab_rounds.py, beside this script
+from ab_rounds import alternate, run_in_tree  # benchmarks/ab_rounds.py, beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,10 +64,7 @@ print(json.dumps({"rtf": status.get("real_time_factor"), "sim_wall_s": sim["wall
 
 
 def measure(tree: Path, n: int, seconds: float, controller: str, layout: str = "n") -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    out = subprocess.run([sys.executable, "-c", _ONE, str(n), str(seconds), controller, layout],
-                         cwd=tree, env=env, capture_output=True, text=True, check=True)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r = run_in_tree(tree, _ONE, n, seconds, controller, layout)
     r["load"] = os.getloadavg()[0]
     return r
 

@@ -13,15 +13,12 @@ figure is printed against the mean of the two old ones beside it. Asserts nothin
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-from ab_rounds import alternate  # benchmarks/ab_rounds.py, beside this script
+from ab_rounds import alternate, run_in_tree  # benchmarks/ab_rounds.py, beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,13 +65,7 @@ print(json.dumps({"answer_us": answer_us, "state_us": state_us}))
 
 
 def measure(tree: Path, sends: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    r = subprocess.run([sys.executable, "-c", _ONE, str(sends)], env=env, cwd=tempfile.gettempdir(),
-                       capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
-    if r.returncode != 0:
-        raise SystemExit(f"bench_tx.py: the measurement in {tree} failed: "
-                         f"{(r.stderr.strip().splitlines() or ['?'])[-1]}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    return run_in_tree(tree, _ONE, sends, timeout_s=600)
 
 
 def main() -> int:
@@ -84,9 +75,12 @@ def main() -> int:
     ap.add_argument("--ab", type=Path, default=None, metavar="OLD_TREE")
     args = ap.parse_args()
     if args.sends < 1 or args.rounds < 1:
-        ap.error("--sends and --rounds ≥ 1")
+        print("bench_tx.py: --sends and --rounds ≥ 1", file=sys.stderr)
+        return 2
     if args.ab is not None and not (args.ab / "mavlink_bridge" / "link.py").is_file():
-        ap.error(f"--ab {args.ab}: not a checkout of this project (no mavlink_bridge/link.py)")
+        print(f"bench_tx.py: --ab {args.ab}: not a checkout of this project (no "
+              f"mavlink_bridge/link.py)", file=sys.stderr)
+        return 2
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}, "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; µs of CPU per send, "
           f"the least of five passes of {args.sends} sends")

@@ -27,4 +27,6 @@ def test_bad_arguments_are_one_line(tmp_path):
     r = _run("--ab", str(tmp_path))
     assert r.returncode == 2
     assert "not a checkout of this project" in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) <= 2, r.stderr  # argparse: usage + the error
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = _run("--sends", "0")
+    assert r.returncode == 2 and r.stderr.strip() == "bench_tx.py: --sends and --rounds ≥ 1"

@@ -35,7 +35,11 @@ Size: hypothesis draws 600–800 frames/s on the shared 2-core VM (measured: 109
 `slow` (run with `-m slow`); the default set runs `test_hypothesis_fuzz_receive_path` (≥ 10,000
 frames). Each counts the frames it fed and fails below its figure. Float arrays are
 drawn as one byte string of float32 bit patterns (one hypothesis choice instead of one per float)
-and a mutation's parameters as one integer: per-field draws were about 3× slower.
+and a mutation's parameters as one integer: per-field draws were about 3× slower. Every
+strategy is built once, at import or through a cache (a strategy built inside a composite is
+validated again on every draw), and `_bad_slot` draws with its caller's `draw`: the 100k test
+took 146 s against 161 s before (109,684 and 109,924 frames, one after the other, 2026-12-18;
+the rest is hypothesis's own cost per choice).
 derandomize=True: the same examples on every run (reproducible CI); a failure is shrunk to a
 small batch as usual.
 """
@@ -84,12 +88,14 @@ def _finite_f32s(b):
     return list(struct.unpack(f"<{len(u)}f", struct.pack(f"<{len(u)}I", *u)))
 
 
+@functools.lru_cache(maxsize=None)
 def finite32_array(n):
     """`n` finite float32 values in one drawn byte string: one hypothesis choice instead of n
     (a per-float draw made 100,000 frames take minutes)."""
     return st.binary(min_size=4 * n, max_size=4 * n).map(_finite_f32s)
 
 
+@functools.lru_cache(maxsize=None)
 def any32_array(n):
     """`n` float32 values of any bit pattern: NaN, ±inf, subnormals."""
     return st.binary(min_size=4 * n, max_size=4 * n).map(
@@ -97,6 +103,12 @@ def any32_array(n):
 NON_FINITE = _S((NAN, INF, -INF))
 U64 = _I(0, 2**64 - 1)
 NAME_CHARS = st.text("ABCDEFGHIJKLMNOPQRSTUVWXYZ_0123456789", min_size=1, max_size=16)
+_PWM8 = st.lists(_I(800, 2200), min_size=8, max_size=8)
+_PWM_BAD = st.one_of(_S((799, 2201)), _I(700, 799), _I(2201, 2300), _I(0, 799), _I(2201, 65535))
+_LAT_BAD = st.one_of(_I(900000001, 2**31 - 1), _I(-2**31, -900000001))
+_BYTES10 = st.binary(min_size=10, max_size=10)
+_STATUS_TEXT = st.text("abcxyz ABC.:-019", max_size=50)
+_JUNK = st.binary(min_size=1, max_size=40)
 
 
 def f32(x):
@@ -145,9 +157,10 @@ def _norm(v):
 # --- message specs: (kind, pymavlink message, outcome, expected values) -------------------------
 # outcome: None (delivered) or the drop reason; values: what the handler must see (see _seen).
 
-@st.composite
 def _bad_slot(draw, n_floats, checks, unchecked=()):
-    """(values, reason): `n_floats` good float32 values, maybe one made non-finite or out of range.
+    """(values, reason): `n_floats` good float32 values, maybe one made non-finite or out of range
+    (drawn with the caller's `draw`: a composite strategy built per call would be validated anew
+    on every draw).
 
     `checks`: slot → (strategy of good values, lo, hi) for the bounded slots; `unchecked`: slots
     the receiver does not look at (never made non-finite)."""
@@ -173,7 +186,7 @@ def _nbr_checks():
 @st.composite
 def nbr_spec(draw):
     t = draw(U64)
-    vals, reason = draw(_bad_slot(16, _nbr_checks()))
+    vals, reason = _bad_slot(draw, 16, _nbr_checks())
     if reason is None and draw(_BOOL):  # not an integer topology / not a 0/1 valid flag
         slot = draw(_S((13, 14)))
         vals[slot] = draw(bounded(0.01, 0.99)) + (1.0 if slot == 13 else 0.0)
@@ -193,7 +206,7 @@ def form_spec(draw):
     t = draw(U64)
     checks = {6: (bounded(0.0, 1e30), 0.0, None), 8: (_I(0, 2**24).map(float), 0.0, None),
               10: (_S((0.0, 1.0, 2.0)), 0.0, 2.0), 11: (_S((0.0, 1.0)), 0.0, 1.0)}
-    vals, reason = draw(_bad_slot(12, checks))
+    vals, reason = _bad_slot(draw, 12, checks)
     if reason is None and draw(_I(0, 3)) == 0:  # gamma_op not an integer
         vals[8] = draw(bounded(0.01, 0.99)) + float(draw(_I(0, 100)))
         reason = "out_of_range"
@@ -216,7 +229,7 @@ def hac_spec(draw):
               2: (bounded(-0.04, 1.04), -0.05, 1.05), 3: (bounded(-lim, lim), -1.05, 1.05),
               4: (bounded(-3.14, 3.14), -math.pi, math.pi),
               5: (bounded(-1.57, 1.57), -math.pi / 2, math.pi / 2)}
-    vals, reason = draw(_bad_slot(6, checks))
+    vals, reason = _bad_slot(draw, 6, checks)
     mode, flags = draw(_I(0, 255)), draw(U64)
     msg = mavlink.MAVLink_hil_actuator_controls_message(t, vals + [0.0] * 10, mode, flags)
     exp = ("HAC", t, bool(flags & 1), tuple(vals), bool(mode & 128))
@@ -226,11 +239,10 @@ def hac_spec(draw):
 @st.composite
 def sor_spec(draw):
     t = draw(_I(0, 2**32 - 1))
-    pwm = draw(st.lists(_I(800, 2200), min_size=8, max_size=8))
+    pwm = draw(_PWM8)
     reason = None
     if draw(_I(0, 3)) == 0:
-        pwm[draw(_I(0, 7))] = draw(st.one_of(_S((799, 2201)), _I(700, 799), _I(2201, 2300),
-                                                            _I(0, 799), _I(2201, 65535)))
+        pwm[draw(_I(0, 7))] = draw(_PWM_BAD)
         reason = "out_of_range"
     msg = mavlink.MAVLink_servo_output_raw_message(t, 0, *pwm, *[0] * 8)
     return "sor", msg, reason, ("SOR", tuple(pwm))
@@ -246,7 +258,7 @@ def state_spec(draw):
               4: (bounded(-1.57, 1.57), -PITCH_LIM, PITCH_LIM),
               6: (_I(0, 255).map(float), 0.0, 255.0)}
     # x..vz, then cov[0..6]; cov[0] is the layout marker, set below
-    vals, r1 = draw(_bad_slot(13, {k + 6: v for k, v in checks.items()}, unchecked=(6,)))
+    vals, r1 = _bad_slot(draw, 13, {k + 6: v for k, v in checks.items()}, unchecked=(6,))
     pos, cov = vals[:6], vals[6:]
     cov[0] = 1.0
     if r1 is None and draw(_I(0, 9)) == 0:
@@ -270,12 +282,12 @@ def state_spec(draw):
         q = [f32(x * k) for x in q]
         r2 = "out_of_range"
     elif what == 2:
-        lat = draw(st.one_of(_I(900000001, 2**31 - 1), _I(-2**31, -900000001)))
+        lat = draw(_LAT_BAD)
         r2 = "out_of_range"
     t2 = t if draw(_I(0, 5)) else draw(U64.filter(lambda x: x != t))  # a stray half
     hsq = mavlink.MAVLink_hil_state_quaternion_message(
         t2, q, *rates, lat, lon, alt,
-        *struct.unpack("<hhhHH", draw(st.binary(min_size=10, max_size=10))), 0, 0, 0)
+        *struct.unpack("<hhhHH", draw(_BYTES10)), 0, 0, 0)
     x, y, z, vx, vy, vz = pos
     lpnc_vals = (t, x, y, -z, vx, vy, -vz, cov[3], cov[4], cov[5], cov[1], cov[2])
     sysid_slot = int(cov[6]) if r1 is None else None
@@ -320,7 +332,7 @@ def other_spec(draw):
         msg = mavlink.MAVLink_command_long_message(draw(i8), draw(i8), draw(i16), draw(i8),
                                                    *draw(any32_array(7)))
     elif k == 6:
-        text = draw(st.text("abcxyz ABC.:-019", max_size=50)).encode()
+        text = draw(_STATUS_TEXT).encode()
         msg = mavlink.MAVLink_statustext_message(draw(i8), text, draw(i16), draw(i8))
     else:
         msg = mavlink.MAVLink_command_ack_message(draw(i16), draw(i8), draw(i8),
@@ -364,7 +376,7 @@ def case(draw, mutations):
                  unknown=UNKNOWN_IDS[((w >> 40) & 0xFFFF) % len(UNKNOWN_IDS)],
                  hdr_byte=(0, 1, 2, 7, 8, 9)[((w >> 56) & 0xF) % 6], seq_any=(w >> 2) & 0xFF)
         if mut in ("prefix", "suffix"):  # junk: any bytes but the two frame magics
-            c["junk"] = draw(st.binary(min_size=1, max_size=40)).replace(b"\xfd", b"\x00").replace(
+            c["junk"] = draw(_JUNK).replace(b"\xfd", b"\x00").replace(
                 b"\xfe", b"\x01")
         out.append(c)
     return out

@@ -1,0 +1,93 @@
+"""Where a lockstep flight's socket calls go: each process's epoll waits, datagram reads (with
+data, and the read that finds the socket empty) and sends, per tick, in CPU and in wall time.
+
+    python3 benchmarks/bench_syscalls.py [--seconds 30] [--controller proposed]
+
+Flies `formation fly` (jsbsim-b, N = 3, lockstep, shortened to `--seconds`) in a fresh process
+with `benchmarks/syscall_hook` on its PYTHONPATH: Python imports that directory's
+`sitecustomize` in every process of the flight, and it wraps the transport's socket and epoll
+objects (the hook's docstring). CPU is the calling thread's own (thread_time_ns), so a call's
+wall minus its CPU is time the process was not running inside it (descheduled, or waiting).
+The hook times one call in eight, at random (a CPU-clock read is a system call here, ~1 µs;
+timing every call slowed the flight by ~15 %), and counts every call. Prints one
+table per process and the flight's real-time factor and CPU per vehicle-tick (status.json).
+Asserts nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HOOK = Path(__file__).resolve().parent / "syscall_hook"
+TICK_US = 2000  # jsbsim-b's tick
+
+
+def _role(argv: list[str]) -> str | None:
+    if "sim" in argv:
+        return "simulator"
+    if "firmware" in argv and "--sysid" in argv:
+        return f"firmware {argv[argv.index('--sysid') + 1]}"
+    return None  # the `formation fly` command itself: no socket of the flight's own
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--controller", default="proposed", choices=("proposed", "backstepping", "dob"))
+    args = ap.parse_args()
+    if not 1.0 <= args.seconds <= 600.0:
+        print(f"bench_syscalls.py: --seconds must be 1..600, got {args.seconds:g}",
+              file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "calls"
+        out.mkdir()
+        env = dict(os.environ, BENCH_SYSCALLS_OUT=str(out),
+                   PYTHONPATH=os.pathsep.join([str(HOOK), str(ROOT),
+                                               os.environ.get("PYTHONPATH", "")]))
+        run = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "tools", "fly", "--duration", f"{args.seconds:g}",
+               "--controller", args.controller, "--run-dir", str(run), "--no-progress"]
+        print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}, "
+              f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, {platform.python_version()}")
+        done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+        if done.returncode != 0:
+            last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+            print(f"bench_syscalls.py: the flight failed: {last}", file=sys.stderr)
+            return 1
+        status = json.loads((run / "status.json").read_text())
+        ticks = round(args.seconds * 1e6 / TICK_US)
+        print(f"flight: {args.seconds:g} s, {ticks} ticks, real-time factor "
+              f"{status['real_time_factor']:.2f}×, CPU per vehicle-tick "
+              f"{status['cpu_us_per_vehicle_tick']}")
+        print("per tick: calls, then µs of CPU and of wall per call and per tick")
+        for f in sorted(out.glob("calls-*.json")):
+            d = json.loads(f.read_text())
+            role = _role(d["argv"])
+            if role is None:
+                continue
+            print(f"{role}:")
+            cpu_sum = 0.0
+            for call, (n, timed, wall_ns, cpu_ns) in sorted(d["sums"].items()):
+                if not timed:
+                    print(f"  {call:<11} {n / ticks:5.2f}/tick  (none of them sampled)")
+                    continue
+                cpu_call, wall_call = cpu_ns / timed / 1e3, wall_ns / timed / 1e3
+                cpu_sum += cpu_call * n / ticks
+                print(f"  {call:<11} {n / ticks:5.2f}/tick  CPU {cpu_call:6.1f} µs a call, "
+                      f"{cpu_call * n / ticks:6.1f} a tick   wall {wall_call:6.1f} a call, "
+                      f"{wall_call * n / ticks:6.1f} a tick   ({timed} timed)")
+            print(f"  {'all':<11} CPU {cpu_sum:6.1f} µs a tick in these calls")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Measurement hook of `benchmarks/bench_syscalls.py`, not part of the product.
+
+Put on a flight's PYTHONPATH with BENCH_SYSCALLS_OUT set, it times every UDP socket call of the
+transport (`recvfrom_into` with data or finding the socket empty, `sendto`, `send`) and every
+epoll wait, in wall time (perf_counter_ns) and in the calling thread's CPU time (thread_time_ns:
+the scheduler's exact accounting, not the tick-sampled utime/stime of /proc), one call in
+SAMPLE_EVERY at random (all are counted), and writes the sums to
+BENCH_SYSCALLS_OUT/calls-<pid>.json when the process exits."""
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import random
+import sys
+import time
+
+_wall, _cpu = time.perf_counter_ns, time.thread_time_ns
+# A call is timed with probability 1 / SAMPLE_EVERY: a thread_time_ns read is a system call here
+# (~1 µs), and timing every call slowed the flight itself by ~15 %. Random, not every k-th call:
+# a tick's calls come in a fixed pattern that a fixed stride would alias with. All are counted.
+SAMPLE_EVERY = 8
+_sums: dict[str, list[int]] = {}  # call → [calls, calls timed, wall ns, CPU ns] (timed ones)
+_rand = random.Random(os.getpid()).random
+
+
+def _count(call: str) -> None:
+    s = _sums.get(call)
+    if s is None:
+        s = _sums[call] = [0, 0, 0, 0]
+    s[0] += 1
+
+
+def _timed(call: str, wall0: int, cpu0: int) -> None:
+    cpu, wall = _cpu(), _wall()
+    s = _sums.get(call)
+    if s is None:
+        s = _sums[call] = [0, 0, 0, 0]
+    s[0] += 1
+    s[1] += 1
+    s[2] += wall - wall0
+    s[3] += cpu - cpu0
+
+
+def _sample() -> bool:
+    return _rand() * SAMPLE_EVERY < 1.0
+
+
+class _TimedSocket:
+    """The transport's socket, its three hot calls counted and sampled; anything else passed
+    through."""
+
+    def __init__(self, sock) -> None:
+        self._sock = sock
+
+    def recvfrom_into(self, *args):
+        if not _sample():
+            try:
+                got = self._sock.recvfrom_into(*args)
+            except BlockingIOError:
+                _count("recv_empty")
+                raise
+            _count("recv_data")
+            return got
+        w, c = _wall(), _cpu()
+        try:
+            got = self._sock.recvfrom_into(*args)
+        except BlockingIOError:
+            _timed("recv_empty", w, c)
+            raise
+        _timed("recv_data", w, c)
+        return got
+
+    def sendto(self, *args):
+        if not _sample():
+            _count("sendto")
+            return self._sock.sendto(*args)
+        w, c = _wall(), _cpu()
+        n = self._sock.sendto(*args)
+        _timed("sendto", w, c)
+        return n
+
+    def send(self, *args):
+        if not _sample():
+            _count("send")
+            return self._sock.send(*args)
+        w, c = _wall(), _cpu()
+        n = self._sock.send(*args)
+        _timed("send", w, c)
+        return n
+
+    def __getattr__(self, name):
+        return getattr(self._sock, name)
+
+
+class _TimedEpoll:
+    """An epoll object whose `poll` (the wait of the selectors module and of the simulator's
+    own loop) is counted and sampled; anything else passed through."""
+
+    def __init__(self, ep) -> None:
+        self._ep = ep
+
+    def poll(self, *args):
+        if not _sample():
+            _count("epoll_wait")
+            return self._ep.poll(*args)
+        w, c = _wall(), _cpu()
+        ready = self._ep.poll(*args)
+        _timed("epoll_wait", w, c)
+        return ready
+
+    def __getattr__(self, name):
+        return getattr(self._ep, name)
+
+
+def _install() -> None:
+    import select
+    import selectors
+
+    from mavlink_bridge import transport
+
+    udp_init = transport._Udp.__init__
+
+    def timed_init(self, *args, **kwargs):
+        udp_init(self, *args, **kwargs)
+        self.sock = _TimedSocket(self.sock)
+
+    transport._Udp.__init__ = timed_init
+    epoll = select.epoll
+
+    def timed_epoll(*args, **kwargs):
+        return _TimedEpoll(epoll(*args, **kwargs))
+
+    select.epoll = timed_epoll  # the simulator's own loop
+    # the selectors module bound select.epoll when it was imported (the firmware's Host)
+    selectors.EpollSelector._selector_cls = staticmethod(timed_epoll)
+
+
+def _write(out_dir: str) -> None:
+    with open(os.path.join(out_dir, f"calls-{os.getpid()}.json"), "w") as f:
+        json.dump({"argv": sys.argv, "sums": _sums, "process_cpu_ns": time.process_time_ns()}, f)
+
+
+_OUT = os.environ.get("BENCH_SYSCALLS_OUT")
+if _OUT:
+    _install()
+    atexit.register(_write, _OUT)

@@ -1,0 +1,45 @@
+"""`benchmarks/bench_syscalls.py` runs: its hook reaches every process of a real (short) flight
+and counts what a lockstep tick does (each firmware reads one state datagram and sends one answer
+per tick; the simulator sends three states), and its bad arguments are one line. The times
+themselves are not checked (a benchmark)."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_syscalls.py"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(BENCH), *args], capture_output=True, text=True,
+                          timeout=240, stdin=subprocess.DEVNULL)
+
+
+def _per_tick(block: str, call: str) -> float:
+    m = re.search(rf"^  {call}\s+([\d.]+)/tick", block, re.M)
+    assert m, (call, block)
+    return float(m.group(1))
+
+
+def test_the_hook_counts_the_calls_of_every_process_of_the_flight():
+    r = _run("--seconds", "2")
+    assert r.returncode == 0, r.stderr
+    blocks = dict(re.findall(r"^(simulator|firmware \d):\n((?:  .*\n)+)", r.stdout, re.M))
+    assert sorted(blocks) == ["firmware 1", "firmware 2", "firmware 3", "simulator"], r.stdout
+    for k in (1, 2, 3):
+        fw = blocks[f"firmware {k}"]
+        # one state datagram in and one answer out per tick (the start-up's few besides)
+        assert 0.98 <= _per_tick(fw, "recv_data") <= 1.1, fw
+        assert 0.98 <= _per_tick(fw, "send") <= 1.1, fw
+        assert _per_tick(fw, "epoll_wait") >= 0.98, fw
+    sim = blocks["simulator"]
+    assert 2.9 <= _per_tick(sim, "sendto") <= 3.3, sim  # three states a tick
+    assert re.search(r"real-time factor [\d.]+×", r.stdout), r.stdout
+
+
+def test_bad_arguments_are_one_line():
+    r = _run("--seconds", "0.5")
+    assert r.returncode == 2
+    assert r.stderr.strip() == "bench_syscalls.py: --seconds must be 1..600, got 0.5", r.stderr

@@ -1,5 +1,6 @@
 """Where a lockstep flight's socket calls go: each process's epoll waits, datagram reads (with
-data, and the read that finds the socket empty) and sends, per tick, in CPU and in wall time.
+data, and the read that finds the socket empty) and sends, per tick, in CPU and in wall time;
+and pieces of a firmware's tick in the flight against the same pieces hot.
 
     python3 benchmarks/bench_syscalls.py [--seconds 30] [--controller proposed]
 
@@ -9,9 +10,15 @@ with `benchmarks/syscall_hook` on its PYTHONPATH: Python imports that directory'
 objects (the hook's docstring). CPU is the calling thread's own (thread_time_ns), so a call's
 wall minus its CPU is time the process was not running inside it (descheduled, or waiting).
 The hook times one call in eight, at random (a CPU-clock read is a system call here, ~1 µs;
-timing every call slowed the flight by ~15 %), and counts every call. Prints one
-table per process and the flight's real-time factor and CPU per vehicle-tick (status.json).
-Asserts nothing.
+timing every call slowed the flight by ~15 %), and counts every call.
+
+In each firmware it also times pieces of the tick in wall time (the law stage's Python
+`_run_law`, `NeighbourGraph.fill`, the compiled law's `FormationController.update`, the answer's
+two sends): medians, which the few calls a process is descheduled in do not move. The same hook
+then times the same pieces hot, in `formation replay` of firmware 1's log (the tick re-executed
+back to back, no sockets; its answer goes to the replay's own link, so no send is timed there).
+Prints one table per process, and the flight's real-time factor and CPU per vehicle-tick
+(status.json). Asserts nothing.
 """
 from __future__ import annotations
 
@@ -31,6 +38,8 @@ TICK_US = 2000  # jsbsim-b's tick
 
 
 def _role(argv: list[str]) -> str | None:
+    if "replay" in argv:
+        return "replay of firmware 1's log (hot: no sockets, back to back)"
     if "sim" in argv:
         return "simulator"
     if "firmware" in argv and "--sysid" in argv:
@@ -63,6 +72,15 @@ def main() -> int:
             last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
             print(f"bench_syscalls.py: the flight failed: {last}", file=sys.stderr)
             return 1
+        # the same tick hot: the replay re-executes firmware 1's log back to back, no sockets
+        replay = subprocess.run([sys.executable, "-m", "tools", "replay",
+                                 str(run / "firmware1_sim.tlog"), "--out", str(Path(tmp) / "rep"),
+                                 "--no-progress"], env=env, cwd=ROOT, capture_output=True,
+                                text=True)
+        if replay.returncode != 0:
+            last = (replay.stderr.strip().splitlines() or ["(no output)"])[-1]
+            print(f"bench_syscalls.py: the replay failed: {last}", file=sys.stderr)
+            return 1
         status = json.loads((run / "status.json").read_text())
         ticks = round(args.seconds * 1e6 / TICK_US)
         print(f"flight: {args.seconds:g} s, {ticks} ticks, real-time factor "
@@ -76,7 +94,9 @@ def main() -> int:
                 continue
             print(f"{role}:")
             cpu_sum = 0.0
-            for call, (n, timed, wall_ns, cpu_ns) in sorted(d["sums"].items()):
+            sums = d["sums"]
+            for call in sorted(sums):
+                n, timed, wall_ns, cpu_ns = sums[call]
                 if not timed:
                     print(f"  {call:<11} {n / ticks:5.2f}/tick  (none of them sampled)")
                     continue
@@ -86,6 +106,13 @@ def main() -> int:
                       f"{cpu_call * n / ticks:6.1f} a tick   wall {wall_call:6.1f} a call, "
                       f"{wall_call * n / ticks:6.1f} a tick   ({timed} timed)")
             print(f"  {'all':<11} CPU {cpu_sum:6.1f} µs a tick in these calls")
+            pieces = d.get("pieces", {})
+            if pieces:
+                print("  the tick's pieces, wall µs a call (sampled): median, p90")
+            for piece, ns in sorted(pieces.items()):
+                ns = sorted(ns)
+                median_us, p90_us = ns[len(ns) // 2] / 1e3, ns[len(ns) * 9 // 10] / 1e3
+                print(f"    {piece:<34} {median_us:6.1f} {p90_us:6.1f}   ({len(ns)} timed)")
     return 0
 
 

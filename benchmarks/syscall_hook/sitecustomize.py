@@ -113,6 +113,44 @@ class _TimedEpoll:
         return getattr(self._ep, name)
 
 
+# Pieces of a firmware's tick, timed in wall time the same way (a firmware is rarely descheduled
+# inside its tick: its wall there is its CPU within a few per cent, docs/firmware.md): the law
+# stage's Python, the neighbour table's fill, the compiled law's call, and the answer's two sends.
+_TICK_PIECES = (("firmware_py.runtime.vehicle", "VehicleLoop", "_run_law"),
+                ("firmware_py.runtime.neighbours", "NeighbourGraph", "fill"),
+                ("firmware_py.core.formation", "FormationController", "update"),
+                ("mavlink_bridge.link", "Link", "send_neighbour"),
+                ("mavlink_bridge.link", "Link", "send_actuator"))
+_pieces_done = [False]
+_pieces: dict[str, list[int]] = {}  # piece → its sampled wall durations (ns)
+
+
+def _time_tick_pieces() -> None:
+    """Wrap the tick's pieces once, in a firmware process only (its first link is opened after
+    the loop's modules are imported; the simulator never imports them)."""
+    if _pieces_done[0] or "firmware_py.runtime.vehicle" not in sys.modules:
+        return
+    _pieces_done[0] = True
+    for module, cls_name, name in _TICK_PIECES:
+        __import__(module)
+        cls = getattr(sys.modules[module], cls_name)
+        setattr(cls, name, _timed_method(getattr(cls, name), f"{cls_name}.{name}"))
+
+
+def _timed_method(fn, label: str):
+    def timed(self, *args, **kwargs):
+        if not _sample():
+            return fn(self, *args, **kwargs)
+        w = _wall()
+        try:
+            return fn(self, *args, **kwargs)
+        finally:
+            # every sampled duration is kept: a median is not moved by the few calls during
+            # which the process was descheduled, as a mean of wall times is
+            _pieces.setdefault(label, []).append(_wall() - w)
+    return timed
+
+
 def _install() -> None:
     import select
     import selectors
@@ -124,6 +162,7 @@ def _install() -> None:
     def timed_init(self, *args, **kwargs):
         udp_init(self, *args, **kwargs)
         self.sock = _TimedSocket(self.sock)
+        _time_tick_pieces()
 
     transport._Udp.__init__ = timed_init
     epoll = select.epoll
@@ -138,7 +177,7 @@ def _install() -> None:
 
 def _write(out_dir: str) -> None:
     with open(os.path.join(out_dir, f"calls-{os.getpid()}.json"), "w") as f:
-        json.dump({"argv": sys.argv, "sums": _sums, "process_cpu_ns": time.process_time_ns()}, f)
+        json.dump({"argv": sys.argv, "sums": _sums, "pieces": _pieces}, f)
 
 
 _OUT = os.environ.get("BENCH_SYSCALLS_OUT")

@@ -1,7 +1,8 @@
 """`benchmarks/bench_syscalls.py` runs: its hook reaches every process of a real (short) flight
 and counts what a lockstep tick does (each firmware reads one state datagram and sends one answer
-per tick; the simulator sends three states), and its bad arguments are one line. The times
-themselves are not checked (a benchmark)."""
+per tick; the simulator sends three states), times the tick's pieces in each firmware and in the
+replay of firmware 1's log, and its bad arguments are one line. The times themselves are not
+checked (a benchmark)."""
 from __future__ import annotations
 
 import re
@@ -37,6 +38,15 @@ def test_the_hook_counts_the_calls_of_every_process_of_the_flight():
     sim = blocks["simulator"]
     assert 2.9 <= _per_tick(sim, "sendto") <= 3.3, sim  # three states a tick
     assert re.search(r"real-time factor [\d.]+×", r.stdout), r.stdout
+    # the tick's pieces, in each firmware and hot in the replay of firmware 1's log
+    pieces = re.findall(r"^    (\S+)\s+([\d.]+)\s+([\d.]+)\s+\((\d+) timed\)$", r.stdout, re.M)
+    timed = {}
+    for name, median, p90, n in pieces:
+        assert float(median) > 0 and float(p90) >= float(median) and int(n) > 0, (name, r.stdout)
+        timed[name] = timed.get(name, 0) + 1
+    assert timed["FormationController.update"] == 4, r.stdout  # three firmwares and the replay
+    assert timed["Link.send_actuator"] == 3, r.stdout  # the replay's answer is not sent
+    assert "replay of firmware 1's log" in r.stdout, r.stdout
 
 
 def test_bad_arguments_are_one_line():

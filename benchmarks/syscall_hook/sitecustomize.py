@@ -1,11 +1,12 @@
 """Measurement hook of `benchmarks/bench_syscalls.py`, not part of the product.
 
-Put on a flight's PYTHONPATH with BENCH_SYSCALLS_OUT set, it times every UDP socket call of the
+Put on a flight's PYTHONPATH with BENCH_SYSCALLS_OUT set, it counts every UDP socket call of the
 transport (`recvfrom_into` with data or finding the socket empty, `sendto`, `send`) and every
-epoll wait, in wall time (perf_counter_ns) and in the calling thread's CPU time (thread_time_ns:
-the scheduler's exact accounting, not the tick-sampled utime/stime of /proc), one call in
-SAMPLE_EVERY at random (all are counted), and writes the sums to
-BENCH_SYSCALLS_OUT/calls-<pid>.json when the process exits."""
+epoll wait, and times one in SAMPLE_EVERY, at random, in wall time (perf_counter_ns) and in the
+calling thread's CPU time (thread_time_ns: the scheduler's exact accounting, not the
+tick-sampled utime/stime of /proc). In a process that runs a firmware's loop (a firmware, the
+replay) it also times pieces of the tick in wall time, sampled the same way (_TICK_PIECES). The
+sums and samples go to BENCH_SYSCALLS_OUT/calls-<pid>.json when the process exits."""
 from __future__ import annotations
 
 import atexit

@@ -2,9 +2,11 @@
 data, and the read that finds the socket empty) and sends, per tick, in CPU and in wall time;
 and pieces of a firmware's tick in the flight against the same pieces hot.
 
-    python3 benchmarks/bench_syscalls.py [--seconds 30] [--controller proposed]
+    python3 benchmarks/bench_syscalls.py [--seconds 30] [--vehicles 3] [--controller proposed]
 
-Flies `formation fly` (jsbsim-b, N = 3, lockstep, shortened to `--seconds`) in a fresh process
+Flies `formation fly` (jsbsim-b, lockstep, shortened to `--seconds`; for N other than its own 3
+the V formation on a complete graph of `formation timing --vehicles N`, as bench_fly.py) in a
+fresh process
 with `benchmarks/syscall_hook` on its PYTHONPATH: Python imports that directory's
 `sitecustomize` in every process of the flight, and it wraps the transport's socket and epoll
 objects (the hook's docstring). CPU is the calling thread's own (thread_time_ns), so a call's
@@ -47,14 +49,31 @@ def _role(argv: list[str]) -> str | None:
     return None  # the `formation fly` command itself: no socket of the flight's own
 
 
+def _scenario(n: int, tmp: Path) -> str:
+    """jsbsim-b, or for N ≠ 3 its N-vehicle V on a complete graph, as a TOML file (bench_fly.py's
+    flights)."""
+    if n == 3:
+        return "jsbsim-b"
+    from firmware_py.scenario import load_scenario
+    from tools.cli.cmd_timing import n_vehicle_scenario
+    from tools.flight.scenario_toml import write_scenario_toml
+
+    return str(write_scenario_toml(n_vehicle_scenario(load_scenario("jsbsim-b"), n),
+                                   tmp / f"jsbsim-b-n{n}.toml"))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--vehicles", type=int, default=3)
     ap.add_argument("--controller", default="proposed", choices=("proposed", "backstepping", "dob"))
     args = ap.parse_args()
     if not 1.0 <= args.seconds <= 600.0:
         print(f"bench_syscalls.py: --seconds must be 1..600, got {args.seconds:g}",
               file=sys.stderr)
+        return 2
+    if not 2 <= args.vehicles <= 30:
+        print(f"bench_syscalls.py: --vehicles must be 2..30, got {args.vehicles}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "calls"
@@ -63,7 +82,8 @@ def main() -> int:
                    PYTHONPATH=os.pathsep.join([str(HOOK), str(ROOT),
                                                os.environ.get("PYTHONPATH", "")]))
         run = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "tools", "fly", "--duration", f"{args.seconds:g}",
+        cmd = [sys.executable, "-m", "tools", "fly", _scenario(args.vehicles, Path(tmp)),
+               "--duration", f"{args.seconds:g}",
                "--controller", args.controller, "--run-dir", str(run), "--no-progress"]
         print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}, "
               f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, {platform.python_version()}")

@@ -53,3 +53,15 @@ def test_bad_arguments_are_one_line():
     r = _run("--seconds", "0.5")
     assert r.returncode == 2
     assert r.stderr.strip() == "bench_syscalls.py: --seconds must be 1..600, got 0.5", r.stderr
+    r = _run("--vehicles", "1")
+    assert r.returncode == 2
+    assert r.stderr.strip() == "bench_syscalls.py: --vehicles must be 2..30, got 1", r.stderr
+
+
+def test_other_fleet_sizes_fly_the_n_vehicle_formation():
+    r = _run("--seconds", "1", "--vehicles", "4")
+    assert r.returncode == 0, r.stderr
+    roles = re.findall(r"^(simulator|firmware \d):$", r.stdout, re.M)
+    assert sorted(roles) == ["firmware 1", "firmware 2", "firmware 3", "firmware 4", "simulator"]
+    sim = dict(re.findall(r"^(simulator|firmware \d):\n((?:  .*\n)+)", r.stdout, re.M))["simulator"]
+    assert 3.9 <= _per_tick(sim, "sendto") <= 4.4, sim  # four states a tick

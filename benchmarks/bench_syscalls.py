@@ -6,8 +6,7 @@ and pieces of a firmware's tick in the flight against the same pieces hot.
 
 Flies `formation fly` (jsbsim-b, lockstep, shortened to `--seconds`; for N other than its own 3
 the V formation on a complete graph of `formation timing --vehicles N`, as bench_fly.py) in a
-fresh process
-with `benchmarks/syscall_hook` on its PYTHONPATH: Python imports that directory's
+fresh process with `benchmarks/syscall_hook` on its PYTHONPATH: Python imports that directory's
 `sitecustomize` in every process of the flight, and it wraps the transport's socket and epoll
 objects (the hook's docstring). CPU is the calling thread's own (thread_time_ns), so a call's
 wall minus its CPU is time the process was not running inside it (descheduled, or waiting).
@@ -62,6 +61,21 @@ def _scenario(n: int, tmp: Path) -> str:
                                    tmp / f"jsbsim-b-n{n}.toml"))
 
 
+def _run_step(what: str, cmd: list[str], env: dict, timeout_s: float) -> bool:
+    """Run one command of the measurement; a failure or a time-out is one line on stderr."""
+    try:
+        done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True,
+                              timeout=timeout_s, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        print(f"bench_syscalls.py: {what} took longer than {timeout_s:g} s", file=sys.stderr)
+        return False
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        print(f"bench_syscalls.py: {what} failed: {last}", file=sys.stderr)
+        return False
+    return True
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -87,19 +101,15 @@ def main() -> int:
                "--controller", args.controller, "--run-dir", str(run), "--no-progress"]
         print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}, "
               f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, {platform.python_version()}")
-        done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
-        if done.returncode != 0:
-            last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-            print(f"bench_syscalls.py: the flight failed: {last}", file=sys.stderr)
+        # a generous wall-time limit (the flight at N = 10 runs at ~0.5–0.8× real time here)
+        limit_s = 120.0 + 10.0 * args.seconds * max(1.0, args.vehicles / 3)
+        if not _run_step("the flight", cmd + ["--timeout", f"{limit_s:g}"], env, limit_s + 60):
             return 1
         # the same tick hot: the replay re-executes firmware 1's log back to back, no sockets
-        replay = subprocess.run([sys.executable, "-m", "tools", "replay",
-                                 str(run / "firmware1_sim.tlog"), "--out", str(Path(tmp) / "rep"),
-                                 "--no-progress"], env=env, cwd=ROOT, capture_output=True,
-                                text=True)
-        if replay.returncode != 0:
-            last = (replay.stderr.strip().splitlines() or ["(no output)"])[-1]
-            print(f"bench_syscalls.py: the replay failed: {last}", file=sys.stderr)
+        if not _run_step("the replay", [sys.executable, "-m", "tools", "replay",
+                                        str(run / "firmware1_sim.tlog"),
+                                        "--out", str(Path(tmp) / "rep"), "--no-progress"],
+                         env, limit_s):
             return 1
         status = json.loads((run / "status.json").read_text())
         ticks = round(args.seconds * 1e6 / TICK_US)

@@ -37,6 +37,14 @@ from firmware_py.runtime.vehicle import STEP_REANSWER, STEP_TICK, STEP_TIMER, Ve
 from mavlink_bridge import open_link, rx_kernel
 
 MAV_COMP_ID_AUTOPILOT1 = 1
+# Lockstep: the simulator paces the ticks, not the wall clock. The host's own timer tick (the
+# failsafe's clock and the GCS stage; it sends no answer) is for a simulator gone quiet, so the
+# first one comes this long after the loop's last tick on a state, then one per tick. A timer due
+# one tick of wall time after every state ran 0.41 timer ticks per state at N = 10, where a
+# simulator tick takes longer than 2 ms (docs/firmware.md). Never longer than the failsafe's
+# timeout, so that the failsafe and the end of the flight are noticed within one tick as before;
+# GCS messages still wake the host at once.
+LOCKSTEP_QUIET_US = 20_000
 
 
 class Host:
@@ -106,31 +114,32 @@ class Host:
         clock = self.clock
         loops = self.loops
         tick_ns = loops[0].tick_us * 1000
-        tick_s = tick_ns * 1e-9
+        quiet_ns = LOCKSTEP_QUIET_US * 1000
         start = clock.now_ns()
-        last = [start] * len(loops)
+        # when each loop's timer tick is due: before the first state, one per tick (heartbeats)
+        due = [start + tick_ns] * len(loops)
         for l in loops:
             l.start()
         frozen = False
         gc = loops[0].gc
         while not self.stop:
-            self.sel.select(tick_s)
+            self.sel.select(max(0.0, (min(due) - clock.now_ns()) * 1e-9))
             now = clock.now_ns()
             for k, l in enumerate(loops):
                 # the receive path is the tick's: its rx stage and its time start here
                 polled_ns = clock.now_ns()
                 l.poll()
-                step = l.lockstep_step(timer_due=now - last[k] >= tick_ns, polled_ns=polled_ns)
+                step = l.lockstep_step(timer_due=now >= due[k], polled_ns=polled_ns)
                 if step == STEP_TICK:
-                    last[k] = clock.now_ns()
+                    due[k] = clock.now_ns() + min(quiet_ns, l.failsafe.timeout_us * 1000)
                     if not frozen and l.ticks >= freeze_after:
                         gc.freeze()
                         frozen = True
                     gc.maybe_collect(tick_ns - l.last_tick_ns, clock, l.perf_gc)
                 elif step == STEP_REANSWER:  # idempotent: the law is not stepped again
-                    last[k] = clock.now_ns()
+                    due[k] = clock.now_ns() + min(quiet_ns, l.failsafe.timeout_us * 1000)
                 elif step == STEP_TIMER:
-                    last[k] = now
+                    due[k] = now + tick_ns
             if self._sim_time_done(duration_us):
                 self.stop_reason = "scenario duration reached"
                 break

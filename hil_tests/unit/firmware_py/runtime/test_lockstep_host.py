@@ -103,7 +103,7 @@ def test_a_lockstep_timer_tick_comes_only_once_the_simulator_has_been_quiet(fail
     assert timers[0] - last <= quiet_us + 2 * POLL_COST_US, (last, timers[:3])
     gaps = {b - a for a, b in zip(timers, timers[1:])}
     assert gaps == {loop.tick_us}, gaps  # then one per tick
-    # the failsafe: entered at the first timer tick past its timeout, as before
+    # the silence is long enough for the failsafe, and it starts once
     assert loop.failsafe.entries == 1
     between_states = [t for t, timer in ticks if timer and on_state[0] < t < last]
     assert between_states == [], between_states

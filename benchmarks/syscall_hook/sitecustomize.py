@@ -25,18 +25,20 @@ _sums: dict[str, list[int]] = {}  # call → [calls, calls timed, wall ns, CPU n
 _rand = random.Random(os.getpid()).random
 
 
-def _count(call: str) -> None:
+def _sums_of(call: str) -> list[int]:
     s = _sums.get(call)
     if s is None:
         s = _sums[call] = [0, 0, 0, 0]
-    s[0] += 1
+    return s
+
+
+def _count(call: str) -> None:
+    _sums_of(call)[0] += 1
 
 
 def _timed(call: str, wall0: int, cpu0: int) -> None:
     cpu, wall = _cpu(), _wall()
-    s = _sums.get(call)
-    if s is None:
-        s = _sums[call] = [0, 0, 0, 0]
+    s = _sums_of(call)
     s[0] += 1
     s[1] += 1
     s[2] += wall - wall0
@@ -45,6 +47,17 @@ def _timed(call: str, wall0: int, cpu0: int) -> None:
 
 def _sample() -> bool:
     return _rand() * SAMPLE_EVERY < 1.0
+
+
+def _sampled(call: str, fn, args):
+    """`fn(*args)`, counted under `call`, and timed when it is sampled."""
+    if not _sample():
+        _count(call)
+        return fn(*args)
+    w, c = _wall(), _cpu()
+    result = fn(*args)
+    _timed(call, w, c)
+    return result
 
 
 class _TimedSocket:
@@ -73,22 +86,10 @@ class _TimedSocket:
         return got
 
     def sendto(self, *args):
-        if not _sample():
-            _count("sendto")
-            return self._sock.sendto(*args)
-        w, c = _wall(), _cpu()
-        n = self._sock.sendto(*args)
-        _timed("sendto", w, c)
-        return n
+        return _sampled("sendto", self._sock.sendto, args)
 
     def send(self, *args):
-        if not _sample():
-            _count("send")
-            return self._sock.send(*args)
-        w, c = _wall(), _cpu()
-        n = self._sock.send(*args)
-        _timed("send", w, c)
-        return n
+        return _sampled("send", self._sock.send, args)
 
     def __getattr__(self, name):
         return getattr(self._sock, name)
@@ -102,13 +103,7 @@ class _TimedEpoll:
         self._ep = ep
 
     def poll(self, *args):
-        if not _sample():
-            _count("epoll_wait")
-            return self._ep.poll(*args)
-        w, c = _wall(), _cpu()
-        ready = self._ep.poll(*args)
-        _timed("epoll_wait", w, c)
-        return ready
+        return _sampled("epoll_wait", self._ep.poll, args)
 
     def __getattr__(self, name):
         return getattr(self._ep, name)

@@ -130,16 +130,15 @@ class Host:
                 polled_ns = clock.now_ns()
                 l.poll()
                 step = l.lockstep_step(timer_due=now >= due[k], polled_ns=polled_ns)
-                if step == STEP_TICK:
+                if step == STEP_TICK or step == STEP_REANSWER:  # a re-answer: no law step
                     due[k] = clock.now_ns() + min(quiet_ns, l.failsafe.timeout_us * 1000)
+                elif step == STEP_TIMER:
+                    due[k] = now + tick_ns
+                if step == STEP_TICK:
                     if not frozen and l.ticks >= freeze_after:
                         gc.freeze()
                         frozen = True
                     gc.maybe_collect(tick_ns - l.last_tick_ns, clock, l.perf_gc)
-                elif step == STEP_REANSWER:  # idempotent: the law is not stepped again
-                    due[k] = clock.now_ns() + min(quiet_ns, l.failsafe.timeout_us * 1000)
-                elif step == STEP_TIMER:
-                    due[k] = now + tick_ns
             if self._sim_time_done(duration_us):
                 self.stop_reason = "scenario duration reached"
                 break

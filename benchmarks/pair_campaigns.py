@@ -1,0 +1,140 @@
+"""Two campaigns of the same seeds, compared seed by seed (issue 12: "Table III no worse").
+
+A change to a closed loop moves every Table III figure a little, both ways, and one flight per
+setting cannot tell a systematic change from the spread of the gusts. Flown over the same seeds
+before and after, each seed is a pair, and the question becomes: over the seeds, is a figure
+after the change larger than before more often than not, and by how much?
+
+    python3 benchmarks/pair_campaigns.py BEFORE_DIR AFTER_DIR [--where AXIS=VALUE ...]
+
+BEFORE_DIR and AFTER_DIR are `formation campaign` folders (their results.jsonl). Rows pair by
+controller and seed; `--where` keeps only the rows whose point has AXIS = VALUE (in either
+campaign; a campaign that does not sweep AXIS keeps all its rows). For each controller it prints
+the medians before and after of the mean IAE, the worst max fluctuation and the shape error
+after the transient, the paired ratio after / before (median [5 %, 95 %] over the seeds), how
+many seeds got worse, and the two-sided sign test's p for "worse as often as better"; then, of
+the 27 per-UAV figures (3 UAVs x 3 axes x IAE, max fluctuation, offset), how many got worse in
+most seeds, and the five whose median ratio rose most.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+METRICS = ("iae", "max_fluctuation", "offset")
+
+
+def sign_test_p(worse: int, n: int) -> float:
+    """Two-sided binomial sign test of `worse` of `n` pairs against p = 1/2 (ties dropped)."""
+    if n == 0:
+        return math.nan
+    k = min(worse, n - worse)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def _rows(folder: Path, where: dict) -> dict:
+    path = folder / "results.jsonl"
+    if not path.is_file():
+        raise SystemExit(f"pair_campaigns: no results.jsonl in {folder}")
+    rows = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"pair_campaigns: {path} line {n} is not JSON ({e.msg})") from None
+        if r.get("status") != "ok":
+            continue
+        point = r["point"]
+        if any(a in point and float(point[a]) != v for a, v in where.items()):
+            continue
+        key = (r["controller"], point["seed"])
+        if key in rows:
+            raise SystemExit(f"pair_campaigns: {folder} has two rows for {key}; "
+                             "narrow it with --where")
+        rows[key] = r
+    return rows
+
+
+def _figures(row: dict) -> dict:
+    """Every per-UAV figure by name, and the three fleet figures."""
+    m = row["metrics"]
+    fig = {f"UAV {u} {ax} {k}": m[u][ax][k] for u in sorted(m) for ax in "xyz" for k in METRICS}
+    iae = [m[u][ax]["iae"] for u in m for ax in "xyz"]
+    fig["mean IAE (m·s)"] = sum(iae) / len(iae)
+    fig["worst max fluctuation (m)"] = max(m[u][ax]["max_fluctuation"] for u in m for ax in "xyz")
+    fig["shape error after the transient (m)"] = (row.get("shape") or {}).get("max_m", math.nan)
+    return fig
+
+
+def _pct(a: np.ndarray) -> str:
+    return (f"{np.median(a):.3f} [{np.percentile(a, 5):.3f}, {np.percentile(a, 95):.3f}]")
+
+
+def compare(before: dict, after: dict) -> list[str]:
+    out = []
+    for ctl in sorted({c for c, _ in before} & {c for c, _ in after}):
+        seeds = sorted(s for c, s in before if c == ctl and (c, s) in after)
+        if not seeds:
+            continue
+        fb = [_figures(before[(ctl, s)]) for s in seeds]
+        fa = [_figures(after[(ctl, s)]) for s in seeds]
+        out.append(f"\n{ctl}: {len(seeds)} seeds paired ({seeds[0]}–{seeds[-1]})")
+        out.append(f"  {'figure':38s} {'before':>9s} {'after':>9s}  {'after / before':26s} "
+                   "worse  sign p")
+        per_uav = [n for n in fb[0] if n.startswith("UAV ")]
+        for name in (n for n in fb[0] if not n.startswith("UAV ")):
+            out.append(_line(name, fb, fa))
+        ratios = {n: np.array([a[n] / b[n] for a, b in zip(fa, fb)]) for n in per_uav}
+        most = [n for n in per_uav if (ratios[n] > 1).sum() > len(seeds) / 2]
+        out.append(f"  of the {len(per_uav)} per-UAV figures, {len(most)} got worse in most seeds; "
+                   "the five whose median ratio rose most:")
+        for name in sorted(per_uav, key=lambda n: -np.median(ratios[n]))[:5]:
+            out.append(_line(name, fb, fa))
+    return out
+
+
+def _line(name: str, fb: list, fa: list) -> str:
+    b = np.array([f[name] for f in fb])
+    a = np.array([f[name] for f in fa])
+    r = a / b
+    worse, ties = int((a > b).sum()), int((a == b).sum())
+    p = sign_test_p(worse, len(a) - ties)
+    return (f"  {name:38s} {np.median(b):9.3f} {np.median(a):9.3f}  {_pct(r):26s} "
+            f"{worse:2d}/{len(a) - ties:<2d} {p:6.3f}")
+
+
+def _where(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        axis, _, value = item.partition("=")
+        try:
+            out[axis] = float(value)
+        except ValueError:
+            axis = ""
+        if not axis:
+            raise SystemExit(f"pair_campaigns: --where wants AXIS=NUMBER, got {item!r}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("before", type=Path)
+    ap.add_argument("after", type=Path)
+    ap.add_argument("--where", action="append", default=[], metavar="AXIS=VALUE")
+    args = ap.parse_args(argv)
+    where = _where(args.where)
+    lines = compare(_rows(args.before, where), _rows(args.after, where))
+    if not lines:
+        raise SystemExit("pair_campaigns: no controller and seed in both campaigns")
+    print(f"before: {args.before}\nafter:  {args.after}" + "\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

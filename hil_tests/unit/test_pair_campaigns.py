@@ -1,0 +1,91 @@
+"""`benchmarks/pair_campaigns.py`: rows pair by controller and seed, the ratios, the counts of
+seeds that got worse and the sign test are what the rows say, `--where` picks one point of a
+swept axis, and bad input is one line."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+import pair_campaigns  # noqa: E402
+
+
+def _row(controller: str, seed: int, scale: float, k: float, shape_m: float) -> dict:
+    """A results.jsonl row whose every figure is k times a base (IAE 10, max 1, offset 0.1)."""
+    uav = {ax: {"iae": 10.0 * k, "max_fluctuation": 1.0 * k, "offset": 0.1 * k} for ax in "xyz"}
+    return {"controller": controller, "status": "ok",
+            "point": {"seed": seed, "disturbance.scale": scale},
+            "metrics": {"1": uav, "2": uav, "3": uav}, "shape": {"max_m": shape_m}}
+
+
+def _campaign(folder: Path, rows: list[dict]) -> Path:
+    folder.mkdir()
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return folder
+
+
+def _run(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(BENCH / "pair_campaigns.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+
+
+def test_the_sign_test_is_the_two_sided_binomial():
+    assert pair_campaigns.sign_test_p(0, 5) == pytest.approx(2 / 32)
+    assert pair_campaigns.sign_test_p(10, 10) == pytest.approx(2 / 1024)
+    assert pair_campaigns.sign_test_p(3, 6) == 1.0
+
+
+def test_pairs_by_controller_and_seed_and_reports_the_ratios(tmp_path):
+    # before: every figure at base; after: backstepping 10 % worse on seeds 1-4, 10 % better on
+    # seed 5; dob unchanged. The after campaign also sweeps a scale whose other value must not pair.
+    before = _campaign(tmp_path / "before", [_row(c, s, 1.0, 1.0, 2.0)
+                                             for c in ("backstepping", "dob") for s in range(1, 6)])
+    after_rows = [_row("backstepping", s, 1.0, 1.1 if s < 5 else 0.9, 1.0) for s in range(1, 6)]
+    after_rows += [_row("dob", s, 1.0, 1.0, 2.0) for s in range(1, 6)]
+    after_rows += [_row(c, s, 2.0, 5.0, 9.0) for c in ("backstepping", "dob") for s in range(1, 6)]
+    after = _campaign(tmp_path / "after", after_rows)
+    r = _run(before, after, "--where", "disturbance.scale=1")
+    assert r.returncode == 0, r.stderr
+    bs, dob = r.stdout.split("\ndob:")
+    assert "backstepping: 5 seeds paired (1–5)" in bs
+    line = next(ln for ln in bs.splitlines() if "mean IAE" in ln).split()
+    # median before 10, after 11, ratio median 1.1, its 5 % point 0.9 + 0.2 * (1.1 - 0.9) (numpy's
+    # linear interpolation over 5 values), 4 of 5 worse, p = 2 * (1 + 5) / 32
+    assert line[3:8] == ["10.000", "11.000", "1.100", "[0.940,", "1.100]"], line
+    assert line[8:] == ["4/5", f"{12 / 32:.3f}"], line
+    shape = next(ln for ln in bs.splitlines() if "shape error" in ln).split()
+    assert shape[6:9] == ["2.000", "1.000", "0.500"], shape
+    assert "27 per-UAV figures, 27 got worse in most seeds" in bs
+    assert "27 per-UAV figures, 0 got worse in most seeds" in dob
+    assert " 0/0 " in dob  # every pair equal: ties, no sign test
+    # without --where the swept campaign has two rows per controller and seed: one line
+    r = _run(before, after)
+    assert r.returncode == 1
+    assert r.stderr.strip().endswith(
+        "has two rows for ('backstepping', 1); narrow it with --where"), r.stderr
+
+
+def _fails(*args) -> str:
+    r = _run(*args)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    return r.stderr.strip()
+
+
+def test_bad_input_is_one_line(tmp_path):
+    good = _campaign(tmp_path / "good", [_row("dob", 1, 1.0, 1.0, 1.0)])
+    missing = tmp_path / "missing"
+    assert _fails(good, missing) == f"pair_campaigns: no results.jsonl in {missing}"
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "results.jsonl").write_text(json.dumps(_row("dob", 1, 1.0, 1.0, 1.0)) + "\n{not json\n")
+    assert _fails(good, bad).startswith(
+        f"pair_campaigns: {bad / 'results.jsonl'} line 2 is not JSON")
+    assert _fails(good, good, "--where", "scale") == (
+        "pair_campaigns: --where wants AXIS=NUMBER, got 'scale'")
+    other = _campaign(tmp_path / "other", [_row("backstepping", 1, 1.0, 1.0, 1.0)])
+    assert _fails(good, other) == "pair_campaigns: no controller and seed in both campaigns"

@@ -5,7 +5,7 @@ setting cannot tell a systematic change from the spread of the gusts. Flown over
 before and after, each seed is a pair, and the question becomes: over the seeds, is a figure
 after the change larger than before more often than not, and by how much?
 
-    python3 benchmarks/pair_campaigns.py BEFORE_DIR AFTER_DIR [--where AXIS=VALUE ...]
+    python3 benchmarks/pair_campaigns.py BEFORE_DIR AFTER_DIR [--where AXIS=VALUE ...] [--all]
 
 BEFORE_DIR and AFTER_DIR are `formation campaign` folders (their results.jsonl). Rows pair by
 controller and seed; `--where` keeps only the rows whose point has AXIS = VALUE (in either
@@ -14,7 +14,7 @@ the medians before and after of the mean IAE, the worst max fluctuation and the 
 after the transient, the paired ratio after / before (median [5 %, 95 %] over the seeds), how
 many seeds got worse, and the two-sided sign test's p for "worse as often as better"; then, of
 the 27 per-UAV figures (3 UAVs x 3 axes x IAE, max fluctuation, offset), how many got worse in
-most seeds, and the five whose median ratio rose most.
+most seeds, and the five whose median ratio rose most (`--all`: each of the 27).
 """
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def _pct(a: np.ndarray) -> str:
     return (f"{np.median(a):.3f} [{np.percentile(a, 5):.3f}, {np.percentile(a, 95):.3f}]")
 
 
-def compare(before: dict, after: dict) -> list[str]:
+def compare(before: dict, after: dict, every: bool = False) -> list[str]:
     out = []
     for ctl in sorted({c for c, _ in before} & {c for c, _ in after}):
         seeds = sorted(s for c, s in before if c == ctl and (c, s) in after)
@@ -92,9 +92,10 @@ def compare(before: dict, after: dict) -> list[str]:
             out.append(_line(name, fb, fa))
         ratios = {n: np.array([a[n] / b[n] for a, b in zip(fa, fb)]) for n in per_uav}
         most = [n for n in per_uav if (ratios[n] > 1).sum() > len(seeds) / 2]
+        shown = "each" if every else "the five whose median ratio rose most"
         out.append(f"  of the {len(per_uav)} per-UAV figures, {len(most)} got worse in most seeds; "
-                   "the five whose median ratio rose most:")
-        for name in sorted(per_uav, key=lambda n: -np.median(ratios[n]))[:5]:
+                   f"{shown}:")
+        for name in per_uav if every else sorted(per_uav, key=lambda n: -np.median(ratios[n]))[:5]:
             out.append(_line(name, fb, fa))
     return out
 
@@ -106,7 +107,7 @@ def _line(name: str, fb: list, fa: list) -> str:
     worse, ties = int((a > b).sum()), int((a == b).sum())
     p = sign_test_p(worse, len(a) - ties)
     return (f"  {name:38s} {np.median(b):9.3f} {np.median(a):9.3f}  {_pct(r):26s} "
-            f"{worse:2d}/{len(a) - ties:<2d} {p:6.3f}")
+            f"{worse:2d}/{len(a) - ties:<2d} {p:8.2g}")
 
 
 def _where(items: list[str]) -> dict:
@@ -127,9 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("before", type=Path)
     ap.add_argument("after", type=Path)
     ap.add_argument("--where", action="append", default=[], metavar="AXIS=VALUE")
+    ap.add_argument("--all", action="store_true", help="print every per-UAV figure")
     args = ap.parse_args(argv)
     where = _where(args.where)
-    lines = compare(_rows(args.before, where), _rows(args.after, where))
+    lines = compare(_rows(args.before, where), _rows(args.after, where), args.all)
     if not lines:
         raise SystemExit("pair_campaigns: no controller and seed in both campaigns")
     print(f"before: {args.before}\nafter:  {args.after}" + "\n".join(lines))

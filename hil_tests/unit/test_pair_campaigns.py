@@ -57,12 +57,15 @@ def test_pairs_by_controller_and_seed_and_reports_the_ratios(tmp_path):
     # median before 10, after 11, ratio median 1.1, its 5 % point 0.9 + 0.2 * (1.1 - 0.9) (numpy's
     # linear interpolation over 5 values), 4 of 5 worse, p = 2 * (1 + 5) / 32
     assert line[3:8] == ["10.000", "11.000", "1.100", "[0.940,", "1.100]"], line
-    assert line[8:] == ["4/5", f"{12 / 32:.3f}"], line
+    assert line[8:] == ["4/5", f"{12 / 32:.2g}"], line
     shape = next(ln for ln in bs.splitlines() if "shape error" in ln).split()
     assert shape[6:9] == ["2.000", "1.000", "0.500"], shape
     assert "27 per-UAV figures, 27 got worse in most seeds" in bs
     assert "27 per-UAV figures, 0 got worse in most seeds" in dob
     assert " 0/0 " in dob  # every pair equal: ties, no sign test
+    r = _run(before, after, "--where", "disturbance.scale=1", "--all")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("UAV 3 z offset") == 2 and r.stdout.count(" UAV ") == 2 * 27, r.stdout
     # without --where the swept campaign has two rows per controller and seed: one line
     r = _run(before, after)
     assert r.returncode == 1

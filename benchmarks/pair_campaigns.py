@@ -19,12 +19,19 @@ most seeds, and the five whose median ratio rose most (`--all`: each of the 27).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from learn_summary import table_figures  # noqa: E402  (benchmarks/, this script's folder)
+
+from firmware_py.base.errors import UserError  # noqa: E402
+from tools.campaign.plan import RESULTS_NAME  # noqa: E402
+from tools.campaign.results import read_rows  # noqa: E402
 
 METRICS = ("iae", "max_fluctuation", "offset")
 
@@ -39,15 +46,15 @@ def sign_test_p(worse: int, n: int) -> float:
 
 
 def _rows(folder: Path, where: dict) -> dict:
-    path = folder / "results.jsonl"
+    path = folder / RESULTS_NAME
     if not path.is_file():
-        raise SystemExit(f"pair_campaigns: no results.jsonl in {folder}")
+        raise SystemExit(f"pair_campaigns: no {RESULTS_NAME} in {folder}")
+    try:
+        found = read_rows(path)
+    except UserError as e:
+        raise SystemExit(f"pair_campaigns: {e}") from None
     rows = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise SystemExit(f"pair_campaigns: {path} line {n} is not JSON ({e.msg})") from None
+    for r in found:
         if r.get("status") != "ok":
             continue
         point = r["point"]
@@ -65,10 +72,10 @@ def _figures(row: dict) -> dict:
     """Every per-UAV figure by name, and the three fleet figures."""
     m = row["metrics"]
     fig = {f"UAV {u} {ax} {k}": m[u][ax][k] for u in sorted(m) for ax in "xyz" for k in METRICS}
-    iae = [m[u][ax]["iae"] for u in m for ax in "xyz"]
-    fig["mean IAE (m·s)"] = sum(iae) / len(iae)
-    fig["worst max fluctuation (m)"] = max(m[u][ax]["max_fluctuation"] for u in m for ax in "xyz")
-    fig["shape error after the transient (m)"] = (row.get("shape") or {}).get("max_m", math.nan)
+    fleet = table_figures(m, row.get("shape"))
+    fig["mean IAE (m·s)"] = fleet["mean_iae"]
+    fig["worst max fluctuation (m)"] = fleet["worst_max"]
+    fig["shape error after the transient (m)"] = fleet["shape_max"]
     return fig
 
 

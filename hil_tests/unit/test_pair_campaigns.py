@@ -18,7 +18,7 @@ import pair_campaigns  # noqa: E402
 def _row(controller: str, seed: int, scale: float, k: float, shape_m: float) -> dict:
     """A results.jsonl row whose every figure is k times a base (IAE 10, max 1, offset 0.1)."""
     uav = {ax: {"iae": 10.0 * k, "max_fluctuation": 1.0 * k, "offset": 0.1 * k} for ax in "xyz"}
-    return {"controller": controller, "status": "ok",
+    return {"run_id": f"{controller}-{seed}-{scale}", "controller": controller, "status": "ok",
             "point": {"seed": seed, "disturbance.scale": scale},
             "metrics": {"1": uav, "2": uav, "3": uav}, "shape": {"max_m": shape_m}}
 
@@ -86,8 +86,8 @@ def test_bad_input_is_one_line(tmp_path):
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "results.jsonl").write_text(json.dumps(_row("dob", 1, 1.0, 1.0, 1.0)) + "\n{not json\n")
-    assert _fails(good, bad).startswith(
-        f"pair_campaigns: {bad / 'results.jsonl'} line 2 is not JSON")
+    assert _fails(good, bad) == (
+        f"pair_campaigns: {bad / 'results.jsonl'}: line 2 is not a run row; the file is corrupt")
     assert _fails(good, good, "--where", "scale") == (
         "pair_campaigns: --where wants AXIS=NUMBER, got 'scale'")
     other = _campaign(tmp_path / "other", [_row("backstepping", 1, 1.0, 1.0, 1.0)])

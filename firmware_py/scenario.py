@@ -151,6 +151,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "path_sync_damping_s": Field("float", 0.0, lo=0.0, hi=100.0,
                                      doc="damping time constant τ_d (s) of the consensus "
                                          "(0: none)"),
+        # 0: the target's path speed takes the correction c at once; > 0: through a first-order
+        # lag of τ_c, a model of the airspeed hold that carries ΔV to the vehicle
+        "path_sync_lag_s": Field("float", 0.0, lo=0.0, hi=100.0,
+                                 doc="lag τ_c (s) of the target's path-speed correction "
+                                     "(0: none)"),
     },
     "esn": {
         "reservoir": Field("int", 100, lo=1, hi=5000,

@@ -51,8 +51,9 @@ _F, F_FIXED = _layout([
     ("FM_FID_STAR", 3), ("FM_I", 6), ("FM_GS", 9), ("FM_PUB", 12), ("FM_RAMP_S", 1),
     ("FM_PP", 6),
     # path-parameter coordination (coordination.py): its gain k_θ and saturation fraction,
-    # the damping τ_d and the damping's state (4 floats: coordination.py, path_sync_s)
-    ("SYNC_GAIN", 1), ("SYNC_FRAC", 1), ("SYNC_DAMP_S", 1), ("SYNC_STATE", 4),
+    # the damping τ_d, the target's lag τ_c and their state (5 floats: coordination.py,
+    # path_sync_s)
+    ("SYNC_GAIN", 1), ("SYNC_FRAC", 1), ("SYNC_DAMP_S", 1), ("SYNC_LAG_S", 1), ("SYNC_STATE", 5),
 ])
 BS_K1 = _F["BS_K1"]
 BS_K2 = _F["BS_K2"]
@@ -87,6 +88,7 @@ FM_PP = _F["FM_PP"]
 SYNC_GAIN = _F["SYNC_GAIN"]
 SYNC_FRAC = _F["SYNC_FRAC"]
 SYNC_DAMP_S = _F["SYNC_DAMP_S"]
+SYNC_LAG_S = _F["SYNC_LAG_S"]
 SYNC_STATE = _F["SYNC_STATE"]
 
 # ---------------------------------------------------------------- I (int64)

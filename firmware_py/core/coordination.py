@@ -42,6 +42,14 @@ graph gives no derivative kick. State, 4 floats (the block's SYNC_STATE): the la
 filtered Ḋ, the last neighbour signature (count + weight sum + 10⁶ · index-weighted sum), and
 1.0 when the last D is valid for a difference.
 
+Lag (`path_sync_lag_s` τ_c > 0; 0, the default, is the term above exactly). The vehicle takes
+ΔV_i through its airspeed hold, seconds late, while θ̇_i takes c_i at once: for those seconds the
+target runs ahead of (or behind) the vehicle, and e_i carries the difference until the law's µ
+pulls the target back. With τ_c the target's correction is the commanded one through a
+first-order lag, dc_t/dt = (c_i − c_t)/τ_c, so that target and vehicle change speed together as
+far as a first-order model of the hold says (benchmarks/airspeed_step.py identifies it on the
+airframe); ΔV_i is still |p0'| · c_i, the command. State, 1 float (SYNC_STATE[4]): c_t.
+
 Pure: no clock, no I/O; `update` writes into `out`. `path_sync_s` is the compiled kernel (the
 one source of the term), which `formation_step` calls with the controller's blocks.
 """
@@ -89,7 +97,8 @@ class PathSync:
         self.frac = float(controller_section.path_sync_max_frac)
         self.theta_dot_max = float(limits_section.theta_dot_max_rad_s)
         self.damping_s = float(controller_section.path_sync_damping_s)
-        self.state = np.zeros(4)  # the damping's (module docstring)
+        self.lag_s = float(controller_section.path_sync_lag_s)
+        self.state = np.zeros(5)  # the damping's and the lag's (module docstring)
         self.n = int(n)
         self.index = int(index)
         self.rejected = 0  # neighbours dropped for a non-finite θ_j (counted, per tick)
@@ -99,8 +108,8 @@ class PathSync:
                dt_s: float = 0.0) -> int:
         """c_i and ΔV_i from the own θ_i, ϕ_i, |p0'(θ_i)| and the neighbours' θ_j with weights
         a_row[j] (0: not a neighbour this tick), `dt_s` after the last call (the damping's
-        difference; 0: none). Returns 1 if a neighbour's θ_j was rejected (non-finite; it is
-        left out), else 0. Mode none, or no neighbour: c = ΔV = 0.
+        difference and the lag's step; 0: none). Returns 1 if a neighbour's θ_j was rejected
+        (non-finite; it is left out), else 0. Mode none, or no neighbour: c = ΔV = 0.
         The checked entry over `path_sync_s`, the kernel the compiled step calls."""
         out.theta_dot_corr_rad_s = 0.0
         out.airspeed_corr_m_s = 0.0
@@ -112,7 +121,7 @@ class PathSync:
             float(theta), float(phi), float(path_speed_m_per_rad),
             np.asarray(nbr_theta, dtype=np.float64), np.asarray(a_row, dtype=np.float64),
             self.n, self.index, self.gain, self.frac, self.theta_dot_max, self.damping_s,
-            float(dt_s), self.state)
+            self.lag_s, float(dt_s), self.state)
         self.rejected += rejected
         out.theta_dot_corr_rad_s = c
         out.airspeed_corr_m_s = dv
@@ -123,10 +132,39 @@ class PathSync:
 
 @njit(cache=True)
 def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, theta_dot_max,
-                damping_s, dt, state):
-    """The coordination term (module docstring): returns (c_i, ΔV_i, mean disagreement,
-    neighbours used, neighbours rejected for a non-finite θ_j or weight). `state` (float64[4])
-    is the damping's, read and written only when damping_s > 0."""
+                damping_s, lag_s, dt, state):
+    """The coordination term (module docstring): returns (the target's c_i, ΔV_i, mean
+    disagreement, neighbours used, neighbours rejected for a non-finite θ_j or weight).
+    `state` (float64[5]): [0:4] the damping's, read and written only when damping_s > 0; [4]
+    the target's lagged correction, read and written only when lag_s > 0."""
+    c, dv, disagreement, used, rejected = _sync_command(
+        theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, theta_dot_max, damping_s,
+        dt, state)
+    if lag_s <= 0.0:
+        return c, dv, disagreement, used, rejected
+    # The target's correction follows the commanded one through the airspeed hold's lag (module
+    # docstring, "Lag"): dc_t/dt = (c − c_t)/τ_c, exact for c held over the tick; dt = 0 (a
+    # rejoin, the first tick) holds it. Kept inside the θ̇ band of this tick's ϕ.
+    ct = state[4]
+    if dt > 0.0:
+        ct += (1.0 - math.exp(-dt / lag_s)) * (c - ct)
+    hi = theta_dot_max - phi
+    lo = -theta_dot_max - phi
+    if ct > hi:
+        ct = max(0.0, hi)
+    elif ct < lo:
+        ct = min(0.0, lo)
+    if not math.isfinite(ct):
+        ct = 0.0
+    state[4] = ct
+    return ct, dv, disagreement, used, rejected
+
+
+@njit(cache=True)
+def _sync_command(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, theta_dot_max,
+                  damping_s, dt, state):
+    """The commanded correction c_i and its ΔV_i (the term of the module docstring), with the
+    mean disagreement and the neighbours used and rejected."""
     rejected = 0
     s = 0.0
     deg = 0.0
@@ -170,6 +208,6 @@ def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, the
         c = max(0.0, hi)
     elif c < lo:
         c = min(0.0, lo)
-    dv = path_speed * c if math.isfinite(path_speed) else 0.0
+    dv = path_speed * c if (c != 0.0 and math.isfinite(path_speed)) else 0.0
     return c, dv, disagreement, used, rejected
-guard_cache(__file__, path_sync_s)
+guard_cache(__file__, path_sync_s, _sync_command)

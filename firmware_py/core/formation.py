@@ -389,8 +389,9 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
         speed = math.sqrt(p[3] * p[3] + p[4] * p[4] + p[5] * p[5])
         c_sync, dv_sync, _, _, rej = path_sync_s(th, ph, speed, nbr_theta, a, n, me,
                                                  F[B.SYNC_GAIN], F[B.SYNC_FRAC],
-                                                 F[B.TH_THETA_DOT_MAX], F[B.SYNC_DAMP_S], dt,
-                                                 F[B.SYNC_STATE:B.SYNC_STATE + 4])
+                                                 F[B.TH_THETA_DOT_MAX], F[B.SYNC_DAMP_S],
+                                                 F[B.SYNC_LAG_S], dt,
+                                                 F[B.SYNC_STATE:B.SYNC_STATE + 5])
         if rej > 0:
             I[I_SYNC_REJ] += rej
             I[I_REJ_INPUTS] += 1
@@ -499,7 +500,7 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
     O[O_THETA] = th
     O[O_THETA_DOT] = ph
     O[O_THETA_SYNC] = c_sync
-    O[O_AIRSPEED_CORR] = dv_sync if c_sync != 0.0 else 0.0
+    O[O_AIRSPEED_CORR] = dv_sync  # 0.0 exactly when the commanded c is 0 (path_sync_s)
     for k in range(3):
         O[O_E + k] = e[k]
         O[O_FT + k] = ft[k]
@@ -591,6 +592,7 @@ class FormationController:
         F[B.SYNC_GAIN] = self.sync.gain
         F[B.SYNC_FRAC] = self.sync.frac
         F[B.SYNC_DAMP_S] = self.sync.damping_s
+        F[B.SYNC_LAG_S] = self.sync.lag_s
         self._no_theta = np.zeros(n)  # the neighbour-θ argument of a tick given none
         F[FM_THETA_SCALE] = self.theta_scale
         F[FM_FILTER_W] = self.filter_w
@@ -644,7 +646,7 @@ class FormationController:
         F, IB = self.F, self.IB
         self.pub.fill(0.0); self.fid_star.fill(0.0); self.ff_filt.fill(0.0)
         F[FM_FF_PREV:FM_FF_PREV + 3] = 0.0
-        F[B.SYNC_STATE:B.SYNC_STATE + 4] = 0.0
+        F[B.SYNC_STATE:B.SYNC_STATE + 5] = 0.0
         IB[I_FF_STARTED] = 0
         IB[I_HAS_LAST] = 0
         IB[I_LAST_T] = 0

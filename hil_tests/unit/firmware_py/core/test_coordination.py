@@ -250,3 +250,112 @@ def test_damping_schema_range():
         paper_b(overrides={"controller.path_sync_damping_s": -1.0})
     with pytest.raises(ScenarioError, match="path_sync_damping_s"):
         paper_b(overrides={"controller.path_sync_damping_s": float("nan")})
+
+
+# --------------------------------------------------------------------------- the target's lag (τ_c)
+def _lagged(lag_s, gain=0.05, frac=0.5):
+    sc = paper_b(overrides={"controller.path_sync": "consensus",
+                            "controller.path_sync_gain_1_s": gain,
+                            "controller.path_sync_max_frac": frac,
+                            "controller.path_sync_lag_s": lag_s,
+                            "limits.theta_dot_max_rad_s": 1.0})
+    return PathSync(sc.controller, sc.limits, 3, 0)
+
+
+def _held_step(s, ticks, dt=0.002, a_row=A_ROW):
+    """θ_i held 0.01 rad ahead of both neighbours from the first tick: (c_t, ΔV) per tick."""
+    out, cs, dvs = SyncOutput(), [], []
+    th = np.array([0.0, 0.1, 0.1])
+    for _ in range(ticks):
+        s.update(0.11, 0.01, 3000.0, th, a_row, out, dt_s=dt)
+        cs.append(out.theta_dot_corr_rad_s)
+        dvs.append(out.airspeed_corr_m_s)
+    return np.array(cs), np.array(dvs)
+
+
+def test_no_lag_is_the_term_exactly():
+    """τ_c = 0 (the schema default): the same c and ΔV as before, bit for bit; the lag's state
+    is never touched."""
+    plain, zero = _sync(gain=0.05, frac=0.5, theta_dot_max=1.0), _lagged(0.0)
+    a, b = _held_step(plain, 300), _held_step(zero, 300)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert zero.state[4] == 0.0
+    assert np.array_equal(b[1], 3000.0 * b[0])  # without a lag ΔV = |p0'| c
+
+
+def test_lag_moves_the_target_through_a_first_order_lag_and_commands_the_vehicle_at_once():
+    """A held disagreement commands c at once: ΔV = |p0'| c from the first tick, while the
+    target's correction follows c (1 − e^(−t/τ_c)), 63 % at τ_c, exactly for a held command."""
+    tau, dt = 1.0, 0.002
+    c_cmd, dv_cmd = _held_step(_sync(gain=0.05, frac=0.5, theta_dot_max=1.0), 2000, dt)
+    c_t, dv = _held_step(_lagged(tau), 2000, dt)
+    assert np.array_equal(dv, dv_cmd)  # the vehicle's command is not lagged
+    c = c_cmd[0]
+    assert c < 0.0 and np.all(c_cmd == c)  # ahead of both: slow down, the same c every tick
+    t = dt * np.arange(1, 2001)
+    np.testing.assert_allclose(c_t, c * (1.0 - np.exp(-t / tau)), rtol=1e-9)
+    assert c_t[499] == pytest.approx(c * (1.0 - math.exp(-1.0)), rel=1e-9)  # t = τ_c
+
+
+def test_lag_holds_at_dt_zero_and_decays_with_no_neighbour():
+    """dt = 0 (a rejoin's first step) does not move c_t; a vehicle left alone commands c = 0,
+    and its target's correction decays to it through the same lag, not at once."""
+    s, out = _lagged(1.0), SyncOutput()
+    c_t, _ = _held_step(s, 500)
+    held = c_t[-1]
+    s.update(0.11, 0.01, 3000.0, np.array([0.0, 0.1, 0.1]), A_ROW, out, dt_s=0.0)
+    assert out.theta_dot_corr_rad_s == held
+    for _ in range(500):  # 1 s alone
+        s.update(0.11, 0.01, 3000.0, np.array([0.0, 0.1, 0.1]), np.zeros(3), out, dt_s=0.002)
+    assert out.airspeed_corr_m_s == 0.0 and out.neighbours == 0
+    assert out.theta_dot_corr_rad_s == pytest.approx(held * math.exp(-1.0), rel=1e-9)
+
+
+def test_lagged_target_stays_inside_theta_dot_max():
+    """The band |ϕ + c_t| ≤ theta_dot_max holds for the lagged correction too, with ϕ changing
+    under a correction that was built for the ϕ before."""
+    sc = paper_b(overrides={"controller.path_sync": "consensus",
+                            "controller.path_sync_max_frac": 0.5,
+                            "controller.path_sync_lag_s": 1.0,
+                            "limits.theta_dot_max_rad_s": 0.05})
+    s, out = PathSync(sc.controller, sc.limits, 3, 0), SyncOutput()
+    th = np.array([0.0, 5.0, 5.0])  # far behind: speed up, c > 0
+    for _ in range(2000):
+        s.update(0.0, 0.03, 3000.0, th, A_ROW, out, dt_s=0.002)
+    assert out.theta_dot_corr_rad_s > 0.0
+    s.update(0.0, 0.049, 3000.0, th, A_ROW, out, dt_s=0.002)  # ϕ near the limit now
+    assert 0.049 + out.theta_dot_corr_rad_s <= 0.05 + 1e-15
+
+
+def test_lag_schema_range():
+    with pytest.raises(ScenarioError, match="path_sync_lag_s"):
+        paper_b(overrides={"controller.path_sync_lag_s": -0.5})
+    with pytest.raises(ScenarioError, match="path_sync_lag_s"):
+        paper_b(overrides={"controller.path_sync_lag_s": float("inf")})
+
+
+def test_lag_reaches_the_compiled_step():
+    """Through FormationController: with τ_c the θ̇ correction the step applies starts at
+    (1 − e^(−dt/τ_c)) of the unlagged one on the first tick with a dt, while the airspeed
+    correction ΔV it hands the inner loop is the unlagged command."""
+    theta = np.array([0.0, 1.0, 1.0])  # both neighbours far ahead: the saturated catch-up
+    plain = paper_b(overrides={"controller.path_sync": "consensus"})
+    lagged = paper_b(overrides={"controller.path_sync": "consensus",
+                                "controller.path_sync_lag_s": 2.0})
+    outs = {}
+    for name, sc in (("plain", plain), ("lagged", lagged)):
+        c = FormationController(sc, 0, "backstepping")
+        own = own_state(sc, 0)
+        nbr, valid, adj = fixed_neighbours()
+        rows = []
+        for k in range(3):
+            out = ControlOutput()
+            own[1] += 0.06
+            assert c.update(k * 2000, own, nbr, valid, adj, out, nbr_theta=theta) == 0
+            rows.append((out.theta_sync_rad_s, out.airspeed_corr_m_s))
+        outs[name] = rows
+    (c0, dv0), (c1, dv1) = outs["plain"][1], outs["lagged"][1]
+    assert c0 > 0.0 and dv0 > 0.0
+    assert outs["lagged"][0][0] == 0.0  # the first tick has no dt: c_t is held at 0
+    assert c1 == pytest.approx(c0 * (1.0 - math.exp(-0.002 / 2.0)), rel=1e-6)
+    assert dv1 == pytest.approx(dv0, rel=1e-6)

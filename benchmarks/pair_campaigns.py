@@ -15,6 +15,12 @@ after the transient, the paired ratio after / before (median [5 %, 95 %] over th
 many seeds got worse, and the two-sided sign test's p for "worse as often as better"; then, of
 the 27 per-UAV figures (3 UAVs x 3 axes x IAE, max fluctuation, offset), how many got worse in
 most seeds, and the five whose median ratio rose most (`--all`: each of the 27).
+
+`--split S` adds two fleet figures: the mean IAE over t < S and over t ≥ S (the mean of the nine
+per-UAV and per-axis IAEs, as the mean IAE is, each summed over the same ticks Table III sums),
+so that a change of the transient can be told from a change of the steady flight. They are
+computed from each run's folder (RUN_DIR/runs/, which `formation campaign` keeps), through the
+same ground-truth tracking error as Table III.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ from learn_summary import table_figures  # noqa: E402  (benchmarks/, this script
 from firmware_py.base.errors import UserError  # noqa: E402
 from tools.campaign.plan import RESULTS_NAME  # noqa: E402
 from tools.campaign.results import read_rows  # noqa: E402
+from tools.flight.fly import load_record, tracking_error  # noqa: E402
 
 METRICS = ("iae", "max_fluctuation", "offset")
 
@@ -43,6 +50,34 @@ def sign_test_p(worse: int, n: int) -> float:
     k = min(worse, n - worse)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
     return min(1.0, 2 * tail)
+
+
+def iae_split(run_dir: Path, split_s: float) -> tuple[float, float]:
+    """The fleet's mean IAE (m·s) over t < split_s and over t ≥ split_s of one run folder, over
+    the ticks where every vehicle's error is known (as Table III's)."""
+    try:
+        rec = load_record(run_dir)
+    except (OSError, ValueError, UserError) as e:
+        raise SystemExit(f"pair_campaigns: {run_dir}: {e}") from None
+    e = np.abs(tracking_error(rec))
+    known = np.isfinite(e).all(axis=(1, 2))
+    if not known.any():
+        raise SystemExit(f"pair_campaigns: {run_dir}: no tick with every vehicle's error known")
+    dt_s = rec.scenario.scenario.tick_us * 1e-6
+    early = known & (rec.t_s < split_s)
+    late = known & ~(rec.t_s < split_s)
+    per_figure = e.shape[1] * e.shape[2]
+    return (float(e[early].sum()) * dt_s / per_figure, float(e[late].sum()) * dt_s / per_figure)
+
+
+def add_split(folder: Path, rows: dict, split_s: float) -> None:
+    """Each row's `iae_split` from its run folder under `folder`/runs (the campaign's naming)."""
+    for (ctl, _seed), r in rows.items():
+        run_dir = folder / "runs" / f"{int(r['index']):05d}-{ctl}-{r['run_id']}"
+        if not run_dir.is_dir():
+            raise SystemExit(f"pair_campaigns: --split needs the run folders; {run_dir} is "
+                             "missing")
+        r["_iae_split"] = (split_s, *iae_split(run_dir, split_s))
 
 
 def _rows(folder: Path, where: dict) -> dict:
@@ -76,6 +111,10 @@ def _figures(row: dict) -> dict:
     fig["mean IAE (m·s)"] = fleet["mean_iae"]
     fig["worst max fluctuation (m)"] = fleet["worst_max"]
     fig["shape error after the transient (m)"] = fleet["shape_max"]
+    if "_iae_split" in row:
+        split_s, early, late = row["_iae_split"]
+        fig[f"mean IAE over t < {split_s:g} s (m·s)"] = early
+        fig[f"mean IAE over t ≥ {split_s:g} s (m·s)"] = late
     return fig
 
 
@@ -136,9 +175,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("after", type=Path)
     ap.add_argument("--where", action="append", default=[], metavar="AXIS=VALUE")
     ap.add_argument("--all", action="store_true", help="print every per-UAV figure")
+    ap.add_argument("--split", type=float, metavar="S",
+                    help="also the mean IAE before and from S seconds (from the run folders)")
     args = ap.parse_args(argv)
+    if args.split is not None and not (math.isfinite(args.split) and args.split > 0.0):
+        raise SystemExit(f"pair_campaigns: --split wants seconds > 0, got {args.split:g}")
     where = _where(args.where)
-    lines = compare(_rows(args.before, where), _rows(args.after, where), args.all)
+    before, after = _rows(args.before, where), _rows(args.after, where)
+    if args.split is not None:
+        paired = before.keys() & after.keys()
+        before = {k: r for k, r in before.items() if k in paired}
+        after = {k: r for k, r in after.items() if k in paired}
+        add_split(args.before, before, args.split)
+        add_split(args.after, after, args.split)
+    lines = compare(before, after, args.all)
     if not lines:
         raise SystemExit("pair_campaigns: no controller and seed in both campaigns")
     print(f"before: {args.before}\nafter:  {args.after}" + "\n".join(lines))

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
@@ -92,3 +93,32 @@ def test_bad_input_is_one_line(tmp_path):
         "pair_campaigns: --where wants AXIS=NUMBER, got 'scale'")
     other = _campaign(tmp_path / "other", [_row("backstepping", 1, 1.0, 1.0, 1.0)])
     assert _fails(good, other) == "pair_campaigns: no controller and seed in both campaigns"
+
+
+def test_split_sums_the_error_before_and_from_the_split(monkeypatch):
+    """--split: the fleet's mean IAE over t < S and t ≥ S, over the ticks where every error is
+    known, from the run folder's ground-truth error (here a synthetic one: |e| = 1 m on every
+    UAV and axis before 1 s, 3 m from it; one tick with a NaN is left out of both sums)."""
+    class _Rec:
+        t_s = np.arange(0.0, 2.0, 0.5)  # 0, 0.5 | 1.0, 1.5
+        scenario = type("S", (), {"scenario": type("T", (), {"tick_us": 500_000})()})()
+
+    e = np.ones((4, 3, 3))
+    e[2:] = -3.0
+    e[3, 1, 2] = np.nan  # not every error known at t = 1.5: that tick counts in neither sum
+    monkeypatch.setattr(pair_campaigns, "load_record", lambda folder: _Rec())
+    monkeypatch.setattr(pair_campaigns, "tracking_error", lambda rec: e)
+    early, late = pair_campaigns.iae_split(Path("unused"), 1.0)
+    assert early == pytest.approx(2 * 1.0 * 0.5)  # two ticks of 1 m, 0.5 s each, per figure
+    assert late == pytest.approx(1 * 3.0 * 0.5)
+
+
+def test_split_needs_the_run_folders_and_positive_seconds(tmp_path):
+    row = {**_row("dob", 1, 1.0, 1.0, 1.0), "index": 4}
+    good = _campaign(tmp_path / "good", [row])
+    assert _fails(good, good, "--split", "0") == "pair_campaigns: --split wants seconds > 0, got 0"
+    assert _fails(good, good, "--split", "nan") == (
+        "pair_campaigns: --split wants seconds > 0, got nan")
+    want = good / "runs" / "00004-dob-dob-1-1.0"
+    assert _fails(good, good, "--split", "30") == (
+        f"pair_campaigns: --split needs the run folders; {want} is missing")

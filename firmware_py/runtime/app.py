@@ -57,10 +57,16 @@ class Host:
         self.sel = selectors.DefaultSelector()
         self.phase = PhaseKeeper()  # real time: the schedule's phase against the states
         self.cpu_s = 0.0  # CPU time of `run`'s loops (set when it returns)
-        for loop in loops:
+        # Each fd's data: the index of the loop whose simulator port it is, else -1, so that
+        # the lockstep pass knows which simulator ports hold a datagram (poll_lockstep). A
+        # simulator port without an fd (a test's fake) counts as readable on every pass.
+        self._sim_watched = [False] * len(loops)
+        for k, loop in enumerate(loops):
             for port in loop.ports:
+                is_sim = port is loop.sim_port
                 for fd in port.fds():
-                    self.sel.register(fd, selectors.EVENT_READ, loop)
+                    self.sel.register(fd, selectors.EVENT_READ, k if is_sim else -1)
+                    self._sim_watched[k] = self._sim_watched[k] or is_sim
 
     def prepare(self) -> None:
         """What start-up must finish before the first scheduled tick, so that none of it lands
@@ -122,13 +128,18 @@ class Host:
             l.start()
         frozen = False
         gc = loops[0].gc
+        unwatched = [not w for w in self._sim_watched]
+        sim_readable = list(unwatched)
         while not self.stop:
-            self.sel.select(max(0.0, (min(due) - clock.now_ns()) * 1e-9))
+            for key, _ in self.sel.select(max(0.0, (min(due) - clock.now_ns()) * 1e-9)):
+                if key.data >= 0:
+                    sim_readable[key.data] = True
             now = clock.now_ns()
             for k, l in enumerate(loops):
                 # the receive path is the tick's: its rx stage and its time start here
                 polled_ns = clock.now_ns()
-                l.poll()
+                l.poll_lockstep(sim_readable[k])
+                sim_readable[k] = unwatched[k]
                 step = l.lockstep_step(timer_due=now >= due[k], polled_ns=polled_ns)
                 if step == STEP_TICK or step == STEP_REANSWER:  # a re-answer: no law step
                     due[k] = clock.now_ns() + min(quiet_ns, l.failsafe.timeout_us * 1000)

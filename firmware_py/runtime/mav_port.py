@@ -18,6 +18,7 @@ import math
 
 from firmware_py.runtime.gcs_protocol import GCS_REQUEST_TYPES
 from mavlink_bridge.gcs_messages import send_development, send_protocol_version
+from mavlink_bridge.transport import MAX_READS_PER_POLL
 
 UINT16_MAX = 65535
 
@@ -42,9 +43,10 @@ class MavPort:
         return self.link.fds()
 
     # ----------------------------------------------------------------------------- inputs
-    def poll(self, loop) -> None:
+    def poll(self, loop, max_datagrams: int = MAX_READS_PER_POLL) -> None:
+        """Hand every message waiting (UDP: at most `max_datagrams` datagrams) to `loop`."""
         self._loop = loop
-        self.link.poll(self._handler)
+        self.link.poll(self._handler, max_datagrams)
 
     def _handle(self, msg, obj) -> None:
         loop = self._loop

@@ -363,6 +363,19 @@ class VehicleLoop:
         for p in self.ports:
             p.poll(self)
 
+    def poll_lockstep(self, sim_readable: bool) -> None:
+        """The lockstep host's poll, before `lockstep_step`: the simulator's port is read only
+        when the host's selector found it readable, and then one datagram (the simulator sends
+        one per vehicle and tick and waits for its answer; a second one waiting keeps the
+        level-triggered selector ready, so the next pass reads it). That saves the read that
+        would only find the socket empty. Every other port is drained, as `poll` does."""
+        sp = self.sim_port
+        for p in self.ports:
+            if p is not sp:
+                p.poll(self)
+            elif sim_readable:
+                p.poll(self, 1)
+
     def tick(self, time_usec: int | None = None, timer: bool = False,
              polled_ns: int | None = None) -> None:
         """One tick. `time_usec`: the tick's time (lockstep: the state's); None in real time,
@@ -371,7 +384,8 @@ class VehicleLoop:
         failsafe command when in failsafe; the law does not step on a state it already used.
         `polled_ns`: the clock's reading before the driver polled this tick's inputs itself (the
         lockstep host polls, then ticks), so that the rx stage and the tick count that receive
-        path as they do when the tick polls (real time); None: the tick's own start.
+        path as they do when the tick polls (real time); the tick then does not poll again.
+        None: the tick's own start, and the tick polls.
 
         The stages run in this order, each timed into its PerfCounter: rx, law, inner, tx, gcs."""
         clock = self.clock
@@ -379,7 +393,7 @@ class VehicleLoop:
         # each stage's time is recorded from the clock readings the tick takes anyway
         # (PerfCounter.record(t_end - t_begin): what begin/end would compute, two calls fewer)
         t0 = clock.now_ns() if polled_ns is None else polled_ns
-        new_state = self._rx_stage(t0 // 1000)
+        new_state = self._rx_stage(t0 // 1000, poll=polled_ns is None)
         if new_state and timer:
             # A state that arrived between the host's poll and this timer tick's own poll: answer
             # it now (a timer tick would consume it unanswered, and the lockstep would stall into
@@ -428,10 +442,12 @@ class VehicleLoop:
             self.count.compute_misses += 1
         self.ticks += 1
 
-    def _rx_stage(self, now_us: int) -> bool:
-        """Drain the ports, take the newest state, run the failsafe's clock, apply queued
-        parameter sets. True when a state (good or rejected) came for this tick."""
-        self.poll()
+    def _rx_stage(self, now_us: int, poll: bool = True) -> bool:
+        """Drain the ports (unless the driver just did: `poll` False), take the newest state, run
+        the failsafe's clock, apply queued parameter sets. True when a state (good or rejected)
+        came for this tick."""
+        if poll:
+            self.poll()
         intake = self.intake
         new_state = intake.take()
         if new_state:

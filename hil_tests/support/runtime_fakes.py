@@ -155,7 +155,7 @@ class FakePort:
     def push(self, kind: str, *args) -> None:
         self.inbox.append((kind, args))
 
-    def poll(self, loop) -> None:
+    def poll(self, loop, max_datagrams=None) -> None:
         items, self.inbox = self.inbox, []
         for kind, args in items:
             if kind == "state":

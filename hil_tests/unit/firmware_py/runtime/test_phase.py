@@ -16,7 +16,7 @@ class TimedSim(FakePort):
         self.clock = clock
         self.timed: list = []  # (arrival_ns, state), in arrival order
 
-    def poll(self, loop) -> None:
+    def poll(self, loop, max_datagrams=None) -> None:
         now = self.clock.t_ns
         while self.timed and self.timed[0][0] <= now:
             self.push_state(self.timed.pop(0)[1])

@@ -22,7 +22,7 @@ from mavlink_bridge.link import Link
 class NullPort:
     """Accepts everything, records nothing (so the allocation check sees only the loop)."""
 
-    def poll(self, loop):
+    def poll(self, loop, max_datagrams=None):
         pass
 
     def __getattr__(self, name):

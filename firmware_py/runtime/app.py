@@ -57,13 +57,16 @@ class Host:
         self.sel = selectors.DefaultSelector()
         self.phase = PhaseKeeper()  # real time: the schedule's phase against the states
         self.cpu_s = 0.0  # CPU time of `run`'s loops (set when it returns)
-        # Each fd's data: the index of the loop whose simulator port it is, else -1, so that
-        # the lockstep pass knows which simulator ports hold a datagram (poll_lockstep). A
-        # simulator port without an fd (a test's fake) counts as readable on every pass.
+        # Each fd's data: the index of the loop whose UDP simulator port it is, else -1, so
+        # that the lockstep pass knows which simulator ports hold a datagram (poll_lockstep).
+        # Any other simulator port counts as readable on every pass: a test's fake has no fd,
+        # and a stream's accepted connections come after this registration.
         self._sim_watched = [False] * len(loops)
         for k, loop in enumerate(loops):
             for port in loop.ports:
-                is_sim = port is loop.sim_port
+                is_sim = (port is loop.sim_port
+                          and getattr(port, "link", None) is not None
+                          and port.link.kind in ("udpin", "udpout"))
                 for fd in port.fds():
                     self.sel.register(fd, selectors.EVENT_READ, k if is_sim else -1)
                     self._sim_watched[k] = self._sim_watched[k] or is_sim

@@ -177,12 +177,14 @@ def test_the_lockstep_poll_reads_the_simulators_socket_once_and_only_when_readab
 
 
 def test_the_host_watches_the_simulator_port_by_its_loop():
-    """The host's selector knows each simulator port's fd by its loop's index (the GCS ports'
-    as -1); a fake port without an fd is read on every pass."""
+    """The host's selector knows each UDP simulator port's fd by its loop's index (the GCS
+    ports' as -1); a fake port without an fd, and a stream simulator port (whose connections
+    come after the selector's registration), are read on every pass."""
     sims = [open_link("udpin:127.0.0.1:0", sysid=250, compid=51) for _ in range(2)]
     links = [open_link(f"udpout:127.0.0.1:{s.local_port}", sysid=k + 1, compid=1)
              for k, s in enumerate(sims)]
     gcs = open_link("udpin:127.0.0.1:0", sysid=1, compid=1)
+    stream = open_link("tcpin:127.0.0.1:0", sysid=2, compid=1)
     try:
         clock = FakeClock()
         loops = [VehicleLoop(scenario(), k + 1, clock, sim_port=MavPort(l, k + 1, "sim"),
@@ -193,10 +195,14 @@ def test_the_host_watches_the_simulator_port_by_its_loop():
         fake = VehicleLoop(scenario(), 3, clock, sim_port=FakePort(), pacing="lockstep",
                            gc_mode="never", controller=StandInLaw(clock),
                            controller_out=StandInOutput(), log=lambda text: None)
-        host = Host(loops + [fake], clock, "lockstep")
+        tcp = VehicleLoop(scenario(), 2, clock, sim_port=MavPort(stream, 2, "sim"),
+                          pacing="lockstep", gc_mode="never", controller=StandInLaw(clock),
+                          controller_out=StandInOutput(), log=lambda text: None)
+        host = Host(loops + [fake, tcp], clock, "lockstep")
         data = {key.fd: key.data for key in host.sel.get_map().values()}
-        assert data == {links[0].fds()[0]: 0, links[1].fds()[0]: 1, gcs.fds()[0]: -1}
-        assert host._sim_watched == [True, True, False]
+        assert data == {links[0].fds()[0]: 0, links[1].fds()[0]: 1, gcs.fds()[0]: -1,
+                        stream.fds()[0]: -1}
+        assert host._sim_watched == [True, True, False, False]
     finally:
-        for l in [*links, *sims, gcs]:
+        for l in [*links, *sims, gcs, stream]:
             l.close()

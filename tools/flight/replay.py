@@ -51,6 +51,7 @@ from firmware_py.runtime.vehicle import STEP_REANSWER, VehicleLoop
 from firmware_py.scenario import load_scenario, parse_override
 from mavlink_bridge import codec, dialect, open_link, read_tlog
 from mavlink_bridge.link import actuator_wire
+from mavlink_bridge.transport import MAX_READS_PER_POLL
 from tools.analysis.metrics import AXES, TrackingMetrics
 from tools.flight.scenario_toml import rebuild
 
@@ -247,9 +248,14 @@ class ReplayLink:
     def fds(self):
         return []
 
-    def poll(self, handler) -> int:
+    def poll(self, handler, max_datagrams: int = MAX_READS_PER_POLL) -> int:
+        """As `Link.poll`: the pending logged messages, each fed as the datagram it came in, at
+        most `max_datagrams` of them (the rest wait for the next poll)."""
         n = 0
-        frames, self.pending = self.pending, []
+        if len(self.pending) <= max_datagrams:
+            frames, self.pending = self.pending, []
+        else:
+            frames, self.pending = self.pending[:max_datagrams], self.pending[max_datagrams:]
         for f in frames:
             n += self.parser.feed_message(f, handler)
         return n

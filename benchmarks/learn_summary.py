@@ -31,7 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from firmware_py.base.errors import UserError  # noqa: E402
 from mavlink_bridge import read_tlog  # noqa: E402
+from tools.campaign.plan import RESULTS_NAME  # noqa: E402
+from tools.campaign.results import read_rows  # noqa: E402
 
 _DFA, _HIL_ACT = 350, 93
 # indices in FastMessage.unpacked(), the payload's fields in wire order:
@@ -89,6 +92,10 @@ def _limits(folder: Path) -> tuple[float, float, float]:
 
 
 def _runs(paths: list[str], uav: int) -> None:
+    for r in paths:
+        if not ((Path(r) / "metrics.json").is_file() and (Path(r) / "scenario.json").is_file()):
+            raise SystemExit(f"learn_summary: {r} is not a run folder (no metrics.json and "
+                             "scenario.json)")
     print("| run | kind | mean IAE (m·s) | worst max (m) | shape max (m) | ff share | φ_c on limit "
           "| γ_c on limit |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
@@ -110,8 +117,13 @@ def _spread(values: list[float], digits: int) -> str:
 
 
 def _campaign(folder: Path, uav: int) -> None:
-    rows = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines()
-            if line.strip()]
+    path = folder / RESULTS_NAME
+    if not path.is_file():
+        raise SystemExit(f"learn_summary: no {RESULTS_NAME} in {folder}")
+    try:
+        rows = read_rows(path)  # the project's reader: a cut last line dropped, corruption named
+    except UserError as e:
+        raise SystemExit(f"learn_summary: {e}") from None
     ok = [r for r in rows if r.get("status") == "ok" and r.get("metrics")]
     runs = folder / "runs"  # stack sitl only: a kinematic campaign keeps no run folders
     run_dirs = ({p.name.split("-")[-1]: p for p in runs.iterdir() if p.is_dir()}

@@ -92,6 +92,9 @@ def _rows(folder: Path, where: dict) -> dict:
     for r in found:
         if r.get("status") != "ok":
             continue
+        if not isinstance(r.get("metrics"), dict) or not isinstance(r.get("point"), dict):
+            raise SystemExit(f"pair_campaigns: {path}: run {r.get('run_id')!r} is ok but has no "
+                             "metrics or point (a hand-edited row?)")
         point = r["point"]
         if any(a in point and float(point[a]) != v for a, v in where.items()):
             continue

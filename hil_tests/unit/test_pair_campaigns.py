@@ -91,6 +91,12 @@ def test_bad_input_is_one_line(tmp_path):
         f"pair_campaigns: {bad / 'results.jsonl'}: line 2 is not a run row; the file is corrupt")
     assert _fails(good, good, "--where", "scale") == (
         "pair_campaigns: --where wants AXIS=NUMBER, got 'scale'")
+    bare = _row("dob", 1, 1.0, 1.0, 1.0)
+    del bare["metrics"]
+    nometrics = _campaign(tmp_path / "nometrics", [bare])
+    assert _fails(good, nometrics) == (
+        f"pair_campaigns: {nometrics / 'results.jsonl'}: run 'dob-1-1.0' is ok but has no "
+        "metrics or point (a hand-edited row?)")
     other = _campaign(tmp_path / "other", [_row("backstepping", 1, 1.0, 1.0, 1.0)])
     assert _fails(good, other) == "pair_campaigns: no controller and seed in both campaigns"
 

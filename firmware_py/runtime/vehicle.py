@@ -395,9 +395,10 @@ class VehicleLoop:
         t0 = clock.now_ns() if polled_ns is None else polled_ns
         new_state = self._rx_stage(t0 // 1000, poll=polled_ns is None)
         if new_state and timer:
-            # A state that arrived between the host's poll and this timer tick's own poll: answer
-            # it now (a timer tick would consume it unanswered, and the lockstep would stall into
-            # the failsafe 200 ms later).
+            # A state that arrived between the driver's poll and this timer tick's own poll (a
+            # driver that gives no polled_ns, the replay; the lockstep host's tick does not poll):
+            # answer it now (a timer tick would consume it unanswered, and the lockstep would
+            # stall into the failsafe 200 ms later).
             timer = False
             time_usec = self.intake.pending.time_usec
         t1 = clock.now_ns()

@@ -25,6 +25,14 @@ the fault and the return land on):
   restart back within 2 m 22.2 s after it is valid again (peak 24.5 m), re-arm 55.3 s (peak
   44.2 m): inside the same bounds, which are kept (the restart's figure moves by 12 s with the
   tick the fault lands on).
+* The restart's figure is bimodal, and the 40 s bound was inside its upper mode (2026-12-24,
+  a faster VM, idle): a CI run failed at 40.066 s, and in eight runs of this test alternating
+  the code before that day's changes (d97aebd) and after, the old code gave 19.1, 40.0 (failed),
+  20.3 and 20.8 s and the new 20.0, 22.2, 19.9 and 19.0 s (one more new run: 23.4 s). When the
+  catch-up's swing near t = 85 s peaks above 2 m (1.7 m in a passing run), "for good" comes a
+  swing later, at ~38–40 s. So 40 s was not a bound of the measured figures. It is now 55 s:
+  their maximum, 40.07 s, plus ~35 % (the margin the re-arm bound keeps, 75 s over 55.3 s). A
+  figure above 55 s would be a third swing, which no run has shown.
 """
 from __future__ import annotations
 
@@ -43,7 +51,7 @@ from hil_tests.support.stack import ManualFlight
 OUT_S, BACK_S, END_S = 40.0, 50.0, 150.0
 VICTIM = 2
 OTHERS = (1, 3)
-BACK_WITHIN_S = {"restart": 40.0, "rearm": 75.0}  # measured 25.6–37.8 s, 58.3–58.5 s
+BACK_WITHIN_S = {"restart": 55.0, "rearm": 75.0}  # measured 19.0–40.07 s, 55.3–58.5 s
 
 
 def _slot_error_m(sc, truth) -> tuple[np.ndarray, np.ndarray]:

@@ -422,7 +422,12 @@ def test_reexecution_run_folder_holds_the_logged_and_new_outputs(flown, tmp_path
     # the replay's speed: the states' span over the wall time, printed and in replay.json
     t_states = [t for t in logged_actuators(log, 1)[0]]
     assert doc["flown_s"] == pytest.approx((t_states[-1] - t_states[0]) / 1e6, abs=0.01)
-    assert doc["real_time_factor"] == pytest.approx(doc["flown_s"] / doc["wall_s"], rel=1e-2)
+    # both figures are rounded to 3 decimals (wall_s to 1 ms): on a fast machine this replay
+    # takes ~40 ms, where 0.5 ms of rounding is 1 % of the factor, so the check is the interval
+    # the rounding leaves, not a relative tolerance
+    w, f = doc["wall_s"], doc["flown_s"]
+    assert w > 0.0005
+    assert f / (w + 0.0005) - 0.0005 <= doc["real_time_factor"] <= f / (w - 0.0005) + 0.0005
     assert f"real-time factor {doc['real_time_factor']:.1f}×" in cp.stdout
     # and its CPU, which the machine's load does not change as it does the factor
     assert 0 < doc["cpu_s"] <= doc["wall_s"] * 1.05 + 0.01

@@ -148,12 +148,7 @@ def path_sync_s(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, the
     ct = state[4]
     if dt > 0.0:
         ct += (1.0 - math.exp(-dt / lag_s)) * (c - ct)
-    hi = theta_dot_max - phi
-    lo = -theta_dot_max - phi
-    if ct > hi:
-        ct = max(0.0, hi)
-    elif ct < lo:
-        ct = min(0.0, lo)
+    ct = _in_theta_dot_band(ct, phi, theta_dot_max)
     if not math.isfinite(ct):
         ct = 0.0
     state[4] = ct
@@ -200,14 +195,20 @@ def _sync_command(theta, phi, path_speed, nbr_theta, a_row, n, me, gain, frac, t
     cmax = frac * abs(phi)
     if cmax <= 0.0:
         return 0.0, 0.0, disagreement, used, rejected
-    c = -cmax * math.tanh(arg / cmax)
-    # keep the corrected path speed inside ±theta_dot_max
+    c = _in_theta_dot_band(-cmax * math.tanh(arg / cmax), phi, theta_dot_max)
+    dv = path_speed * c if (c != 0.0 and math.isfinite(path_speed)) else 0.0
+    return c, dv, disagreement, used, rejected
+
+
+@njit(cache=True)
+def _in_theta_dot_band(c, phi, theta_dot_max):
+    """c limited so that the corrected path speed ϕ + c stays inside ±theta_dot_max, and never
+    pushed past 0 by it (a ϕ already beyond the limit gets no correction that way)."""
     hi = theta_dot_max - phi
     lo = -theta_dot_max - phi
     if c > hi:
-        c = max(0.0, hi)
-    elif c < lo:
-        c = min(0.0, lo)
-    dv = path_speed * c if (c != 0.0 and math.isfinite(path_speed)) else 0.0
-    return c, dv, disagreement, used, rejected
-guard_cache(__file__, path_sync_s, _sync_command)
+        return max(0.0, hi)
+    if c < lo:
+        return min(0.0, lo)
+    return c
+guard_cache(__file__, path_sync_s, _sync_command, _in_theta_dot_band)

@@ -14,11 +14,15 @@ from firmware_py.scenario import ScenarioError, load_scenario
 from hil_tests.support.core_scenarios import fixed_neighbours, own_state, paper_b
 
 
-def _sync(path_sync="consensus", gain=0.05, frac=0.05, theta_dot_max=0.05, n=3, index=0):
+def _sync(path_sync="consensus", gain=0.05, frac=0.05, theta_dot_max=0.05, n=3, index=0,
+          **fields):
+    """A PathSync of paper-b with these settings; `fields`: more `controller.path_sync_*`
+    fields by their suffix (damping_s=…, lag_s=…)."""
     sc = paper_b(overrides={"controller.path_sync": path_sync,
                             "controller.path_sync_gain_1_s": gain,
                             "controller.path_sync_max_frac": frac,
-                            "limits.theta_dot_max_rad_s": theta_dot_max})
+                            "limits.theta_dot_max_rad_s": theta_dot_max,
+                            **{f"controller.path_sync_{k}": v for k, v in fields.items()}})
     return PathSync(sc.controller, sc.limits, n, index)
 
 
@@ -182,13 +186,8 @@ def test_closed_loop_passes_the_neighbours_theta_one_tick_old():
 
 
 # --------------------------------------------------------------------------- damping (τ_d)
-def _damped(damping_s, gain=0.05, frac=0.5):
-    sc = paper_b(overrides={"controller.path_sync": "consensus",
-                            "controller.path_sync_gain_1_s": gain,
-                            "controller.path_sync_max_frac": frac,
-                            "controller.path_sync_damping_s": damping_s,
-                            "limits.theta_dot_max_rad_s": 1.0})
-    return PathSync(sc.controller, sc.limits, 3, 0)
+def _damped(damping_s):
+    return _sync(frac=0.5, theta_dot_max=1.0, damping_s=damping_s)
 
 
 def _drift(s, rate_rad_s, ticks, dt=0.002, a_row=A_ROW):
@@ -253,13 +252,8 @@ def test_damping_schema_range():
 
 
 # --------------------------------------------------------------------------- the target's lag (τ_c)
-def _lagged(lag_s, gain=0.05, frac=0.5):
-    sc = paper_b(overrides={"controller.path_sync": "consensus",
-                            "controller.path_sync_gain_1_s": gain,
-                            "controller.path_sync_max_frac": frac,
-                            "controller.path_sync_lag_s": lag_s,
-                            "limits.theta_dot_max_rad_s": 1.0})
-    return PathSync(sc.controller, sc.limits, 3, 0)
+def _lagged(lag_s):
+    return _sync(frac=0.5, theta_dot_max=1.0, lag_s=lag_s)
 
 
 def _held_step(s, ticks, dt=0.002, a_row=A_ROW):
@@ -314,11 +308,7 @@ def test_lag_holds_at_dt_zero_and_decays_with_no_neighbour():
 def test_lagged_target_stays_inside_theta_dot_max():
     """The band |ϕ + c_t| ≤ theta_dot_max holds for the lagged correction too, with ϕ changing
     under a correction that was built for the ϕ before."""
-    sc = paper_b(overrides={"controller.path_sync": "consensus",
-                            "controller.path_sync_max_frac": 0.5,
-                            "controller.path_sync_lag_s": 1.0,
-                            "limits.theta_dot_max_rad_s": 0.05})
-    s, out = PathSync(sc.controller, sc.limits, 3, 0), SyncOutput()
+    s, out = _sync(frac=0.5, theta_dot_max=0.05, lag_s=1.0), SyncOutput()
     th = np.array([0.0, 5.0, 5.0])  # far behind: speed up, c > 0
     for _ in range(2000):
         s.update(0.0, 0.03, 3000.0, th, A_ROW, out, dt_s=0.002)

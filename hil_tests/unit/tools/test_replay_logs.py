@@ -383,13 +383,16 @@ def test_progress_callbacks_count_the_whole_log(flown) -> None:
     half_s = (frames[-1][0] - t0) * 1e-6 / 2
     n_half = sum(1 for ts, _, _ in frames if (ts - t0) * 1e-6 <= half_s)
     seen: list[tuple[int, int]] = []
+    # a progress period well inside half_s: on a fast VM this 1 s flight's log spans ~0.1 s of
+    # wall time, and a fixed 20 ms period could fall once or not at all inside its first half
+    every_s = min(0.02, half_s / 8)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
         rx.bind(("127.0.0.1", 0))
         res = playback(log, f"udpout:127.0.0.1:{rx.getsockname()[1]}", 1.0, max_s=half_s,
-                       progress=lambda d, t: seen.append((d, t)), progress_every_s=0.02)
+                       progress=lambda d, t: seen.append((d, t)), progress_every_s=every_s)
     assert res.sent == n_half < len(frames)
     assert seen[0] == (0, n_half) and seen[-1] == (n_half, n_half)
-    assert len(seen) > 2  # moved while it played (half_s of wall time, every 20 ms)
+    assert len(seen) > 2  # moved while it played (half_s of wall time, every every_s)
 
 
 def test_scenario_is_refused_for_a_playback(flown) -> None:

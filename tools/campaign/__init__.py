@@ -21,12 +21,14 @@ from firmware_py.base.errors import UserError
 from tools.campaign import executors
 from tools.campaign.driver import (
     CampaignOutcome,
+    check_keep_tlogs,
     default_out_dir,
     load_campaign_dir,
     prepare_dir,
     run_campaign,
 )
 from tools.campaign.plan import (
+    KEEP_TLOGS,
     PLAN_NAME,
     RESULTS_NAME,
     SCENARIO_COPY,
@@ -43,8 +45,9 @@ from tools.campaign.results import ResultsWriter, read_rows
 from tools.campaign.run import RunTask, execute_run, failed_row, kinematic_runner, sitl_runner
 from tools.flight.fly import is_timeout_s  # the run time limit is fly_scenario's timeout_s
 
-__all__ = ["CampaignOutcome", "default_out_dir", "load_campaign_dir", "prepare_dir",
-           "run_campaign", "PLAN_NAME", "RESULTS_NAME", "SCENARIO_COPY", "SPEC_COPY", "Axis",
-           "Plan", "Run", "build_scenario", "check_plan", "load_plan", "run_key", "ResultsWriter",
-           "read_rows", "RunTask", "execute_run", "failed_row", "kinematic_runner", "sitl_runner",
-           "UserError", "executors", "is_timeout_s"]
+__all__ = ["CampaignOutcome", "check_keep_tlogs", "default_out_dir", "load_campaign_dir",
+           "prepare_dir", "run_campaign", "KEEP_TLOGS", "PLAN_NAME", "RESULTS_NAME",
+           "SCENARIO_COPY", "SPEC_COPY", "Axis", "Plan", "Run", "build_scenario", "check_plan",
+           "load_plan", "run_key", "ResultsWriter", "read_rows", "RunTask", "execute_run",
+           "failed_row", "kinematic_runner", "sitl_runner", "UserError", "executors",
+           "is_timeout_s"]

@@ -11,7 +11,15 @@ from typing import Callable
 
 from firmware_py.base.errors import UserError
 from tools.campaign.executors import _run_dask, _run_local
-from tools.campaign.plan import PLAN_NAME, RESULTS_NAME, SCENARIO_COPY, SPEC_COPY, Plan, load_plan
+from tools.campaign.plan import (
+    KEEP_TLOGS,
+    PLAN_NAME,
+    RESULTS_NAME,
+    SCENARIO_COPY,
+    SPEC_COPY,
+    Plan,
+    load_plan,
+)
 from tools.campaign.results import ResultsWriter, read_rows
 from tools.campaign.run import RunTask
 from tools.flight.fly import is_timeout_s  # the run time limit is fly_scenario's timeout_s
@@ -73,15 +81,19 @@ def load_campaign_dir(out_dir: str | os.PathLike, spec_path: str | os.PathLike |
 def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, runner: Callable | None = None,
                  progress: bool = True, limit: int | None = None,
-                 run_timeout_s: float | None = None) -> CampaignOutcome:
+                 run_timeout_s: float | None = None,
+                 keep_tlogs: str | None = None) -> CampaignOutcome:
     """Run the plan's runs that have no row in out_dir/results.jsonl yet, appending their rows.
 
     `runner(scenario, controller, run_dir) -> result` replaces the stack's runner (tests, tools);
     it must be picklable by reference (a module-level function), and with a time limit it is
     called with `deadline_s=` too (see execute_run). `limit` runs at most that many (then stops;
-    `resume` finishes). `run_timeout_s` overrides the spec's `run_timeout_s` (--run-timeout).
+    `resume` finishes). `run_timeout_s` overrides the spec's `run_timeout_s` (--run-timeout),
+    `keep_tlogs` its `keep_tlogs` (--keep-tlogs).
     Returns counts and the run ids this call executed."""
     out = Path(out_dir)
+    # checked before the folder is made, as the spec is
+    keep = plan.keep_tlogs if keep_tlogs is None else check_keep_tlogs(plan, keep_tlogs)
     if resume:
         if not (out / PLAN_NAME).exists():
             raise UserError(f"{out}: not a campaign folder (no {PLAN_NAME})")
@@ -105,7 +117,8 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
                         f"{run_timeout_s!r}")
     timeout_s = run_timeout_s if run_timeout_s is not None else plan.run_timeout_s
     tasks = [RunTask(r, plan.scenario_doc, plan.scenario_where, plan.stack,
-                     _sitl_run_dir(plan, out, r), runner, timeout_s, plan.firmware_processes)
+                     _sitl_run_dir(plan, out, r), runner, timeout_s, plan.firmware_processes,
+                     keep)
              for r in todo]
 
     bar = None
@@ -133,6 +146,17 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
             bar.close()
     outcome.wall_s = time.perf_counter() - t0
     return outcome
+
+
+def check_keep_tlogs(plan: Plan, keep_tlogs: str) -> str:
+    """--keep-tlogs, checked as the spec's campaign.keep_tlogs is (one line if it is wrong)."""
+    if keep_tlogs not in KEEP_TLOGS:
+        raise UserError(f"--keep-tlogs: expected one of {', '.join(KEEP_TLOGS)}, got "
+                        f"{keep_tlogs!r}")
+    if keep_tlogs != "all" and plan.stack != "sitl":
+        raise UserError(f"--keep-tlogs {keep_tlogs}: the campaign's stack is {plan.stack}, "
+                        "which writes no tlogs (stack = \"sitl\" does)")
+    return keep_tlogs
 
 
 def _sitl_run_dir(plan: Plan, out: Path, r) -> str | None:

@@ -30,7 +30,12 @@ SCENARIO_COPY = "scenario.toml"
 
 STACKS = ("kinematic", "sitl")
 CAMPAIGN_FIELDS = ("name", "description", "scenario", "controllers", "stack", "run_timeout_s",
-                   "firmware_processes")
+                   "firmware_processes", "keep_tlogs")
+# stack = sitl: which runs keep their MAVLink logs (*.tlog: ~230 MB of a 120 s three-UAV flight's
+# ~256 MB folder; metrics, truth.npz and the reports stay either way). "all": every run;
+# "failed": only the runs that are not ok (diverged, failed, timed out), to replay and debug;
+# "none": no run.
+KEEP_TLOGS = ("all", "failed", "none")
 SPEC_SECTIONS = ("campaign", "overrides", "axes")
 
 # Convenience axis names -> what they set. `seed` moves every random source of the scenario that
@@ -81,6 +86,9 @@ class Plan:
     # stack = sitl: how many firmware processes host a run's vehicles (`formation fly
     # --firmware-processes`; None: one per vehicle). The same flight either way, so not in run_id.
     firmware_processes: int | None = None
+    # stack = sitl: which runs keep their tlogs (KEEP_TLOGS). What a run leaves on disk, not what
+    # it computes, so not in run_id: --keep-tlogs may change it on resume.
+    keep_tlogs: str = "all"
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description (campaign.json): what the report needs besides the rows."""
@@ -95,6 +103,7 @@ class Plan:
             "axes": [{"name": a.name, "values": _jsonable(list(a.values))} for a in self.axes],
             "run_timeout_s": self.run_timeout_s,
             "firmware_processes": self.firmware_processes,
+            "keep_tlogs": self.keep_tlogs,
             "n_runs": len(self.runs),
             "runs": [{"index": r.index, "run_id": r.run_id, "controller": r.controller,
                       "point": _jsonable(r.point)} for r in self.runs],
@@ -283,7 +292,8 @@ def load_plan(spec_path: str | os.PathLike, *, scenario_file: str | os.PathLike 
 
     plan = Plan(spec_path, camp["name"], camp["description"], camp["stack"],
                 tuple(camp["controllers"]), scenario_where, scen_text, scen_doc, sha, fixed,
-                tuple(axes), tuple(runs), camp["run_timeout_s"], camp["firmware_processes"])
+                tuple(axes), tuple(runs), camp["run_timeout_s"], camp["firmware_processes"],
+                camp["keep_tlogs"])
     if check:
         check_plan(plan)
     return plan
@@ -334,12 +344,13 @@ def _campaign_section(where: str, camp: Any, default_name: str) -> dict:
                               run_timeout_s)
         run_timeout_s = float(run_timeout_s)
     processes = _firmware_processes(where, stack, camp.get("firmware_processes"))
+    keep_tlogs = _keep_tlogs(where, stack, camp.get("keep_tlogs", "all"))
     scen_name = camp.get("scenario")
     if not isinstance(scen_name, str) or not scen_name:
         raise field_error(where, "campaign.scenario", "a scenario name or path", scen_name)
     return {"name": name, "description": description, "stack": stack,
             "controllers": controllers, "run_timeout_s": run_timeout_s,
-            "firmware_processes": processes, "scenario": scen_name}
+            "firmware_processes": processes, "keep_tlogs": keep_tlogs, "scenario": scen_name}
 
 
 def _firmware_processes(where: str, stack: str, processes: Any) -> int | None:
@@ -355,6 +366,16 @@ def _firmware_processes(where: str, stack: str, processes: Any) -> int | None:
         raise field_error(where, "campaign.firmware_processes", "a whole number of 1 or more",
                           processes)
     return processes
+
+
+def _keep_tlogs(where: str, stack: str, keep: Any) -> str:
+    """`campaign.keep_tlogs`: one of KEEP_TLOGS; other than "all" only for a sitl campaign."""
+    if keep not in KEEP_TLOGS:
+        raise field_error(where, "campaign.keep_tlogs", "one of " + ", ".join(KEEP_TLOGS), keep)
+    if keep != "all" and stack != "sitl":
+        raise field_error(where, "campaign.keep_tlogs",
+                          'all (the default; stack = "sitl" alone writes tlogs)', keep)
+    return keep
 
 
 def _scenario_path(spec_path: Path, scen_name: str) -> Path:

@@ -27,6 +27,7 @@ class RunTask:
     runner: Callable | None = None
     timeout_s: float | None = None  # wall-clock limit of the run (None: none)
     firmware_processes: int | None = None  # stack = sitl: processes hosting the vehicles
+    keep_tlogs: str = "all"  # stack = sitl: which runs keep their *.tlog (plan.KEEP_TLOGS)
 
 
 def kinematic_runner() -> Callable:
@@ -164,10 +165,35 @@ def execute_run(task: RunTask) -> dict[str, Any]:
             raise
         row["status"] = "failed"
         row["reason"] = _one_line(exc)
+    if task.run_dir is not None:
+        row["tlogs"] = settle_tlogs(Path(task.run_dir), task.keep_tlogs, row["status"])
     row["wall_s"] = round(time.perf_counter() - t0, 4)
     row["cpu_s"] = round(time.process_time() - c0, 4)  # this process only (not SITL children)
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     return row
+
+
+def settle_tlogs(run_dir: Path, keep: str, status: str) -> dict[str, Any]:
+    """Keep or remove a finished run's MAVLink logs (run_dir/*.tlog) as `keep` says (plan.
+    KEEP_TLOGS: "none" removes them from every run, "failed" from the runs whose status is ok).
+    Runs on the worker, where the folder is. Never raises: what it did, or could not do, is the
+    row's `tlogs` {"kept": n, "removed": n, "removed_bytes": b[, "error": one line]}."""
+    logs = sorted(run_dir.glob("*.tlog"))
+    remove = keep == "none" or (keep == "failed" and status == "ok")
+    done: dict[str, Any] = {"kept": len(logs), "removed": 0, "removed_bytes": 0}
+    if not remove:
+        return done
+    for log in logs:
+        try:
+            size = log.stat().st_size
+            log.unlink()
+        except OSError as exc:
+            done["error"] = _one_line(exc)
+            continue
+        done["kept"] -= 1
+        done["removed"] += 1
+        done["removed_bytes"] += size
+    return done
 
 
 def failed_row(task: RunTask, reason: str) -> dict[str, Any]:

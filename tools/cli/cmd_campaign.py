@@ -3,7 +3,9 @@
 Rows go to DIR/results.jsonl as runs finish; `--resume DIR` runs only the runs without a row.
 Runs on a local process pool, or on an existing Dask cluster with `--scheduler tcp://HOST:PORT`.
 `--run-timeout S` (or the spec's `campaign.run_timeout_s`) stops a run still going after S seconds
-of wall time and records it as `timeout`. See docs/campaign.md for the spec format.
+of wall time and records it as `timeout`. `--keep-tlogs all|failed|none` (or the spec's
+`campaign.keep_tlogs`) says which SITL runs keep their MAVLink logs. See docs/campaign.md for the
+spec format.
 """
 from __future__ import annotations
 
@@ -30,6 +32,10 @@ def add_parser(sub) -> None:
     p.add_argument("--run-timeout", metavar="S", help="stop a run after S seconds of wall time "
                    "and record it as timeout (overrides the spec's campaign.run_timeout_s; "
                    "default: the spec's, else no limit)")
+    p.add_argument("--keep-tlogs", metavar="WHICH", help="stack sitl: which runs keep their "
+                   "MAVLink logs (*.tlog, ~90 %% of a run folder): all, failed (only the runs "
+                   "that are not ok) or none (overrides the spec's campaign.keep_tlogs; "
+                   "default: the spec's, else all)")
     p.add_argument("--dry-run", action="store_true",
                    help="check the spec and every run's scenario, print the plan, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -70,8 +76,13 @@ def run(args: argparse.Namespace) -> int:
     axes = ", ".join(f"{a.name} ({len(a.values)})" for a in plan.axes) or "no axes"
     limit_s = run_timeout_s if run_timeout_s is not None else plan.run_timeout_s
     limit = f"; {limit_s:g} s per run at most" if limit_s is not None else ""
+    keep = (plan.keep_tlogs if args.keep_tlogs is None
+            else campaign.check_keep_tlogs(plan, args.keep_tlogs))
+    logs = {"all": "", "failed": "; tlogs kept for the runs that are not ok only",
+            "none": "; no run keeps its tlogs"}[keep]
     print(f"campaign {plan.name}: {len(plan.runs)} runs = {len(plan.controllers)} controllers × "
-          f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}{limit}", file=sys.stderr)
+          f"{axes}; stack {plan.stack}; scenario {plan.scenario_where}{limit}{logs}",
+          file=sys.stderr)
     if args.dry_run:
         return 0
     from tools.flight.procs import signals_as_interrupt
@@ -83,10 +94,12 @@ def run(args: argparse.Namespace) -> int:
             outcome = campaign.run_campaign(plan, out, workers=args.workers,
                                             scheduler=args.scheduler, resume=bool(args.resume),
                                             progress=not args.no_progress,
-                                            run_timeout_s=run_timeout_s)
+                                            run_timeout_s=run_timeout_s,
+                                            keep_tlogs=args.keep_tlogs)
     except KeyboardInterrupt:
         print(f"campaign {plan.name}: stopped; every finished run is in {out}/"
-              f"{campaign.RESULTS_NAME}; continue with: formation campaign --resume {out}",
+              f"{campaign.RESULTS_NAME}; continue with: formation campaign --resume {out}"
+              + (f" --keep-tlogs {args.keep_tlogs}" if args.keep_tlogs is not None else ""),
               file=sys.stderr)
         raise
     rate = (len(outcome.executed) / outcome.wall_s * 60.0) if outcome.wall_s > 0 else 0.0

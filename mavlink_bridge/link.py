@@ -112,6 +112,12 @@ class Link:
                            and host.startswith("127.") else MAX_DATAGRAM_BYTES)
         self.closed = False
 
+    @property
+    def datagram_link(self) -> bool:
+        """UDP: a readable socket holds at least one whole datagram, read with one call (a
+        stream's bytes may be part of a frame, and tcpin's connections come and go)."""
+        return self.kind in ("udpin", "udpout")
+
     # -- life cycle ---------------------------------------------------------------------------
     def __enter__(self):
         return self

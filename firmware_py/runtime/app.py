@@ -64,9 +64,9 @@ class Host:
         self._sim_watched = [False] * len(loops)
         for k, loop in enumerate(loops):
             for port in loop.ports:
-                is_sim = (port is loop.sim_port
-                          and getattr(port, "link", None) is not None
-                          and port.link.kind in ("udpin", "udpout"))
+                # a port that does not say it is a datagram link (a test's fake) is read on
+                # every pass
+                is_sim = port is loop.sim_port and getattr(port, "datagram_link", False)
                 for fd in port.fds():
                     self.sel.register(fd, selectors.EVENT_READ, k if is_sim else -1)
                     self._sim_watched[k] = self._sim_watched[k] or is_sim

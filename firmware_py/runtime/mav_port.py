@@ -42,6 +42,12 @@ class MavPort:
     def fds(self):
         return self.link.fds()
 
+    @property
+    def datagram_link(self) -> bool:
+        """Whether the link is UDP (`Link.datagram_link`): the lockstep host reads such a port
+        for one datagram when its selector says it is readable (app.Host)."""
+        return self.link.datagram_link
+
     # ----------------------------------------------------------------------------- inputs
     def poll(self, loop, max_datagrams: int = MAX_READS_PER_POLL) -> None:
         """Hand every message waiting (UDP: at most `max_datagrams` datagrams) to `loop`."""

@@ -245,6 +245,8 @@ class ReplayLink:
         self.actuators: list[tuple] = []  # wire-precision keys, see actuator_key
         self.neighbours: list[tuple[int, tuple, bool]] = []  # (time_usec, e_m, valid)
 
+    datagram_link = False  # fed by the replay, never selected on
+
     def fds(self):
         return []
 

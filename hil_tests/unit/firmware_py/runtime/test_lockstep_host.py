@@ -203,6 +203,8 @@ def test_the_host_watches_the_simulator_port_by_its_loop():
         assert data == {links[0].fds()[0]: 0, links[1].fds()[0]: 1, gcs.fds()[0]: -1,
                         stream.fds()[0]: -1}
         assert host._sim_watched == [True, True, False, False]
+        assert [MavPort(l, 1).datagram_link for l in (links[0], sims[0], gcs, stream)] == [
+            True, True, True, False]
     finally:
         for l in [*links, *sims, gcs, stream]:
             l.close()

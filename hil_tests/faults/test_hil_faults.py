@@ -286,6 +286,7 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
         alive = {s: p.alive() for s, p in flight.fw.items()}
     finally:
         flight.fw[victim].signal(signal.SIGCONT)
+        t_sim_stop = time.monotonic()
         flight.sim.stop()
         flight.stop_firmwares()
         flight.close()
@@ -298,8 +299,12 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
         # the wait lasted from the stop to the victim's first answer after SIGCONT: ≥ 1 s,
         # at least 5 keepalives of 100 ms (fewer only if the simulator itself stalled)
         assert v[str(s)]["keepalives"] >= 5, (s, v[str(s)])
+        # Up to half a second after the resume, and not past the simulator's stop: the firmwares
+        # rightly report "no state for 200 ms" 200 ms after it. (On a VM where the fleet flies
+        # the 500 ticks after the resume in 0.3 s, that report fell inside t_cont + 0.5.)
+        until = min(t_cont + 0.5, t_sim_stop)
         entered = [(t, text) for t, text in _statustexts(flight.fw_gcs[s])
-                   if text.startswith("failsafe:") and t_stop <= t <= t_cont + 0.5]
+                   if text.startswith("failsafe:") and t_stop <= t <= until]
         assert not entered, f"firmware {s} went to failsafe while the fleet waited: {entered}"
     # (the victim itself may get one when another vehicle is late after it is back, at load:
     # that it gets none while it is silent is test_sim_process.py's, with a responder)

@@ -375,17 +375,21 @@ def test_progress_callbacks_count_the_whole_log(flown) -> None:
     assert calls[-1] == (len(log.entries), len(log.entries))
     assert len(calls) >= len(log.entries) // 100  # called along the way, not only at the end
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
-    # Playback of the first half of the log's wall-clock span, at 1x: the total is what
-    # --seconds lets through. (The span is the flight's wall time: a fixed 0.5 s was the whole
-    # log once the compiled core flew this 1 s flight faster than real time.)
+    # Playback of the log up to its middle frame, at 1x: the total is what --seconds lets
+    # through. (A span taken from the frames, not fixed: a fixed 0.5 s was the whole log once the
+    # compiled core flew this 1 s flight faster than real time; and half the log's wall-clock
+    # span held only its first 10 frames when a loaded machine started the simulator late: the
+    # firmware's start-up frames, then a gap.)
     t0 = log.entries[0][0]
     frames = list(log.all_frames())
-    half_s = (frames[-1][0] - t0) * 1e-6 / 2
+    half_s = (frames[len(frames) // 2][0] - t0) * 1e-6
+    quarter_s = (frames[len(frames) // 4][0] - t0) * 1e-6
     n_half = sum(1 for ts, _, _ in frames if (ts - t0) * 1e-6 <= half_s)
     seen: list[tuple[int, int]] = []
-    # a progress period well inside half_s: on a fast VM this 1 s flight's log spans ~0.1 s of
-    # wall time, and a fixed 20 ms period could fall once or not at all inside its first half
-    every_s = min(0.02, half_s / 8)
+    # a progress period inside the span of the window's second half of frames (the flight's,
+    # whatever start-up gap comes before them): the frames sent in it cross it several times
+    every_s = min(0.02, (half_s - quarter_s) / 4)
+    assert every_s > 0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
         rx.bind(("127.0.0.1", 0))
         res = playback(log, f"udpout:127.0.0.1:{rx.getsockname()[1]}", 1.0, max_s=half_s,

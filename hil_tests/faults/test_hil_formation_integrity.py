@@ -5,27 +5,30 @@ datagrams to it (in the last two it falls silent, and its neighbours drop it at 
 timeout). The other two drop it from their consensus and coordination, and keep their no-fault
 max |e| (each axis) and the shape error between themselves within 10 % (the issue's target).
 
-Flown with the backstepping law, not the scenario's proposed one: the mechanism under test (the
-NBR valid flag, the drop, the coordination over what is left) is the same for every law, and the
-backstepping closed loop is deterministic enough for a 10 % bound to mean something. The proposed
-law's is not: on jsbsim-b it is chaotic. Measured 2026-12-16 with `formation fly` (lockstep, no
-fault): moving UAV 1's initial error by 1 mm moved the fleet's positions by 0.41 m at t = 10 s and
-1.31 m at t = 70 s with the proposed law, and by 1.2–1.9 mm all flight long with backstepping.
-The proposed law's no-fault maxima themselves moved by up to 8 % (UAV 3 z: 2.687 → 2.903 m),
-and the disarm landing at a wall-clock-dependent tick (40.05–40.12 s) is a larger perturbation
-than that: in six proposed-law disarm/kill runs the pair's shape error was 1.18, 1.21, 1.21,
-2.07, 2.17 and 2.57 m against 1.214 m without the fault, a ~5 s excursion in the turn in the last
-three. So the target is not met with the proposed law (hil_tests/README.md, known failures).
+Flown with both the backstepping law and the scenario's own proposed one (the bounded-policy
+variant of issue 13). The proposed law of 2026-12-16 (the paper's quadratic policy) was chaotic on
+jsbsim-b: 1 mm of UAV 1's initial error moved the fleet by 1.31 m at t = 70 s, and the disarm's
+wall-clock-dependent tick moved the pair's shape error from 1.214 m to 1.18–2.57 m, so the test
+then flew backstepping only. Today's variant keeps that 1 mm to 5.6 cm at 70 s (backstepping:
+1.2–1.9 mm), and its six runs of 2026-12-24 were within 10 % (docs/controller.md, "Leaving the
+formation").
+
+The others' max |e| is taken over the ticks on which *their* θ is known. Table III's own sums
+need every vehicle's, and a killed or silent vehicle's θ is unknown from the fault on: the
+fleet's Table III ended at the fault, and until 2026-12-24 the kill and failsafe cases checked
+the max |e| of 213 and 23 ticks after it.
 
 Before issue 12 the disarmed UAV kept publishing valid neighbour states and dragged the others to
 a max |e| of 256 m, 15× their no-fault 17 m (the issue's lockstep measurement, proposed law).
 
-The no-fault figures are those of `formation fly jsbsim-b --controller backstepping` at this
-commit (lockstep, so deterministic; run 2026-12-16, again 2026-12-17 with the same figures, and
-re-flown after `inner_loop.speed_ki` went from 0.06 to 0.15):
+The no-fault figures are those of `formation fly jsbsim-b --controller backstepping` and of the
+default `formation fly` (proposed) at this commit (lockstep, so deterministic; backstepping's run
+2026-12-16, again 2026-12-17 with the same figures, and re-flown after `inner_loop.speed_ki`
+went from 0.06 to 0.15; proposed's 2026-12-24):
 Table III max fluctuation per axis of UAVs 1 and 3, and the max of the distance between their
-formation origins |(p_1 − Δp_1) − (p_3 − Δp_3)| over t ≥ transient and over t ≥ 40 s (the
-first is at t = 30 s, before any fault, so only the second can see what the fault does).
+formation origins |(p_1 − Δp_1) − (p_3 − Δp_3)| over t ≥ transient and over t ≥ 40 s
+(backstepping's first is at t = 30 s, before any fault, so only the second can see what the
+fault does; proposed's are one, at 68.8 s).
 """
 from __future__ import annotations
 
@@ -41,13 +44,18 @@ from hil_tests.support.stack import ManualFlight
 DISARM_AT_S = 40.0
 VICTIM = 2
 OTHERS = (1, 3)
-CONTROLLER = "backstepping"
 # no-fault, backstepping, jsbsim-b (x, y, z max fluctuation, m)
 # (re-flown 2026-12-17 with the airspeed hold's integral at 0.15; with 0.06 they were
 # (3.995, 2.855, 2.689), (3.955, 2.838, 2.641), 0.968 and 0.629 m)
-NO_FAULT_MAX_E = {1: (3.958, 2.871, 2.627), 3: (3.935, 2.857, 2.579)}
-NO_FAULT_PAIR_SHAPE_M = 0.750        # max for t >= transient (30 s): it is at 30.0 s
-NO_FAULT_PAIR_SHAPE_AFTER_M = 0.594  # max for t >= DISARM_AT_S, the window the fault can change
+# per controller: {sysid: (x, y, z) max fluctuation}, the pair's shape error max for t ≥ transient
+# (30 s) and for t ≥ DISARM_AT_S (the window the fault can change)
+NO_FAULT = {
+    "backstepping": ({1: (3.958, 2.871, 2.627), 3: (3.935, 2.857, 2.579)},
+                     0.750, 0.594),  # both at t = 30.0 s
+    # jsbsim-b's own law (the bounded-policy variant), from the default `formation fly`
+    # (2026-12-24): the pair's maximum is at t = 68.8 s, so it is both windows'
+    "proposed": ({1: (3.325, 2.116, 2.312), 3: (3.236, 2.138, 2.128)}, 1.415, 1.415),
+}
 WITHIN = 1.10
 
 
@@ -62,6 +70,29 @@ def _pair_shape_m(sc, truth, from_s: float) -> float:
     print(f"pair shape error max for t >= {from_s:g} s: {d[k]:.3f} m at t = {t[k]:.2f} s; "
           f"{samples}")
     return float(d[k])
+
+
+def _others_max_e_m(flight, sc) -> dict[int, tuple[float, float, float]]:
+    """Each of OTHERS' max |e| per axis over t ≥ transient, on the ticks where *their* θ is
+    known (Table III's own sums over the ticks where every vehicle's is: after a kill or in the
+    failsafe the victim's θ is unknown, and Table III of the fleet then ends at the fault, so its
+    max fluctuation could not see what the fault does). Asserts that the ticks cover the flight
+    after the fault."""
+    from tools.flight.fly import load_record, tracking_error
+
+    rec = load_record(flight.folder)
+    e = tracking_error(rec)
+    cols = [rec.sysids.index(s) for s in OTHERS]
+    t = rec.t_s
+    steady = t >= sc.scenario.transient_s
+    known = steady & np.isfinite(e[:, cols]).all(axis=(1, 2))
+    after = t >= DISARM_AT_S
+    fleet = np.isfinite(e[after]).all(axis=(1, 2)).sum()
+    print(f"UAVs {OTHERS}: error known on {known[after].sum()} of {after.sum()} ticks after "
+          f"{DISARM_AT_S:g} s (the whole fleet's on {fleet})")
+    assert known[after].sum() >= 0.99 * after.sum() and t[known][-1] >= t[-1] - 1.0
+    return {s: tuple(float(v) for v in np.abs(e[known, c]).max(axis=0))
+            for s, c in zip(OTHERS, cols)}
 
 
 def _start_fault(fault, flight, proxy) -> None:
@@ -81,8 +112,9 @@ def _start_fault(fault, flight, proxy) -> None:
 
 @pytest.mark.timeout(900)
 @pytest.mark.slow
+@pytest.mark.parametrize("controller", ["backstepping", "proposed"])
 @pytest.mark.parametrize("fault", ["disarm", "kill", "failsafe"])
-def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_path):
+def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, controller, procs, tmp_path):
     """disarm: MAV_CMD_COMPONENT_ARM_DISARM from its GCS link, it says valid = False; kill: its
     firmware is SIGKILLed; failsafe: the simulator's datagrams to it are cut in a LossyProxy
     (no loss otherwise) and it enters its loss-of-state failsafe. After a kill or in the
@@ -90,11 +122,12 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_pat
     others drop it at their neighbour timeout, and the simulator flies it on trim after 300 ms
     (`sitl.on_timeout = "trim"`; these two sitl fields do not change a flight without a fault)."""
     from firmware_py.scenario import load_scenario
-    overrides = {"controller.kind": CONTROLLER}
+    no_fault_max_e, no_fault_pair_m, no_fault_pair_after_m = NO_FAULT[controller]
+    overrides = {"controller.kind": controller}
     if fault != "disarm":
         overrides.update({"sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     sc = load_scenario("jsbsim-b", overrides)
-    assert sc.controller.path_sync == "consensus" and sc.controller.kind == CONTROLLER
+    assert sc.controller.path_sync == "consensus" and sc.controller.kind == controller
     proxy = LossyProxy().start() if fault == "failsafe" else None
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True, proxy=proxy)
     try:
@@ -131,16 +164,16 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, procs, tmp_pat
                                        if isinstance(r[k], (int, float)) and not
                                        isinstance(r[k], bool))[:600])
         assert r["neighbour_dropouts"] >= 1
-    m = flight.metrics()
+    max_e = _others_max_e_m(flight, sc)
     for s in OTHERS:
-        got = tuple(m[str(s)][a]["max_fluctuation"] for a in "xyz")
+        got = max_e[s]
         print(f"UAV {s}: max |e| x/y/z " + " / ".join(f"{g:.3f}" for g in got) + " m (no fault "
-              + " / ".join(f"{r:.3f}" for r in NO_FAULT_MAX_E[s]) + ")")
-        for g, r in zip(got, NO_FAULT_MAX_E[s]):
-            assert g <= WITHIN * r, (s, got, NO_FAULT_MAX_E[s])
+              + " / ".join(f"{r:.3f}" for r in no_fault_max_e[s]) + ")")
+        for g, r in zip(got, no_fault_max_e[s]):
+            assert g <= WITHIN * r, (s, got, no_fault_max_e[s])
     truth = flight.truth()
-    for from_s, ref in ((sc.scenario.transient_s, NO_FAULT_PAIR_SHAPE_M),
-                        (DISARM_AT_S, NO_FAULT_PAIR_SHAPE_AFTER_M)):
+    for from_s, ref in ((sc.scenario.transient_s, no_fault_pair_m),
+                        (DISARM_AT_S, no_fault_pair_after_m)):
         pair = _pair_shape_m(sc, truth, from_s)
         print(f"UAVs {OTHERS}: shape error between them for t >= {from_s:g} s {pair:.3f} m "
               f"(no fault {ref:.3f})")

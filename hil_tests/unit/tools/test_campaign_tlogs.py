@@ -78,20 +78,25 @@ stack = "{stack}"
     return spec
 
 
+def _refused_in_one_line(capsys, out: Path, args: list[str], words: tuple[str, ...]) -> None:
+    """`formation campaign ARGS --out OUT` exits 2 with one line holding every one of `words`,
+    and makes no campaign folder."""
+    status = cli_main(["campaign", *args, "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert all(w in err for w in words), err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("extra, stack, words", [
     ('keep_tlogs = "some"', "sitl", "one of all, failed, none"),
     ("keep_tlogs = false", "sitl", "one of all, failed, none"),
     ('keep_tlogs = "none"', "kinematic", 'stack = "sitl" alone writes tlogs'),
 ])
 def test_a_bad_spec_field_is_one_line_and_makes_no_folder(tmp_path, capsys, extra, stack, words):
-    out = tmp_path / "out"
-    status = cli_main(["campaign", str(_spec(tmp_path, extra, stack)), "--out", str(out),
-                       "--no-progress"])
-    err = capsys.readouterr().err.strip()
-    assert status == 2
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert "campaign.keep_tlogs" in err and words in err, err
-    assert not out.exists()
+    _refused_in_one_line(capsys, tmp_path / "out", [str(_spec(tmp_path, extra, stack))],
+                         ("campaign.keep_tlogs", words))
 
 
 @pytest.mark.parametrize("value, stack, words", [
@@ -101,13 +106,8 @@ def test_a_bad_spec_field_is_one_line_and_makes_no_folder(tmp_path, capsys, extr
 ])
 def test_a_bad_flag_is_one_line_and_makes_no_folder(tmp_path, capsys, value, stack, words):
     out = tmp_path / "out"
-    status = cli_main(["campaign", str(_spec(tmp_path, "", stack)), "--out", str(out),
-                       f"--keep-tlogs={value}", "--no-progress", "--dry-run"])
-    err = capsys.readouterr().err.strip()
-    assert status == 2
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert "--keep-tlogs" in err and words in err, err
-    assert not out.exists()
+    _refused_in_one_line(capsys, out, [str(_spec(tmp_path, "", stack)), f"--keep-tlogs={value}",
+                                       "--dry-run"], ("--keep-tlogs", words))
     with pytest.raises(campaign.UserError, match="--keep-tlogs"):
         campaign.run_campaign(campaign.load_plan(_spec(tmp_path, "", stack)), out,
                               keep_tlogs=value, progress=False)

@@ -164,6 +164,17 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, controller, pr
                                        if isinstance(r[k], (int, float)) and not
                                        isinstance(r[k], bool))[:600])
         assert r["neighbour_dropouts"] >= 1
+    # Table III of the fleet: to the end after a disarm (the disarmed law still steps, its θ is
+    # known), to the fault after a kill or in the failsafe, and table.txt then says so
+    from tools.flight.fly import analyse_run
+    run = analyse_run(flight.folder, plots=False)["_runs"][controller]
+    title = (flight.folder / "table.txt").read_text().splitlines()[0]
+    print(f"Table III until t = {run['table_until_s']} s of {run['sim_s_run']} s: {title}")
+    if fault == "disarm":
+        assert run["table_until_s"] >= run["sim_s_run"] - 0.02 and "only:" not in title
+    else:
+        assert DISARM_AT_S <= run["table_until_s"] < DISARM_AT_S + 2.0
+        assert f"over t <= {run['table_until_s']:g} s only:" in title, title
     max_e = _others_max_e_m(flight, sc)
     for s in OTHERS:
         got = max_e[s]

@@ -90,6 +90,8 @@ def run(args) -> int:
             print(f"  UAV{sysid}: IAE x/y/z " + " / ".join(_fmt(axes[a]["iae"]) for a in "xyz")
                   + " m·s, max |e| " + " / ".join(_fmt(axes[a]["max_fluctuation"]) for a in "xyz")
                   + " m")
+    if res.metrics and res.table_note:
+        print(f"  {res.table_note}")
     if res.shape:
         print(f"  formation shape error max {_fmt(res.shape['max_m'])} m after the transient, "
               f"{_fmt(res.shape['final_m'])} m at the end (positions against one common "

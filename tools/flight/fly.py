@@ -83,6 +83,11 @@ class FlyResult:
     cpu_us_per_vehicle_tick: dict | None = None
     # the formation's shape error (tools/analysis/shape.py), beside Table III
     shape: dict | None = None
+    # the last tick Table III covers (s): Table III sums over the ticks where every UAV's θ is
+    # known, so after a firmware falls silent (killed, in failsafe) it ends there; and, when it
+    # ends early, the line that says so (None: it covers the flight)
+    table_until_s: float | None = None
+    table_note: str | None = None
     interrupted: bool = False
     timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
     learning_law: str | None = None  # the proposed controller's learning (None: other kinds)
@@ -257,6 +262,12 @@ def _analyse_into(result: FlyResult, folder: Path, kind: str) -> None:
         result.metrics = doc.get(kind)
         result.summary = doc.get("_fly", {})
         result.shape = doc.get("_shape", {}).get(kind)
+        run = doc["_runs"][kind]
+        result.table_until_s = run.get("table_until_s")
+        if table_ends_early(result.table_until_s, run["sim_s_run"],
+                            doc["_scenario"]["tick_us"]):
+            result.table_note = (f"Table III covers t <= {result.table_until_s:g} s of "
+                                 f"{run['sim_s_run']:g} s: {TABLE_CUT_WHY}")
     except Exception as exc:  # the recordings are kept whatever the analysis thinks of them
         note = f"analysis failed: {type(exc).__name__}: {exc}"
         result.reason = f"{result.reason}; {note}" if result.reason else note
@@ -536,6 +547,15 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
     return e
 
 
+TABLE_CUT_WHY = "after it some UAV's θ is unknown (its firmware silent: killed, or in failsafe)"
+
+
+def table_ends_early(table_until_s: float | None, flown_s: float, tick_us: int) -> bool:
+    """Whether Table III stops more than ten ticks before the flight's last state (a fault
+    that silenced a firmware; a flight's last tick or two may have no NBR, which is not one)."""
+    return table_until_s is not None and table_until_s < flown_s - 10 * tick_us * 1e-6
+
+
 def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, int]:
     """Table III over the ticks where every vehicle's error is known; returns (metrics, ticks)."""
 
@@ -710,6 +730,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     kind = sc.controller.kind
     e = tracking_error(rec)
     metrics, used = _metrics(rec, e)
+    known = np.flatnonzero(np.isfinite(e).all(axis=(1, 2)))
+    table_until_s = float(rec.t_s[known[-1]]) if len(known) else None
     procs = _process_summary(folder, rec)
     finite = np.isfinite(e) & np.isfinite(rec.e_fw_m)
     # How far the firmware's own error is from the ground truth's (float32 wire rounding only,
@@ -718,7 +740,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     status = status_hint or read_status(folder).get("status", "unknown")
     flown_s = float(rec.t_s[-1]) if len(rec.t_s) else 0.0
     doc = {kind: metrics if used else None,
-           "_runs": {kind: {"ticks_used": used, "sim_s_run": flown_s,
+           "_runs": {kind: {"ticks_used": used, "table_until_s": table_until_s,
+                            "sim_s_run": flown_s,
                             "sim_s_planned": sc.scenario.duration_s, "status": status,
                             "max_gap_truth_vs_firmware_error_m": fw_gap}},
            "_scenario": {"name": sc.scenario.name, "path": str(folder / SCENARIO_FILE),
@@ -732,6 +755,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     title = (f"Table III, {sc.scenario.name} flown in SITL ({sc.scenario.backend}, "
              f"{flown_s:g} of {sc.scenario.duration_s:g} s, transient {sc.scenario.transient_s:g} s"
              f"{'' if status == 'complete' else ', ' + status})")
+    if table_ends_early(table_until_s, flown_s, sc.scenario.tick_us):
+        title += f"; over t <= {table_until_s:g} s only: {TABLE_CUT_WHY}"
     table = format_table({kind: doc[kind]}, title=title)
     tick_us = sc.scenario.tick_us
     rtf = procs["simulator"].get("real_time_factor")

@@ -547,7 +547,10 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
     return e
 
 
-TABLE_CUT_WHY = "after it some UAV's θ is unknown (its firmware silent: killed, or in failsafe)"
+# θ_i is unknown on the ticks a vehicle's law did not step: its firmware silent (killed, its
+# states cut) or out of the formation with θ held (failsafe, LEAVE, diverged); load_record
+TABLE_CUT_WHY = ("after it some UAV's θ is unknown (its firmware silent, or in failsafe, LEAVE "
+                 "or diverged)")
 
 
 def table_ends_early(table_until_s: float | None, flown_s: float, tick_us: int) -> bool:

@@ -262,12 +262,13 @@ def _analyse_into(result: FlyResult, folder: Path, kind: str) -> None:
         result.metrics = doc.get(kind)
         result.summary = doc.get("_fly", {})
         result.shape = doc.get("_shape", {}).get(kind)
-        run = doc["_runs"][kind]
+        run = doc.get("_runs", {}).get(kind, {})
         result.table_until_s = run.get("table_until_s")
-        if table_ends_early(result.table_until_s, run["sim_s_run"],
-                            doc["_scenario"]["tick_us"]):
+        flown_s, tick_us = run.get("sim_s_run"), doc.get("_scenario", {}).get("tick_us")
+        if flown_s is not None and tick_us and table_ends_early(result.table_until_s, flown_s,
+                                                                tick_us):
             result.table_note = (f"Table III covers t <= {result.table_until_s:g} s of "
-                                 f"{run['sim_s_run']:g} s: {TABLE_CUT_WHY}")
+                                 f"{flown_s:g} s: {TABLE_CUT_WHY}")
     except Exception as exc:  # the recordings are kept whatever the analysis thinks of them
         note = f"analysis failed: {type(exc).__name__}: {exc}"
         result.reason = f"{result.reason}; {note}" if result.reason else note

@@ -61,6 +61,28 @@ def test_an_incomplete_flight_keeps_its_own_reason(monkeypatch):
     assert res.reason == "timed out after 6 s (wall)"
 
 
+def test_a_table_that_ends_before_the_flight_says_where(monkeypatch):
+    """Table III sums over the ticks where every UAV's θ is known: after a kill it ends at the
+    kill, and the result says so; a table that ends on the flight's last ticks says nothing."""
+    metrics = {"1": {"x": {"iae": 1.0, "max_fluctuation": 0.1, "offset": 0.0}}}
+    for until_s, note in ((40.216, "Table III covers t <= 40.216 s of 120 s: after it some "
+                                   "UAV's θ is unknown"),
+                          (119.98, None), (119.998, None)):
+        doc = {**_doc({"1": 60000}, metrics),
+               "_runs": {"proposed": {"table_until_s": until_s, "sim_s_run": 120.0}},
+               "_scenario": {"tick_us": 2000}}
+        monkeypatch.setattr(fly, "analyse_run", lambda folder, status_hint=None, d=doc: d)
+        res = _result()
+        fly._analyse_into(res, Path("run"), "proposed")
+        assert res.status == "complete" and res.table_until_s == until_s
+        if note is None:
+            assert res.table_note is None
+        else:
+            assert res.table_note.startswith(note), res.table_note
+    assert fly.table_ends_early(119.979, 120.0, 2000) and not fly.table_ends_early(None, 120.0,
+                                                                                   2000)
+
+
 def test_progress_is_the_ticks_time_and_ignores_other_clocks():
     """The progress watcher reads the tick time of the firmwares' DEBUG_FLOAT_ARRAY rows only,
     capped at the flight's duration: a HOME_POSITION stamped with the machine's uptime once

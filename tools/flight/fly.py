@@ -560,18 +560,17 @@ def table_ends_early(table_until_s: float | None, flown_s: float, tick_us: int) 
     return table_until_s is not None and table_until_s < flown_s - 10 * tick_us * 1e-6
 
 
-def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, int]:
-    """Table III over the ticks where every vehicle's error is known; returns (metrics, ticks)."""
+def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Table III over the ticks where every vehicle's error is known; returns (metrics, the
+    indices of those ticks)."""
 
     sc = rec.scenario
     m = TrackingMetrics(len(rec.sysids), sc.scenario.transient_s)
     dt_s = sc.scenario.tick_us * 1e-6
-    used = 0
     t_s = rec.t_s  # once: the property builds the whole array on each access
-    known = np.isfinite(e).all(axis=(1, 2))
-    for k in np.flatnonzero(known):
+    used = np.flatnonzero(np.isfinite(e).all(axis=(1, 2)))
+    for k in used:
         m.update(float(t_s[k]), e[k], dt_s)
-        used += 1
     return m.as_dict(rec.sysids), used
 
 
@@ -733,9 +732,9 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     sc = rec.scenario
     kind = sc.controller.kind
     e = tracking_error(rec)
-    metrics, used = _metrics(rec, e)
-    known = np.flatnonzero(np.isfinite(e).all(axis=(1, 2)))
-    table_until_s = float(rec.t_s[known[-1]]) if len(known) else None
+    metrics, ticks = _metrics(rec, e)
+    used = len(ticks)
+    table_until_s = float(rec.t_s[ticks[-1]]) if used else None
     procs = _process_summary(folder, rec)
     finite = np.isfinite(e) & np.isfinite(rec.e_fw_m)
     # How far the firmware's own error is from the ground truth's (float32 wire rounding only,

@@ -192,6 +192,15 @@ class ProcessGroup:
             self.stop_results[proc.name] = proc.stop()
 
 
+def run_benchmark(script: str, *args, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    """Run `python3 benchmarks/SCRIPT ARGS` (each argument str()-ed) to completion with a
+    deadline and no stdin; returns the CompletedProcess (the scripts put the repository on their
+    own path)."""
+    return subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / script),
+                           *map(str, args)], capture_output=True, text=True, timeout=timeout_s,
+                          stdin=subprocess.DEVNULL)
+
+
 def run_formation(args: list[str], timeout_s: float = 60.0, cwd: Path | None = None):
     """Run `formation ARGS` to completion with a deadline; returns the CompletedProcess."""
     env = dict(os.environ)

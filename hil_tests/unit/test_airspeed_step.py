@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from firmware_py.scenario import load_scenario
+from hil_tests.support.processes import run_benchmark
 
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 sys.path.insert(0, str(BENCH))
@@ -17,8 +18,7 @@ import airspeed_step  # noqa: E402
 
 
 def _run(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(BENCH / "airspeed_step.py"), *map(str, args)],
-                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    return run_benchmark("airspeed_step.py", *args, timeout_s=120)
 
 
 @pytest.mark.parametrize("args, words", [

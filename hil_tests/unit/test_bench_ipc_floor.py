@@ -4,15 +4,12 @@ from __future__ import annotations
 
 import re
 import subprocess
-import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_ipc_floor.py"
+from hil_tests.support.processes import run_benchmark
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(BENCH), *args], capture_output=True, text=True,
-                          timeout=60, stdin=subprocess.DEVNULL)
+    return run_benchmark("bench_ipc_floor.py", *args, timeout_s=60)
 
 
 def test_it_flies_each_layout_and_work_and_prints_a_factor():

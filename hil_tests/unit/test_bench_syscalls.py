@@ -7,15 +7,12 @@ from __future__ import annotations
 
 import re
 import subprocess
-import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_syscalls.py"
+from hil_tests.support.processes import run_benchmark
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(BENCH), *args], capture_output=True, text=True,
-                          timeout=240, stdin=subprocess.DEVNULL)
+    return run_benchmark("bench_syscalls.py", *args, timeout_s=240)
 
 
 def _per_tick(block: str, call: str) -> float:

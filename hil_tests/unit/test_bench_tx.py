@@ -4,15 +4,12 @@ from __future__ import annotations
 
 import re
 import subprocess
-import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_tx.py"
+from hil_tests.support.processes import run_benchmark
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(BENCH), *args], capture_output=True, text=True,
-                          timeout=120, stdin=subprocess.DEVNULL)
+    return run_benchmark("bench_tx.py", *args, timeout_s=120)
 
 
 def test_it_times_both_sends_and_prints_each_figure():

@@ -4,16 +4,12 @@ that is not a run folder."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+from hil_tests.support.processes import run_benchmark
 
 
 def _fails(*args) -> str:
-    r = subprocess.run([sys.executable, str(BENCH / "learn_summary.py"), *map(str, args)],
-                       capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    r = run_benchmark("learn_summary.py", *args, timeout_s=60)
     assert r.returncode == 1 and "Traceback" not in r.stderr and r.stdout == "", r
     return r.stderr.strip()
 

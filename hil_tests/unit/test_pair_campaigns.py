@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil_tests.support.processes import run_benchmark
+
 BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 sys.path.insert(0, str(BENCH))
 import pair_campaigns  # noqa: E402
@@ -31,8 +33,7 @@ def _campaign(folder: Path, rows: list[dict]) -> Path:
 
 
 def _run(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(BENCH / "pair_campaigns.py"), *map(str, args)],
-                          capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    return run_benchmark("pair_campaigns.py", *args, timeout_s=60)
 
 
 def test_the_sign_test_is_the_two_sided_binomial():

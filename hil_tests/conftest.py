@@ -13,6 +13,10 @@ import pytest
 
 from hil_tests.support.processes import REPO_ROOT, ProcessGroup
 
+# A real autopilot's log the project did not write (ArduPilot on a Pixhawk, recorded by Mission
+# Planner; ../shared/logs/README.md): what the reader and the replay must do with a foreign log.
+FOREIGN_TLOG = Path("/work/shared/logs/ardupilot-pixhawk-2018-09-25.tlog")
+
 # The suite's modules import as `hil_tests.…` whether pytest was started as `pytest` or
 # `python3 -m pytest`.
 if str(REPO_ROOT) not in sys.path:
@@ -38,6 +42,16 @@ def procs(tmp_path, _compiled_core_warm):
         yield group
     finally:
         group.close()
+
+
+@pytest.fixture(scope="session")
+def foreign_tlog() -> Path:
+    """FOREIGN_TLOG; a test that needs it fails, in one line, where it is missing: skipped, the
+    foreign-log tests would pass on a machine that cannot run them."""
+    if not FOREIGN_TLOG.is_file():
+        pytest.fail(f"the foreign log {FOREIGN_TLOG} is not there (the tests of a log the project "
+                    "did not write need it)", pytrace=False)
+    return FOREIGN_TLOG
 
 
 @pytest.fixture

@@ -13,10 +13,10 @@ then flew backstepping only. Today's variant keeps that 1 mm to 5.6 cm at 70 s (
 1.2–1.9 mm), and its six runs of 2026-12-24 were within 10 % (docs/controller.md, "Leaving the
 formation").
 
-The others' max |e| is taken over the ticks on which *their* θ is known. Table III's own sums
-need every vehicle's, and a killed or silent vehicle's θ is unknown from the fault on: the
-fleet's Table III ended at the fault, and until 2026-12-24 the kill and failsafe cases checked
-the max |e| of 213 and 23 ticks after it.
+The others' max |e| is taken over the ticks on which *their* θ is known: metrics.json's per-UAV
+table (`_own_ticks`). Table III's own sums need every vehicle's, and a killed or silent vehicle's
+θ is unknown from the fault on: the fleet's Table III ends at the fault, and until 2026-12-24 the
+kill and failsafe cases checked the max |e| of 213 and 23 ticks after it.
 
 Before issue 12 the disarmed UAV kept publishing valid neighbour states and dragged the others to
 a max |e| of 256 m, 15× their no-fault 17 m (the issue's lockstep measurement, proposed law).
@@ -72,27 +72,47 @@ def _pair_shape_m(sc, truth, from_s: float) -> float:
     return float(d[k])
 
 
-def _others_max_e_m(flight, sc) -> dict[int, tuple[float, float, float]]:
-    """Each of OTHERS' max |e| per axis over t ≥ transient, on the ticks where *their* θ is
-    known (Table III's own sums over the ticks where every vehicle's is: after a kill or in the
-    failsafe the victim's θ is unknown, and Table III of the fleet then ends at the fault, so its
-    max fluctuation could not see what the fault does). Asserts that the ticks cover the flight
-    after the fault."""
-    from tools.flight.fly import load_record, tracking_error
+def _others_max_e_m(doc: dict, controller: str, sc) -> dict[int, tuple[float, float, float]]:
+    """Each of OTHERS' max |e| per axis over t ≥ transient, from metrics.json's per-UAV table
+    (`_own_ticks`: each UAV over the ticks where *its own* θ is known; the fleet's Table III sums
+    over the ticks where every vehicle's is, and after a kill or in the failsafe the victim's θ
+    is unknown, so the fleet's table ends at the fault and its max fluctuation cannot see what
+    the fault does). Asserts that those ticks cover the flight after the fault: at most 1 % of
+    its ticks missing, and the last second there."""
+    run = doc["_runs"][controller]
+    flown_s, tick_s = run["sim_s_run"], sc.scenario.tick_us * 1e-6
+    n_ticks = round(flown_s / tick_s) + 1
+    n_after = round((flown_s - DISARM_AT_S) / tick_s)
+    out = {}
+    for s in OTHERS:
+        own = run["own_ticks"][str(s)]
+        print(f"UAV {s}: error known on {own['ticks_used']} of {n_ticks} ticks, to t = "
+              f"{own['until_s']:g} s (the whole fleet's on {run['ticks_used']})")
+        assert n_ticks - own["ticks_used"] <= 0.01 * n_after and own["until_s"] >= flown_s - 1.0
+        rows = doc["_own_ticks"][controller][str(s)]
+        out[s] = tuple(rows[axis]["max_fluctuation"] for axis in "xyz")
+    return out
 
-    rec = load_record(flight.folder)
-    e = tracking_error(rec)
-    cols = [rec.sysids.index(s) for s in OTHERS]
-    t = rec.t_s
-    steady = t >= sc.scenario.transient_s
-    known = steady & np.isfinite(e[:, cols]).all(axis=(1, 2))
-    after = t >= DISARM_AT_S
-    fleet = np.isfinite(e[after]).all(axis=(1, 2)).sum()
-    print(f"UAVs {OTHERS}: error known on {known[after].sum()} of {after.sum()} ticks after "
-          f"{DISARM_AT_S:g} s (the whole fleet's on {fleet})")
-    assert known[after].sum() >= 0.99 * after.sum() and t[known][-1] >= t[-1] - 1.0
-    return {s: tuple(float(v) for v in np.abs(e[known, c]).max(axis=0))
-            for s, c in zip(OTHERS, cols)}
+
+def _check_tables(flight, fault: str, controller: str, sc) -> dict:
+    """table.txt and metrics.json after the fault: Table III of the fleet to the end after a
+    disarm (the disarmed law still steps, its θ is known), to the fault after a kill or in the
+    failsafe, and table.txt then says so and adds each UAV's own table. Returns OTHERS' max |e|
+    (`_others_max_e_m`)."""
+    from tools.flight.fly import analyse_run
+    doc = analyse_run(flight.folder, plots=False)
+    run = doc["_runs"][controller]
+    table = (flight.folder / "table.txt").read_text()
+    title = table.splitlines()[0]
+    print(f"Table III until t = {run['table_until_s']} s of {run['sim_s_run']} s: {title}")
+    if fault == "disarm":
+        assert run["table_until_s"] >= run["sim_s_run"] - 0.02 and "only:" not in title
+        assert "each UAV over the ticks its own error is known" not in table
+    else:
+        assert DISARM_AT_S <= run["table_until_s"] < DISARM_AT_S + 2.0
+        assert f"over t <= {run['table_until_s']:g} s only:" in title, title
+        assert "Table III, each UAV over the ticks its own error is known (UAV1 t <= " in table
+    return _others_max_e_m(doc, controller, sc)
 
 
 def _start_fault(fault, flight, proxy) -> None:
@@ -164,18 +184,7 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, controller, pr
                                        if isinstance(r[k], (int, float)) and not
                                        isinstance(r[k], bool))[:600])
         assert r["neighbour_dropouts"] >= 1
-    # Table III of the fleet: to the end after a disarm (the disarmed law still steps, its θ is
-    # known), to the fault after a kill or in the failsafe, and table.txt then says so
-    from tools.flight.fly import analyse_run
-    run = analyse_run(flight.folder, plots=False)["_runs"][controller]
-    title = (flight.folder / "table.txt").read_text().splitlines()[0]
-    print(f"Table III until t = {run['table_until_s']} s of {run['sim_s_run']} s: {title}")
-    if fault == "disarm":
-        assert run["table_until_s"] >= run["sim_s_run"] - 0.02 and "only:" not in title
-    else:
-        assert DISARM_AT_S <= run["table_until_s"] < DISARM_AT_S + 2.0
-        assert f"over t <= {run['table_until_s']:g} s only:" in title, title
-    max_e = _others_max_e_m(flight, sc)
+    max_e = _check_tables(flight, fault, controller, sc)
     for s in OTHERS:
         got = max_e[s]
         print(f"UAV {s}: max |e| x/y/z " + " / ".join(f"{g:.3f}" for g in got) + " m (no fault "

@@ -9,7 +9,9 @@ A run shorter than the transient has no steady-state samples: those two are then
 
 `TrackingMetrics` accumulates on every tick with no per-tick allocation; the closed loop feeds it
 every tick even though it stores its time series decimated. Its sums are one compiled kernel,
-`accumulate_tick`, which the in-process closed loop's compiled tick also calls.
+`accumulate_tick`, which the in-process closed loop's compiled tick also calls; `update_ticks`
+runs the same sums over a recorded series (the ticks chosen by index), in one compiled call, with
+the same additions in the same order as a loop of `update`.
 """
 from __future__ import annotations
 
@@ -51,6 +53,14 @@ class TrackingMetrics:
         if steady:
             self.n_steady += 1
 
+    def update_ticks(self, t_s: np.ndarray, e: np.ndarray, ticks: np.ndarray, dt_s: float) -> None:
+        """Add the ticks `ticks` (indices, in order) of a series: e[T, N, 3] at times t_s[T],
+        each held for dt_s; the same sums, bit for bit, as `update` on each of them."""
+        n_steady = accumulate_ticks(self.iae, self.max_abs, self.sum_e, e, t_s,
+                                    np.asarray(ticks, dtype=np.int64), dt_s, self.transient_s)
+        self.n_ticks += len(ticks)
+        self.n_steady += n_steady
+
     def arrays(self) -> dict[str, np.ndarray]:
         """{metric: float64[N, 3]}."""
         if self.n_steady:
@@ -86,6 +96,20 @@ def accumulate_tick(iae, max_abs, sum_e, e, dt_s, steady):
                 if a > m or a != a:  # np.maximum: the larger, or the NaN
                     max_abs[i, k] = a
                 sum_e[i, k] += e[i, k]
+
+
+@njit(cache=True)
+def accumulate_ticks(iae, max_abs, sum_e, e, t_s, ticks, dt_s, transient_s):
+    """`accumulate_tick` on e[k] for each k of `ticks`, in order, steady from t_s[k] ≥
+    transient_s on; returns how many of them were steady."""
+    n_steady = 0
+    for j in range(ticks.shape[0]):
+        k = ticks[j]
+        steady = t_s[k] >= transient_s
+        accumulate_tick(iae, max_abs, sum_e, e[k], dt_s, steady)
+        if steady:
+            n_steady += 1
+    return n_steady
 
 
 def metrics_from_series(t_s: np.ndarray, e: np.ndarray, dt_s: float, transient_s: float,

@@ -12,12 +12,12 @@ from typing import Callable
 from firmware_py.base.errors import UserError
 from tools.campaign.executors import _run_dask, _run_local
 from tools.campaign.plan import (
-    KEEP_TLOGS,
     PLAN_NAME,
     RESULTS_NAME,
     SCENARIO_COPY,
     SPEC_COPY,
     Plan,
+    keep_tlogs_expected,
     load_plan,
 )
 from tools.campaign.results import ResultsWriter, read_rows
@@ -149,13 +149,11 @@ def run_campaign(plan: Plan, out_dir: str | os.PathLike, *, workers: int | None 
 
 
 def check_keep_tlogs(plan: Plan, keep_tlogs: str) -> str:
-    """--keep-tlogs, checked as the spec's campaign.keep_tlogs is (one line if it is wrong)."""
-    if keep_tlogs not in KEEP_TLOGS:
-        raise UserError(f"--keep-tlogs: expected one of {', '.join(KEEP_TLOGS)}, got "
-                        f"{keep_tlogs!r}")
-    if keep_tlogs != "all" and plan.stack != "sitl":
-        raise UserError(f"--keep-tlogs {keep_tlogs}: the campaign's stack is {plan.stack}, "
-                        "which writes no tlogs (stack = \"sitl\" does)")
+    """--keep-tlogs, checked by the spec's rule (`plan.keep_tlogs_expected`; one line if it is
+    wrong)."""
+    expected = keep_tlogs_expected(plan.stack, keep_tlogs)
+    if expected is not None:
+        raise UserError(f"--keep-tlogs: expected {expected}, got {keep_tlogs!r}")
     return keep_tlogs
 
 

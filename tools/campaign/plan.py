@@ -368,13 +368,22 @@ def _firmware_processes(where: str, stack: str, processes: Any) -> int | None:
     return processes
 
 
-def _keep_tlogs(where: str, stack: str, keep: Any) -> str:
-    """`campaign.keep_tlogs`: one of KEEP_TLOGS; other than "all" only for a sitl campaign."""
+def keep_tlogs_expected(stack: str, keep: Any) -> str | None:
+    """The one rule of `campaign.keep_tlogs` and `--keep-tlogs`: None when `keep` may be a
+    campaign's of this `stack`, else what was expected (one of KEEP_TLOGS; other than "all" only
+    for a sitl campaign, the one stack that writes tlogs)."""
     if keep not in KEEP_TLOGS:
-        raise field_error(where, "campaign.keep_tlogs", "one of " + ", ".join(KEEP_TLOGS), keep)
+        return "one of " + ", ".join(KEEP_TLOGS)
     if keep != "all" and stack != "sitl":
-        raise field_error(where, "campaign.keep_tlogs",
-                          'all (the default; stack = "sitl" alone writes tlogs)', keep)
+        return f'all (the default; stack = "sitl" alone writes tlogs, this one is {stack})'
+    return None
+
+
+def _keep_tlogs(where: str, stack: str, keep: Any) -> str:
+    """`campaign.keep_tlogs`, checked by `keep_tlogs_expected`."""
+    expected = keep_tlogs_expected(stack, keep)
+    if expected is not None:
+        raise field_error(where, "campaign.keep_tlogs", expected, keep)
     return keep
 
 

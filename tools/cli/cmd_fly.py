@@ -55,6 +55,14 @@ def _fmt(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
 
 
+def _print_rows(metrics: dict, indent: str = "  ") -> None:
+    """One line per UAV of a Table III ({sysid: {axis: {...}}}): IAE and max |e| per axis."""
+    for sysid, axes in metrics.items():
+        print(f"{indent}UAV{sysid}: IAE x/y/z " + " / ".join(_fmt(axes[a]["iae"]) for a in "xyz")
+              + " m·s, max |e| " + " / ".join(_fmt(axes[a]["max_fluctuation"]) for a in "xyz")
+              + " m")
+
+
 def _fmt_us(x) -> str:
     return "n/a" if x is None else f"{x:.0f} µs"
 
@@ -86,12 +94,11 @@ def run(args) -> int:
     if res.learning_law:
         print(f"  learning: {res.learning_law}")
     if res.metrics:
-        for sysid, axes in res.metrics.items():
-            print(f"  UAV{sysid}: IAE x/y/z " + " / ".join(_fmt(axes[a]["iae"]) for a in "xyz")
-                  + " m·s, max |e| " + " / ".join(_fmt(axes[a]["max_fluctuation"]) for a in "xyz")
-                  + " m")
+        _print_rows(res.metrics)
     if res.metrics and res.table_note:
-        print(f"  {res.table_note}")
+        print(f"  {res.table_note}:")
+        if res.own_metrics:
+            _print_rows(res.own_metrics, indent="    ")
     if res.shape:
         print(f"  formation shape error max {_fmt(res.shape['max_m'])} m after the transient, "
               f"{_fmt(res.shape['final_m'])} m at the end (positions against one common "

@@ -88,6 +88,9 @@ class FlyResult:
     # ends early, the line that says so (None: it covers the flight)
     table_until_s: float | None = None
     table_note: str | None = None
+    # when it ends early: each UAV's Table III over the ticks its own error is known
+    # (metrics.json `_own_ticks`; None when the fleet's table covers the flight)
+    own_metrics: dict | None = None
     interrupted: bool = False
     timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
     learning_law: str | None = None  # the proposed controller's learning (None: other kinds)
@@ -268,7 +271,9 @@ def _analyse_into(result: FlyResult, folder: Path, kind: str) -> None:
         if flown_s is not None and tick_us and table_ends_early(result.table_until_s, flown_s,
                                                                 tick_us):
             result.table_note = (f"Table III covers t <= {result.table_until_s:g} s of "
-                                 f"{flown_s:g} s: {TABLE_CUT_WHY}")
+                                 f"{flown_s:g} s: {TABLE_CUT_WHY}; "
+                                 + own_table_title(run.get("own_ticks") or {}))
+            result.own_metrics = doc.get("_own_ticks", {}).get(kind)
     except Exception as exc:  # the recordings are kept whatever the analysis thinks of them
         note = f"analysis failed: {type(exc).__name__}: {exc}"
         result.reason = f"{result.reason}; {note}" if result.reason else note
@@ -554,6 +559,13 @@ TABLE_CUT_WHY = ("after it some UAV's θ is unknown (its firmware silent, or in 
                  "or diverged)")
 
 
+def own_table_title(own_ticks: dict) -> str:
+    """The title of the per-UAV table (metrics.json `_own_ticks`), with each UAV's last tick."""
+    ends = ", ".join(f"UAV{s} t <= {v['until_s']:g} s" if v["until_s"] is not None
+                     else f"UAV{s} no tick" for s, v in own_ticks.items())
+    return f"Table III, each UAV over the ticks its own error is known ({ends})"
+
+
 def table_ends_early(table_until_s: float | None, flown_s: float, tick_us: int) -> bool:
     """Whether Table III stops more than ten ticks before the flight's last state (a fault
     that silenced a firmware; a flight's last tick or two may have no NBR, which is not one)."""
@@ -566,12 +578,32 @@ def _metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, np.ndarray]:
 
     sc = rec.scenario
     m = TrackingMetrics(len(rec.sysids), sc.scenario.transient_s)
-    dt_s = sc.scenario.tick_us * 1e-6
-    t_s = rec.t_s  # once: the property builds the whole array on each access
     used = np.flatnonzero(np.isfinite(e).all(axis=(1, 2)))
-    for k in used:
-        m.update(float(t_s[k]), e[k], dt_s)
+    m.update_ticks(rec.t_s, e, used, sc.scenario.tick_us * 1e-6)
     return m.as_dict(rec.sysids), used
+
+
+def _own_metrics(rec: FlightRecord, e: np.ndarray) -> tuple[dict, dict]:
+    """Each UAV's Table III rows over the ticks where *its own* error is known: after a fault
+    that silences one firmware, the others' figures to the end of the flight, which the fleet's
+    table (every vehicle's error known) cannot give. Returns (metrics as `_metrics` gives them,
+    {sysid: {"ticks_used", "until_s"}}). On a tick where every error is known both tables add the
+    same terms in the same order, so a UAV whose error is known wherever the fleet's is has the
+    same rows in both, bit for bit."""
+
+    sc = rec.scenario
+    t_s, dt_s = rec.t_s, sc.scenario.tick_us * 1e-6
+    rows: dict = {}
+    ticks: dict = {}
+    for i, sysid in enumerate(rec.sysids):
+        e_i = e[:, i:i + 1, :]
+        own = np.flatnonzero(np.isfinite(e_i).all(axis=(1, 2)))
+        m = TrackingMetrics(1, sc.scenario.transient_s)
+        m.update_ticks(t_s, e_i, own, dt_s)
+        rows[str(sysid)] = m.as_dict([sysid])[str(sysid)]
+        ticks[str(sysid)] = {"ticks_used": len(own),
+                             "until_s": float(t_s[own[-1]]) if len(own) else None}
+    return rows, ticks
 
 
 def firmware_reports(folder: Path) -> list[dict]:
@@ -735,6 +767,7 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     metrics, ticks = _metrics(rec, e)
     used = len(ticks)
     table_until_s = float(rec.t_s[ticks[-1]]) if used else None
+    own, own_ticks = _own_metrics(rec, e)
     procs = _process_summary(folder, rec)
     finite = np.isfinite(e) & np.isfinite(rec.e_fw_m)
     # How far the firmware's own error is from the ground truth's (float32 wire rounding only,
@@ -743,8 +776,9 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     status = status_hint or read_status(folder).get("status", "unknown")
     flown_s = float(rec.t_s[-1]) if len(rec.t_s) else 0.0
     doc = {kind: metrics if used else None,
+           "_own_ticks": {kind: own},
            "_runs": {kind: {"ticks_used": used, "table_until_s": table_until_s,
-                            "sim_s_run": flown_s,
+                            "own_ticks": own_ticks, "sim_s_run": flown_s,
                             "sim_s_planned": sc.scenario.duration_s, "status": status,
                             "max_gap_truth_vs_firmware_error_m": fw_gap}},
            "_scenario": {"name": sc.scenario.name, "path": str(folder / SCENARIO_FILE),
@@ -758,9 +792,12 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
     title = (f"Table III, {sc.scenario.name} flown in SITL ({sc.scenario.backend}, "
              f"{flown_s:g} of {sc.scenario.duration_s:g} s, transient {sc.scenario.transient_s:g} s"
              f"{'' if status == 'complete' else ', ' + status})")
-    if table_ends_early(table_until_s, flown_s, sc.scenario.tick_us):
+    ends_early = table_ends_early(table_until_s, flown_s, sc.scenario.tick_us)
+    if ends_early:
         title += f"; over t <= {table_until_s:g} s only: {TABLE_CUT_WHY}"
     table = format_table({kind: doc[kind]}, title=title)
+    if ends_early:
+        table += "\n\n" + format_table({kind: own}, title=own_table_title(own_ticks))
     tick_us = sc.scenario.tick_us
     rtf = procs["simulator"].get("real_time_factor")
     cpu = procs["cpu_us_per_vehicle_tick"]

@@ -13,8 +13,6 @@ from hil_tests.support.bridge_helpers import drain
 from mavlink_bridge import open_link, read_tlog
 from mavlink_bridge.tlog import TlogWriter
 
-REAL_LOG = "/work/shared/logs/ardupilot-pixhawk-2018-09-25.tlog"
-
 
 @pytest.fixture
 def written(tmp_path):
@@ -161,10 +159,10 @@ def test_iter_msgid_reads_a_timestamp_past_2_63_as_the_full_reader_does(tmp_path
                                                                         2**64 - 1]
 
 
-def test_iter_msgid_of_a_real_ardupilot_log_falls_back_to_the_full_reader():
+def test_iter_msgid_of_a_real_ardupilot_log_falls_back_to_the_full_reader(foreign_tlog):
     """ArduPilot's log holds messages of its own dialect: the scan hands it to the full reader,
     which counts them, and the records of the id are those the full reader finds."""
-    full, fast = read_tlog(REAL_LOG, lazy=True), read_tlog(REAL_LOG)
+    full, fast = read_tlog(foreign_tlog, lazy=True), read_tlog(foreign_tlog)
     want = [t for t, m in full if m.get_msgId() == 36]  # SERVO_OUTPUT_RAW
     assert [t for t, _ in fast.iter_msgid(36)] == want and want
     assert _counts(fast) == _counts(full) and fast.undecoded
@@ -188,13 +186,13 @@ def test_mavlogdump_reads_our_tlog(written):
     assert sum("HIL_STATE_QUATERNION" in ln for ln in lines) == 200
 
 
-def test_real_ardupilot_log_is_read_to_the_end_counting_foreign_messages():
-    r = read_tlog(REAL_LOG)
+def test_real_ardupilot_log_is_read_to_the_end_counting_foreign_messages(foreign_tlog):
+    r = read_tlog(foreign_tlog)
     n = sum(1 for _ in r)
     assert r.records == 53446  # the README's count
     assert n == r.decoded and r.decoded + sum(r.undecoded.values()) == r.records
     assert r.undecoded["AHRS2"] > 0 and r.undecoded["EKF_STATUS_REPORT"] > 0
-    assert r.stop_reason is None and r.end_offset == os.path.getsize(REAL_LOG)
+    assert r.stop_reason is None and r.end_offset == os.path.getsize(foreign_tlog)
     assert r.crc_errors == 0 and r.errors == []
 
 

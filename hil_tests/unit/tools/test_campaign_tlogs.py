@@ -92,7 +92,8 @@ def _refused_in_one_line(capsys, out: Path, args: list[str], words: tuple[str, .
 @pytest.mark.parametrize("extra, stack, words", [
     ('keep_tlogs = "some"', "sitl", "one of all, failed, none"),
     ("keep_tlogs = false", "sitl", "one of all, failed, none"),
-    ('keep_tlogs = "none"', "kinematic", 'stack = "sitl" alone writes tlogs'),
+    ('keep_tlogs = "none"', "kinematic", 'stack = "sitl" alone writes tlogs, this one is '
+                                         'kinematic'),
 ])
 def test_a_bad_spec_field_is_one_line_and_makes_no_folder(tmp_path, capsys, extra, stack, words):
     _refused_in_one_line(capsys, tmp_path / "out", [str(_spec(tmp_path, extra, stack))],
@@ -102,7 +103,7 @@ def test_a_bad_spec_field_is_one_line_and_makes_no_folder(tmp_path, capsys, extr
 @pytest.mark.parametrize("value, stack, words", [
     ("some", "sitl", "expected one of all, failed, none"),
     ("", "sitl", "expected one of all, failed, none"),
-    ("failed", "kinematic", "stack is kinematic, which writes no tlogs"),
+    ("failed", "kinematic", 'stack = "sitl" alone writes tlogs, this one is kinematic'),
 ])
 def test_a_bad_flag_is_one_line_and_makes_no_folder(tmp_path, capsys, value, stack, words):
     out = tmp_path / "out"

@@ -65,20 +65,28 @@ def test_a_table_that_ends_before_the_flight_says_where(monkeypatch):
     """Table III sums over the ticks where every UAV's θ is known: after a kill it ends at the
     kill, and the result says so; a table that ends on the flight's last ticks says nothing."""
     metrics = {"1": {"x": {"iae": 1.0, "max_fluctuation": 0.1, "offset": 0.0}}}
+    own = {"1": {"x": {"iae": 3.0, "max_fluctuation": 0.2, "offset": 0.0}}}
+    own_ticks = {"1": {"ticks_used": 60000, "until_s": 120.0},
+                 "2": {"ticks_used": 20108, "until_s": 40.216}}
     for until_s, note in ((40.216, "Table III covers t <= 40.216 s of 120 s: after it some "
                                    "UAV's θ is unknown"),
                           (119.98, None), (119.998, None)):
-        doc = {**_doc({"1": 60000}, metrics),
-               "_runs": {"proposed": {"table_until_s": until_s, "sim_s_run": 120.0}},
+        doc = {**_doc({"1": 60000}, metrics), "_own_ticks": {"proposed": own},
+               "_runs": {"proposed": {"table_until_s": until_s, "sim_s_run": 120.0,
+                                      "own_ticks": own_ticks}},
                "_scenario": {"tick_us": 2000}}
         monkeypatch.setattr(fly, "analyse_run", lambda folder, status_hint=None, d=doc: d)
         res = _result()
         fly._analyse_into(res, Path("run"), "proposed")
         assert res.status == "complete" and res.table_until_s == until_s
         if note is None:
-            assert res.table_note is None
+            assert res.table_note is None and res.own_metrics is None
         else:
             assert res.table_note.startswith(note), res.table_note
+            # and where each UAV's own rows end, which the result then carries
+            assert res.table_note.endswith("each UAV over the ticks its own error is known "
+                                           "(UAV1 t <= 120 s, UAV2 t <= 40.216 s)"), res.table_note
+            assert res.own_metrics == own
     assert fly.table_ends_early(119.979, 120.0, 2000) and not fly.table_ends_early(None, 120.0,
                                                                                    2000)
 
@@ -112,3 +120,61 @@ def test_progress_is_the_ticks_time_and_ignores_other_clocks():
     finally:
         out.close()
         w.close()
+
+
+def test_each_uav_over_its_own_ticks(monkeypatch):
+    """`_own_metrics`: a UAV whose error is known wherever the fleet's is has the fleet table's
+    rows bit for bit; after UAV 2 falls silent the fleet's table ends there, and UAVs 1 and 3
+    keep their rows over the whole flight (their max |e| after the fault included)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tools.analysis.metrics import TrackingMetrics
+
+    sc = SimpleNamespace(scenario=SimpleNamespace(transient_s=1.0, tick_us=2000))
+    t_us = np.arange(2500) * 2000
+    rec = SimpleNamespace(scenario=sc, sysids=[1, 2, 3], time_usec=t_us, t_s=t_us * 1e-6)
+    e = np.random.default_rng(3).normal(0.0, 1.0, (len(t_us), 3, 3))
+    fleet, used = fly._metrics(rec, e)
+    own, ticks = fly._own_metrics(rec, e)
+    assert own == fleet and len(used) == len(t_us)
+    assert ticks["2"] == {"ticks_used": len(t_us), "until_s": float(rec.t_s[-1])}
+
+    e[2000:, 1, :] = np.nan  # UAV 2 silent from t = 4 s
+    e[2100, 0, :] = 9.0  # UAV 1's largest error, after it
+    fleet, used = fly._metrics(rec, e)
+    own, ticks = fly._own_metrics(rec, e)
+    assert used[-1] == 1999 and ticks["2"] == {"ticks_used": 2000, "until_s": float(rec.t_s[1999])}
+    assert ticks["1"]["until_s"] == ticks["3"]["until_s"] == float(rec.t_s[-1])
+    assert own["1"]["x"]["max_fluctuation"] == 9.0 > fleet["1"]["x"]["max_fluctuation"]
+    assert own["2"] == fleet["2"]  # its own ticks are the fleet's
+    ref = TrackingMetrics(1, 1.0)
+    ref.update_ticks(rec.t_s, e[:, 2:3, :], np.arange(len(t_us)), 0.002)
+    assert own["3"] == ref.as_dict([3])["3"]
+
+
+def test_the_command_prints_each_uav_own_rows_after_the_note(monkeypatch, capsys):
+    """`formation fly`: when Table III ends early, the note and then each UAV's own rows."""
+    from types import SimpleNamespace
+
+    import tools.cli.cmd_fly as cmd_fly
+
+    row = {a: {"iae": 1.5, "max_fluctuation": 0.25, "offset": 0.0} for a in "xyz"}
+    res = _result()
+    res.metrics = {"1": row, "2": row}
+    res.table_note = "Table III covers t <= 40.2 s of 120 s: …; each UAV over …"
+    res.own_metrics = {"1": {**row, "x": {"iae": 4.5, "max_fluctuation": 0.75, "offset": 0.0}},
+                       "2": row}
+    monkeypatch.setattr(fly, "fly_scenario", lambda *a, **k: res)
+    args = SimpleNamespace(timeout=None, gcs=[], set=[], duration=None, scenario="jsbsim-b",
+                           controller=None, run_dir=None, realtime=False, no_progress=True,
+                           out="runs", firmware_processes=None)
+    assert cmd_fly.run(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    k = out.index("  Table III covers t <= 40.2 s of 120 s: …; each UAV over …:")
+    assert out[k - 2:k] == ["  UAV1: IAE x/y/z 1.5 / 1.5 / 1.5 m·s, max |e| 0.25 / 0.25 / 0.25 m",
+                            "  UAV2: IAE x/y/z 1.5 / 1.5 / 1.5 m·s, max |e| 0.25 / 0.25 / 0.25 m"]
+    assert out[k + 1:k + 3] == [
+        "    UAV1: IAE x/y/z 4.5 / 1.5 / 1.5 m·s, max |e| 0.75 / 0.25 / 0.25 m",
+        "    UAV2: IAE x/y/z 1.5 / 1.5 / 1.5 m·s, max |e| 0.25 / 0.25 / 0.25 m"]

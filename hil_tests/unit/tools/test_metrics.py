@@ -76,3 +76,29 @@ def test_table_names_every_controller_and_marks_a_diverged_one():
     text = format_table({"proposed": None, "backstepping": m, "dob": m}, title="T")
     assert "diverged" in text and "backstepping" in text and "dob" in text
     assert "IAE" in text and "offset" in text and "max fluctuation" in text
+
+
+def test_update_ticks_is_a_loop_of_update_bit_for_bit():
+    """`update_ticks` (one compiled call over a recorded series) adds the same terms in the same
+    order as `update` tick by tick: the same sums to the last bit, over any chosen ticks, with a
+    NaN kept where `update` keeps it."""
+    rng = np.random.default_rng(7)
+    t = np.arange(3000) * DT
+    e = rng.normal(0.0, 2.0, (len(t), 3, 3))
+    e[1200, 1, 2] = np.nan
+    for ticks in (np.arange(len(t)), np.flatnonzero(rng.random(len(t)) < 0.6),
+                  np.arange(0, 1000), np.arange(0)):
+        loop, once = TrackingMetrics(3, 1.5), TrackingMetrics(3, 1.5)
+        for k in ticks:
+            loop.update(float(t[k]), e[k], DT)
+        once.update_ticks(t, e, ticks, DT)
+        assert (loop.n_ticks, loop.n_steady) == (once.n_ticks, once.n_steady)
+        for name, a in loop.arrays().items():
+            b = once.arrays()[name]
+            assert np.array_equal(a, b, equal_nan=True), name
+            assert a.tobytes() == b.tobytes(), name
+    # one UAV's column as a view (the per-UAV table of `formation fly`)
+    col, full = TrackingMetrics(1, 1.5), TrackingMetrics(3, 1.5)
+    col.update_ticks(t, e[:, 2:3, :], np.arange(len(t)), DT)
+    full.update_ticks(t, e, np.arange(len(t)), DT)
+    assert col.arrays()["iae"].tobytes() == full.arrays()["iae"][2:3].tobytes()

@@ -18,8 +18,6 @@ from hil_tests.support.processes import formation_cmd, run_formation
 
 pytestmark = pytest.mark.timeout(300)
 
-FOREIGN = Path("/work/shared/logs/ardupilot-pixhawk-2018-09-25.tlog")
-needs_foreign = pytest.mark.skipif(not FOREIGN.exists(), reason="the ArduPilot log is not here")
 
 
 def record_offsets(data: bytes) -> list[int]:
@@ -79,12 +77,11 @@ def flown(tmp_path_factory) -> Path:
     return run
 
 
-@needs_foreign
-def test_foreign_log_is_read_to_the_end() -> None:
+def test_foreign_log_is_read_to_the_end(foreign_tlog) -> None:
     from tools.flight.replay import read_log
 
-    log = read_log(FOREIGN)
-    data = FOREIGN.read_bytes()
+    log = read_log(foreign_tlog)
+    data = foreign_tlog.read_bytes()
     assert log.records == len(record_offsets(data))
     assert log.error_line() is None and log.stop_reason is None
     assert log.decoded + sum(log.undecoded.values()) == log.records
@@ -92,20 +89,18 @@ def test_foreign_log_is_read_to_the_end() -> None:
     assert log.vehicles == {}
 
 
-@needs_foreign
-def test_foreign_log_has_nothing_to_reexecute_and_says_so() -> None:
-    cp = run_formation(["replay", str(FOREIGN)], timeout_s=120)
+def test_foreign_log_has_nothing_to_reexecute_and_says_so(foreign_tlog) -> None:
+    cp = run_formation(["replay", str(foreign_tlog)], timeout_s=120)
     assert cp.returncode == 2
     line = one_line_error(cp)
     assert "holds no simulator-to-firmware messages of this project's vehicles" in line
 
 
-@needs_foreign
-def test_playback_of_the_foreign_log_keeps_its_spacing(procs, tmp_path) -> None:
+def test_playback_of_the_foreign_log_keeps_its_spacing(procs, tmp_path, foreign_tlog) -> None:
     from tools.flight.replay import read_log
 
     speed, span_s = 4.0, 8.0
-    log = read_log(FOREIGN)
+    log = read_log(foreign_tlog)
     frames = list(log.all_frames())
     t0 = frames[0][0]
     expected = [(ts - t0) * 1e-6 / speed for ts, _, _ in frames if (ts - t0) * 1e-6 <= span_s]
@@ -115,9 +110,9 @@ def test_playback_of_the_foreign_log_keeps_its_spacing(procs, tmp_path) -> None:
         rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         rx.settimeout(0.2)
         port = rx.getsockname()[1]
-        p = procs.start(formation_cmd("replay", str(FOREIGN), "--to", f"udpout:127.0.0.1:{port}",
-                                      "--speed", str(speed), "--seconds", str(span_s),
-                                      "--out", str(tmp_path)),
+        p = procs.start(formation_cmd("replay", str(foreign_tlog), "--to",
+                                      f"udpout:127.0.0.1:{port}", "--speed", str(speed),
+                                      "--seconds", str(span_s), "--out", str(tmp_path)),
                         name="playback")
         got: list[tuple[float, bytes]] = []
         deadline = time.monotonic() + 120

@@ -593,31 +593,26 @@ class Simulator:
             return EXIT_SIGTERM, "stopped by SIGTERM"
         return EXIT_SIGINT, "stopped by SIGINT"
 
-    def _run_lockstep(self):  # noqa: C901 -- the lockstep loop; not split yet
-        backend, gate, tick_us = self.backend, self.gate, self.tick_us
-        commands = self.commands
-        send_state = self._send_state
-        n = self.n
-        tick = 0
+    def _run_lockstep(self):
+        """The lockstep loop: wait for every vehicle's answer to the tick's state, step, send the
+        next states; returns (exit code, reason, ticks flown)."""
         # Step each vehicle as soon as its own answer is in (a backend whose vehicles share
         # nothing inside a step; JSBSim): the step leaves the tick's critical path but for the
         # vehicle that answers last. Only an answer the gate took as the tick's first is final;
         # a held command (rejected, lost) can still be replaced by a late good answer, so those
         # vehicles are stepped when the tick is complete, as every vehicle was before.
-        split = backend.vehicle_steps and self.early_step
-        answered_now = self._answered_now
-        stepped = [False] * n
+        split = self.backend.vehicle_steps and self.early_step
+        gate, answered_now = self.gate, self._answered_now
+        stepped = [False] * self.n
+        tick = 0
         self._send_states()
-        gate.begin(backend.time_usec)
-        answered_now.clear()
-        if split:
-            backend.begin_step(tick_us)
+        self._open_tick(split)
         # Retransmission (a lost state or answer must not stall the fleet for the vehicle
         # timeout): every `sitl.retransmit_ms` of wall time without a complete tick, the tick's
         # state is sent again to each vehicle that has not answered it. The firmware answers a
         # state it has already answered with its cached answer, without stepping again
-        # (idempotent), so
-        # the flight stays deterministic; the vehicle timeout still catches a dead firmware.
+        # (idempotent), so the flight stays deterministic; the vehicle timeout still catches a
+        # dead firmware.
         retransmit_ns = self.retransmit_ms * 1_000_000
         keepalive_ns = self.keepalive_ms * 1_000_000
         sent_ns = kept_ns = self.clock_ns()
@@ -625,49 +620,18 @@ class Simulator:
             if split and answered_now:
                 self._step_answered(stepped)
             if gate.complete:
-                # Step every vehicle, then send every state: measured 2x faster than sending
-                # each state as soon as its vehicle is stepped (fewer wake-ups and context
-                # switches on both sides). The last tick sends nothing.
-                last = backend.time_usec + tick_us >= self.end_usec
-                if split:
-                    self._step_the_rest(stepped)
-                else:
-                    backend.step(tick_us, commands)
-                if not last:
-                    for i in range(n):
-                        send_state(i)
                 tick += 1
-                self._record(tick)
-                if backend.fault is not None:
-                    return EXIT_FAULT, backend.fault, tick
-                if last:
-                    return EXIT_DONE, "end of scenario", tick
-                self.flush_gcs()
-                gate.begin(backend.time_usec)
-                answered_now.clear()
-                if split:
-                    backend.begin_step(tick_us)
+                end = self._complete_tick(tick, split, stepped)
+                if end is not None:
+                    return (*end, tick)
                 sent_ns = kept_ns = gate.opened_ns
-                if self.stop_signal is not None:
-                    return (*self._stop_status(), tick)
                 continue
             if self.stop_signal is not None:
                 return (*self._stop_status(), tick)
-            late = gate.overdue()
-            if late:
-                # Drain the sockets before blaming anyone: when the simulator itself stalled
-                # (descheduled under load, SIGSTOP) the answers are waiting in the buffers, and
-                # the wall clock has run past the timeout without any vehicle being late.
-                self.poll_ready(0.0)
-                if gate.complete:
-                    continue
-                late = gate.overdue()
-                for i in late:
-                    if self._timeout(i, self.timeout_ms):
-                        return (EXIT_FAULT, f"vehicle {self.sysids[i]} did not answer within "
-                                f"{self.timeout_ms} ms at t = {backend.time_usec / 1e6:.3f} s",
-                                tick)
-                    gate.mark_lost(i)
+            if gate.overdue():
+                end = self._overdue()
+                if end is not None:
+                    return (*end, tick)
                 continue
             now = self.clock_ns()
             if now - sent_ns >= retransmit_ns:
@@ -680,6 +644,55 @@ class Simulator:
             remaining_ns = min(gate.timeout_ns - (now - gate.opened_ns),
                                sent_ns + retransmit_ns - now, kept_ns + keepalive_ns - now)
             self.poll_ready(min(0.05, max(0, remaining_ns) / 1e9), 1)
+
+    def _open_tick(self, split: bool) -> None:
+        """The gate opens on the states just sent; an early-stepping backend begins the step."""
+        self.gate.begin(self.backend.time_usec)
+        self._answered_now.clear()
+        if split:
+            self.backend.begin_step(self.tick_us)
+
+    def _complete_tick(self, tick: int, split: bool, stepped: list) -> tuple | None:
+        """Every answer is in: step every vehicle, then send every state (measured 2x faster
+        than sending each state as soon as its vehicle is stepped: fewer wake-ups and context
+        switches on both sides; the last tick sends nothing), record tick `tick`, open the next.
+        Returns (exit code, reason) when the flight ends here, else None."""
+        backend = self.backend
+        last = backend.time_usec + self.tick_us >= self.end_usec
+        if split:
+            self._step_the_rest(stepped)
+        else:
+            backend.step(self.tick_us, self.commands)
+        if not last:
+            send_state = self._send_state
+            for i in range(self.n):
+                send_state(i)
+        self._record(tick)
+        if backend.fault is not None:
+            return EXIT_FAULT, backend.fault
+        if last:
+            return EXIT_DONE, "end of scenario"
+        self.flush_gcs()
+        self._open_tick(split)
+        if self.stop_signal is not None:
+            return self._stop_status()
+        return None
+
+    def _overdue(self) -> tuple | None:
+        """Some vehicle is past the vehicle timeout. Drain the sockets before blaming anyone:
+        when the simulator itself stalled (descheduled under load, SIGSTOP) the answers are
+        waiting in the buffers, and the wall clock has run past the timeout without any vehicle
+        being late. Returns (exit code, reason) when the flight must stop, else None."""
+        gate = self.gate
+        self.poll_ready(0.0)
+        if gate.complete:
+            return None
+        for i in gate.overdue():
+            if self._timeout(i, self.timeout_ms):
+                return (EXIT_FAULT, f"vehicle {self.sysids[i]} did not answer within "
+                        f"{self.timeout_ms} ms at t = {self.backend.time_usec / 1e6:.3f} s")
+            gate.mark_lost(i)
+        return None
 
     def _step_answered(self, stepped: list) -> None:
         """Step the vehicles whose answer to this tick has come since the loop last looked."""

@@ -119,6 +119,17 @@ class Child:
         return tail[-1] if tail else ""
 
 
+def exit_words(rc: int) -> str:
+    """How a child ended, in words: "exited with status 7", "was killed by SIGKILL (signal 9)"."""
+    if rc >= 0:
+        return f"exited with status {rc}"
+    try:
+        name = signal.Signals(-rc).name
+    except ValueError:
+        return f"was killed by signal {-rc}"
+    return f"was killed by {name} (signal {-rc})"
+
+
 class Supervisor:
     """Owns a set of child processes; `stop_all()` (also run on exit) ends every one of them."""
 
@@ -206,9 +217,8 @@ class Supervisor:
             rc = c.returncode
             if rc is not None and rc != 0 and not c.expected_exit:
                 c.expected_exit = True  # report each crash once
-                how = f"signal {-rc}" if rc < 0 else f"status {rc}"
-                raise ChildFailed(f"{c.name} (pid {c.pid}) exited with {how}: "
-                                  f"{c.last_line() or 'no output'}")
+                raise ChildFailed(f"{c.name} (pid {c.pid}) {exit_words(rc)}; its last output: "
+                                  f"{c.last_line() or 'none'}")
 
     def wait_for(self, child: Child, *, timeout_s: float | None = None, poll_s: float = 0.02,
                  on_poll: Callable[[], None] | None = None) -> int:

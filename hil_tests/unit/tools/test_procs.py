@@ -106,7 +106,8 @@ def test_killed_child_is_a_crash(tmp_path: Path) -> None:
         a = sup.start("a", SLEEPER)
         b = sup.start("b", SLEEPER)
         os.kill(b.pid, signal.SIGKILL)
-        with pytest.raises(ChildFailed, match="b .* exited with signal 9"):
+        with pytest.raises(ChildFailed, match=r"b \(pid \d+\) was killed by SIGKILL \(signal 9\); "
+                                              "its last output: "):
             sup.wait_for(a, timeout_s=20)
 
 

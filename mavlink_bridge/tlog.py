@@ -33,6 +33,11 @@ _DFA = 350  # DEBUG_FLOAT_ARRAY: its FastMessage carries the name, as the link's
 _MAX_ERRORS_KEPT = 100
 # resync accepts a candidate record only if its timestamp is this close to the last good one
 _RESYNC_WINDOW_US = 3600 * 1_000_000
+# From this size on, iteration first walks the file with the compiled scan (tlog_scan.py): on a
+# clean file it checks every frame and CRC at once, and the records are then read without the
+# per-record framing and CRC of the full reader (a 120 s firmware log, 421 000 records: 1.7 →
+# 0.7 s). Below it, loading the compiled walk would cost more than it saves.
+CLEAN_WALK_MIN_BYTES = 1 << 20
 
 
 class TlogWriter:
@@ -192,6 +197,47 @@ class TlogReader:
         return r
 
     def __iter__(self):
+        if self.size >= CLEAN_WALK_MIN_BYTES:
+            from . import tlog_scan  # compiled: imported where it is used
+
+            found = tlog_scan.scan(self._data, -1)
+            if found is not None:
+                return self._iter_clean(*found)
+        return self._iter_records()
+
+    def _iter_clean(self, records: int, ts_us, offsets):
+        """The records of a file the compiled walk found clean (every frame whole, of a known
+        common-dialect id, its CRC right): what `_iter_records` yields for it, with the same
+        counts, without checking each frame again."""
+        lazy = self.lazy
+        data = self._data
+        for ts, p in zip(ts_us.tolist(), offsets.tolist()):
+            self.records += 1
+            if data[p] == MAGIC_V2:
+                hdr, plen = HDR_V2, data[p + 1]
+                flen = HDR_V2 + plen + 2 + (SIG_LEN if data[p + 2] & IFLAG_SIGNED else 0)
+                msgid = data[p + 7] | (data[p + 8] << 8) | (data[p + 9] << 16)
+            else:
+                hdr, plen = HDR_V1, data[p + 1]
+                flen = HDR_V1 + plen + 2
+                msgid = data[p + 5]
+            self.end_offset = p + flen
+            frame = bytearray(data[p:p + flen])
+            if lazy and msgid in FAST_UNPACK:
+                self.decoded += 1
+                yield ts, _fast_message(frame, hdr, plen, msgid)
+                continue
+            try:
+                msg = _decode(frame, hdr, plen, msgid)
+            except Exception as e:  # a frame pymavlink refuses although its CRC is right
+                self._error(p - 8, f"undecodable message id {msgid}: {e}")
+                continue
+            self.decoded += 1
+            yield ts, msg
+
+    def _iter_records(self):
+        """Record by record: each frame's start, length and CRC checked here, a corrupt region
+        reported (with its offset) and skipped or the end of the reading."""
         lazy = self.lazy
         data = self._data
         n = len(data)
@@ -240,11 +286,7 @@ class TlogReader:
                 yield ts, _fast_message(frame, hdr, plen, msgid)
                 continue
             try:
-                msg = decode_frame(frame, hdr, plen, msgid, frame[4] if hdr == HDR_V2 else frame[2],
-                                   frame[5] if hdr == HDR_V2 else frame[3],
-                                   frame[6] if hdr == HDR_V2 else frame[4],
-                                   frame[2] if hdr == HDR_V2 else 0,
-                                   frame[3] if hdr == HDR_V2 else 0)
+                msg = _decode(frame, hdr, plen, msgid)
             except Exception as e:  # a frame pymavlink refuses although its CRC is right
                 self._error(o, f"undecodable message id {msgid}: {e}")
                 o += 8 + flen
@@ -267,7 +309,7 @@ class TlogReader:
         found = tlog_scan.scan(self._data, msgid, sysid)
         if found is None:
             self.lazy = True
-            for ts, msg in self:
+            for ts, msg in self._iter_records():  # not clean: no second walk
                 if msg.get_msgId() == msgid and (sysid is None or msg.get_srcSystem() == sysid):
                     yield ts, msg
             return
@@ -281,6 +323,14 @@ class TlogReader:
             hdr, plen = (HDR_V2 if v2 else HDR_V1), data[p + 1]
             flen = hdr + plen + 2 + (SIG_LEN if v2 and data[p + 2] & IFLAG_SIGNED else 0)
             yield ts, _fast_message(bytearray(data[p:p + flen]), hdr, plen, msgid)
+
+
+def _decode(frame: bytearray, hdr: int, plen: int, msgid: int):
+    """The pymavlink message of a CRC-checked frame (raises what pymavlink raises)."""
+    v2 = hdr == HDR_V2
+    return decode_frame(frame, hdr, plen, msgid, frame[4] if v2 else frame[2],
+                        frame[5] if v2 else frame[3], frame[6] if v2 else frame[4],
+                        frame[2] if v2 else 0, frame[3] if v2 else 0)
 
 
 def _fast_message(frame: bytearray, hdr: int, plen: int, msgid: int) -> FastMessage:

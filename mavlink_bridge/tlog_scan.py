@@ -40,8 +40,9 @@ def _x25(data, start, end, extra):
 
 @njit(cache=True)
 def _walk(data, extra_of, known, want, want_sysid, ts_out, off_out):
-    """(records, kept, clean): kept records of msgid `want` (and sender `want_sysid`, unless it
-    is −1) have their timestamp in ts_out and their frame's offset in off_out."""
+    """(records, kept, clean): kept records of msgid `want` (every record when `want` is −1; and
+    of sender `want_sysid`, unless it is −1) have their timestamp in ts_out and their frame's
+    offset in off_out."""
     n = data.shape[0]
     o = 0
     records = 0
@@ -80,7 +81,7 @@ def _walk(data, extra_of, known, want, want_sysid, ts_out, off_out):
         if data[end] != (crc & 0xFF) or data[end + 1] != (crc >> 8):
             return records, kept, False
         records += 1
-        if msgid == want and (want_sysid < 0 or sysid == want_sysid):
+        if (want < 0 or msgid == want) and (want_sysid < 0 or sysid == want_sysid):
             ts = np.int64(0)
             for i in range(8):
                 ts = (ts << 8) | np.int64(data[o + i])
@@ -92,9 +93,9 @@ def _walk(data, extra_of, known, want, want_sysid, ts_out, off_out):
 
 
 def scan(data: bytes, msgid: int, sysid: int | None = None):
-    """(records, timestamps µs, frame offsets) of the records of `msgid` (from `sysid`, when
-    given) in a clean tlog buffer, or None when the buffer is not one (the caller then uses the
-    full reader)."""
+    """(records, timestamps µs, frame offsets) of the records of `msgid` (every record's when
+    `msgid` is −1; from `sysid`, when given) in a clean tlog buffer, or None when the buffer is
+    not one (the caller then uses the full reader)."""
     buf = np.frombuffer(data, dtype=np.uint8)
     cap = len(data) // _MIN_RECORD + 1
     ts = np.empty(cap, dtype=np.int64)

@@ -196,7 +196,8 @@ def _reexecute(args, log, sysid: int, sc, overrides: dict, doc: dict,
                  f"{rep.wall_s:.2f} s: {rep.flown_s:g} s of flight, real-time factor "
                  f"{rep.real_time_factor:.1f}× ({rep.cpu_s:.2f} s CPU, "
                  f"{rep.cpu_us_per_state:.0f} µs per state)")
-    table = comparison_table(rep)
+    tm, diffs = tracking_metrics(rep), output_differences(rep)
+    table = comparison_table(rep, tm, diffs)
     if overrides:
         _emit(lines, "with " + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ":")
         _emit(lines, table)
@@ -212,8 +213,7 @@ def _reexecute(args, log, sysid: int, sc, overrides: dict, doc: dict,
                 "cpu_s": round(rep.cpu_s, 3), "cpu_us_per_state": round(rep.cpu_us_per_state, 1),
                 "first_diff": rep.first_diff, "logged": len(rep.logged),
                 "replayed": len(rep.replayed), "verdict": rep.verdict(),
-                "overrides": overrides, "tracking_error": tracking_metrics(rep),
-                "output_differences": output_differences(rep)})
+                "overrides": overrides, "tracking_error": tm, "output_differences": diffs})
     series = output_series(rep)
     folder.write_npz("outputs.npz", **series)
     from tools.analysis.plots import replay_outputs

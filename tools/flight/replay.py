@@ -35,8 +35,10 @@ offset and the reason in one line.
 """
 from __future__ import annotations
 
+import gc
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,6 +120,22 @@ class LogContents:
         return None
 
 
+@contextmanager
+def _gc_paused():
+    """Python's cyclic collector off for the block, as it was after it. Reading a log builds one
+    live object per record into a growing list (421 000 for a 120 s firmware log), and every
+    collection the allocations trigger walks what has survived so far: 60 % of the read
+    (1.5 → 0.7 s for that log). The messages and their frames hold no reference cycles, so
+    there is nothing for a collection to free in them."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def read_log(path: Path | str) -> LogContents:
     path = Path(path)
     if path.is_dir():
@@ -125,6 +143,12 @@ def read_log(path: Path | str) -> LogContents:
     # lazy: the per-tick messages are FastMessages, their pymavlink object built only if a field
     # is read (the re-execution reads them through `unpacked()` and the link's own parser)
     reader = read_tlog(path, lazy=True)  # UserError (one line) when it cannot be opened
+    with _gc_paused():
+        return _read_entries(path, reader)
+
+
+def _read_entries(path: Path, reader) -> LogContents:
+    """Every record of the log, in order, with the vehicles it holds states and outputs of."""
     entries = []
     # Frames of other dialects (ArduPilot's AHRS2, …): kept raw, in order, for playback only.
     raw_frames: list = []
@@ -547,11 +571,11 @@ def nbr_metrics(samples: list, tick_us: int, transient_s: float) -> dict | None:
     if not rows:
         return None
     m = TrackingMetrics(1, transient_s)
-    buf = np.zeros((1, 3))
-    t0 = rows[0][0]
-    for t, e in rows:
-        buf[0] = e
-        m.update((t - t0) * 1e-6 if t0 > 0 else t * 1e-6, buf, tick_us * 1e-6)
+    t_us = np.array([t for t, _ in rows], dtype=np.int64)
+    t0 = int(t_us[0])
+    t_s = (t_us - t0) * 1e-6 if t0 > 0 else t_us * 1e-6  # from the first valid tick
+    e = np.array([e for _, e in rows], dtype=np.float64).reshape(len(rows), 1, 3)
+    m.update_ticks(t_s, e, np.arange(len(rows)), tick_us * 1e-6)
     arr = m.arrays()
     return {axis: {name: float(arr[name][0, k]) for name in arr} for k, axis in enumerate(AXES)}
 
@@ -610,8 +634,11 @@ def output_series(rep: ReplayReport) -> dict:
             "tick_us": np.int64(rep.tick_us), "sysid": np.int64(rep.sysid)}
 
 
-def comparison_table(rep: ReplayReport) -> str:
-    tm = tracking_metrics(rep)
+def comparison_table(rep: ReplayReport, tm: dict | None = None, diffs: dict | None = None) -> str:
+    """The folder's table.txt: the tracking error logged and replayed, then the outputs side by
+    side (`tm`, `diffs`: `tracking_metrics(rep)` and `output_differences(rep)` when the caller
+    has them already)."""
+    tm = tracking_metrics(rep) if tm is None else tm
     logged, new = tm["logged"], tm["replayed"]
     lines = [f"tracking error of vehicle {rep.sysid} (its firmware's e, valid ticks; "
              f"transient {rep.transient_s:g} s)",
@@ -623,7 +650,7 @@ def comparison_table(rep: ReplayReport) -> str:
             b = new[axis][name] if new else float("nan")
             lines.append(f"{axis:>4} {label:>16} {a:>12.5g} {b:>12.5g}")
     lines.append("")
-    diffs = output_differences(rep)
+    diffs = output_differences(rep) if diffs is None else diffs
     n = next(iter(diffs.values()))["n"] if diffs else 0
     lines.append(f"actuator outputs, logged vs replayed ({n} messages answering the same tick)")
     lines.append(f"{'output':>12} {'logged mean':>12} {'new mean':>12} {'logged max|·|':>14} "

@@ -281,3 +281,44 @@ def test_feed_message_of_the_lazy_reader_equals_feeding_its_frame(written, tmp_p
         finally:
             a.close()
             b.close()
+
+
+@pytest.mark.parametrize("lazy", [False, True])
+@pytest.mark.parametrize("damage", [None, "truncated", "corrupt", "crc"])
+def test_the_clean_walk_reads_what_the_record_by_record_reader_reads(tmp_path, written,
+                                                                      monkeypatch, lazy, damage):
+    """From `CLEAN_WALK_MIN_BYTES` on, iteration walks the file with the compiled scan first and,
+    when it is clean, reads its records without checking each frame again: the same times,
+    frames, ids, senders and counts as record by record; a damaged file is read record by record
+    as before (its errors and offsets)."""
+    import mavlink_bridge.tlog as tlog
+    from mavlink_bridge import tlog_scan
+
+    path = _damaged(tmp_path, written[1], damage)
+    # the walk finds the undamaged file clean (so its records are read the walk's way)
+    assert (tlog_scan.scan(path.read_bytes(), -1) is not None) == (damage is None)
+    monkeypatch.setattr(tlog, "CLEAN_WALK_MIN_BYTES", 0)  # the walk for this small file too
+    walked = read_tlog(path, lazy=lazy)
+    a = list(walked)
+    by_record = read_tlog(path, lazy=lazy)
+    b = list(by_record._iter_records())
+    assert _counts(walked) == _counts(by_record) and len(a) == len(b) > 0
+    assert walked.end_offset == by_record.end_offset
+    for (ta, ma), (tb, mb) in zip(a, b):
+        assert ta == tb and type(ma) is type(mb) and ma.get_type() == mb.get_type()
+        assert bytes(ma.get_msgbuf()) == bytes(mb.get_msgbuf())
+        assert (ma.get_srcSystem(), ma.get_srcComponent(), ma.get_seq()) == \
+            (mb.get_srcSystem(), mb.get_srcComponent(), mb.get_seq())
+        assert ma.to_dict() == mb.to_dict()
+        if ma.get_type() == "DEBUG_FLOAT_ARRAY":
+            assert ma.name == mb.name
+
+
+def test_a_foreign_log_is_read_record_by_record(foreign_tlog, monkeypatch):
+    """ArduPilot's own messages make the compiled walk give up: the record-by-record reader
+    counts them, whatever the file's size."""
+    import mavlink_bridge.tlog as tlog
+
+    assert os.path.getsize(foreign_tlog) >= tlog.CLEAN_WALK_MIN_BYTES
+    r = read_tlog(foreign_tlog, lazy=True)
+    assert sum(1 for _ in r) == r.decoded and r.undecoded["AHRS2"] > 0

@@ -526,3 +526,20 @@ def test_run_status_marks_a_run_that_raised_incomplete(tmp_path, exc, reason: st
     status = json.loads(folder.file("status.json").read_text())
     assert status["status"] == "incomplete" and status["reason"] == reason
     assert status["command"] == "replay" and "ended_utc" in status
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_reading_a_log_leaves_the_collector_as_it_found_it(foreign_tlog, enabled) -> None:
+    """read_log pauses the cyclic collector while it builds the log's messages (a growing list
+    of 10⁵–10⁶ live objects that each collection would walk) and leaves it as it was."""
+    import gc
+
+    from tools.flight.replay import read_log
+
+    was = gc.isenabled()
+    try:
+        (gc.enable if enabled else gc.disable)()
+        log = read_log(foreign_tlog)
+        assert gc.isenabled() == enabled and log.records > 0
+    finally:
+        (gc.enable if was else gc.disable)()

@@ -440,83 +440,7 @@ def reexecution_scenario(scenario, sysid: int, overrides: dict | None):
     return scenario
 
 
-class _Reexecution:
-    """A fresh firmware fed one vehicle's logged inputs, as its process's lockstep loop would have
-    been (runtime/app.py): the fake link and clock it runs on, and what has been fed so far."""
-
-    def __init__(self, scenario, sysid: int, rep: ReplayReport, first_ts: int) -> None:
-        self.sysid, self.rep = sysid, rep
-        self.clock = FakeClock(start_ns=first_ts * 1000)
-        self.link = ReplayLink(sysid)
-        port = MavPort(self.link, sysid, "replay")
-        self.loop = VehicleLoop(scenario, sysid, self.clock, sim_port=port, pacing="lockstep",
-                                gc_mode="never", log=lambda text: None)
-        self.loop.start()
-        self.ns = NeighbourState()
-        self.pending_sor = None
-        self.last_state_usec = None
-        self.answered_last = False
-        self.tick_due = False  # a state was polled; its tick runs before the firmware's next output
-        self.last_in_ns = self.clock.t_ns
-
-    def state_tick(self) -> None:
-        """The tick of the state polled last, at the time it arrived."""
-        rep, loop = self.rep, self.loop
-        self.tick_due = False
-        self.clock.t_ns = self.last_in_ns
-        rep.states_fed += 1
-        self.last_state_usec = loop.rx_state.time_usec
-        if rep.first_state_usec < 0:
-            rep.first_state_usec = self.last_state_usec
-        rep.last_state_usec = self.last_state_usec
-        self.answered_last = False
-        loop.lockstep_step(timer_due=False)  # the firmware process's own dispatch: a tick
-
-    def output(self, ts: int, msg, mid: int) -> None:
-        """A message the logged firmware sent: kept to compare with; a logged answer that is not
-        one to a new state is replayed as what it was (a re-answer, or a timer tick's)."""
-        if self.tick_due:
-            # Everything polled up to now was drained before the tick's law ran.
-            self.state_tick()
-        rep = self.rep
-        if mid == _SOR:
-            self.pending_sor = msg.unpacked()
-        elif mid == _HAC:
-            key = wire_actuator_key(msg.unpacked(), self.pending_sor)
-            self.pending_sor = None
-            rep.logged.append(key)
-            if self.answered_last or key[0] != self.last_state_usec:
-                # Not the answer to a new state. As the firmware's lockstep loop does
-                # (runtime/app.py): a re-sent state of the tick already answered gets the cached
-                # answer again; otherwise it is a timer tick's (failsafe) command.
-                self.clock.t_ns = ts * 1000
-                if self.loop.lockstep_step(timer_due=True) == STEP_REANSWER:
-                    rep.reanswers += 1
-                else:
-                    rep.timer_ticks += 1
-            self.answered_last = True
-        elif mid == _DFA and msg.name == "NBR":
-            # the link's own decoder (decode_neighbour_into on the same values)
-            ns = self.ns
-            if codec.decode_neighbour_t(msg.unpacked(), self.sysid, ns) is None:
-                rep.logged_nbr.append((ns.time_usec, tuple(ns.e_m), bool(ns.valid)))
-
-    def input(self, ts: int, msg, mid: int) -> None:
-        """A message the logged firmware received: fed to the fresh one, polled at its time."""
-        if mid == _LPNC and state_sysid(msg, codec) not in (None, self.sysid):
-            return  # another vehicle's state (a log of several links)
-        self.clock.t_ns = self.last_in_ns = ts * 1000
-        self.link.pending.append(msg)
-        self.loop.poll()
-        if self.loop.have_new_state:
-            self.tick_due = True
-
-    def finish(self) -> None:
-        if self.tick_due:
-            self.state_tick()  # the log ends after a state: its answer is the replay's extra one
-
-
-def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None = None,
+def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None = None,  # noqa: C901, PLR0915 -- one loop with the state of the replay in its locals: split into methods it re-executed 3-4 % slower (2026-12-24)
               progress=None, progress_every: int = 500) -> ReplayReport:
     """Feed vehicle `sysid`'s logged inputs to a fresh firmware and compare the outputs.
 
@@ -526,31 +450,86 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     scenario = reexecution_scenario(scenario, sysid, overrides)
     rep = ReplayReport(log, sysid, dict(overrides or {}), tick_us=scenario.scenario.tick_us,
                        transient_s=scenario.scenario.transient_s)
-    run = _Reexecution(scenario, sysid, rep, next((ts for ts, _ in log.entries), 0))
-    output, feed = run.output, run.input
+    first_ts = next((ts for ts, _ in log.entries), 0)
+    clock = FakeClock(start_ns=first_ts * 1000)
+    link = ReplayLink(sysid)
+    port = MavPort(link, sysid, "replay")
+    loop = VehicleLoop(scenario, sysid, clock, sim_port=port, pacing="lockstep",
+                       gc_mode="never", log=lambda text: None)
+    loop.start()
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
+    ns = NeighbourState()
+    pending_sor = None
+    last_state_usec = None
+    answered_last = False
+    tick_due = False  # a state was polled; its tick runs before the firmware's next output
+    last_in_ns = clock.t_ns
+
+    def state_tick() -> None:
+        nonlocal tick_due, last_state_usec, answered_last
+        tick_due = False
+        clock.t_ns = last_in_ns
+        rep.states_fed += 1
+        last_state_usec = loop.rx_state.time_usec
+        if rep.first_state_usec < 0:
+            rep.first_state_usec = last_state_usec
+        rep.last_state_usec = last_state_usec
+        answered_last = False
+        loop.lockstep_step(timer_due=False)  # the firmware process's own dispatch: a tick
+
     n_entries = len(log.entries)
     try:
         for n_entry, (ts, msg) in enumerate(log.entries):
-            # At the top, so that outputs are counted as done too.
+            # At the top, so that outputs (which `continue` below) are counted as done too.
             if progress is not None and n_entry % progress_every == 0:
                 progress(n_entry, n_entries)
-            if msg.get_srcSystem() == sysid and msg.get_srcComponent() != SIM_COMPID:
-                output(ts, msg, msg.get_msgId())  # an output of the logged firmware
-            else:
-                feed(ts, msg, msg.get_msgId())
-        run.finish()
+            mid = msg.get_msgId()
+            src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+            if src == sysid and comp != SIM_COMPID:  # an output of the logged firmware
+                if tick_due:
+                    # Everything polled up to now was drained before the tick's law ran.
+                    state_tick()
+                if mid == _SOR:
+                    pending_sor = msg.unpacked()
+                elif mid == _HAC:
+                    key = wire_actuator_key(msg.unpacked(), pending_sor)
+                    pending_sor = None
+                    rep.logged.append(key)
+                    if answered_last or key[0] != last_state_usec:
+                        # Not the answer to a new state. As the firmware's lockstep loop does
+                        # (runtime/app.py): a re-sent state of the tick already answered gets the
+                        # cached answer again; otherwise it is a timer tick's (failsafe) command.
+                        clock.t_ns = ts * 1000
+                        if loop.lockstep_step(timer_due=True) == STEP_REANSWER:
+                            rep.reanswers += 1
+                        else:
+                            rep.timer_ticks += 1
+                    answered_last = True
+                elif mid == _DFA and msg.name == "NBR":
+                    # the link's own decoder (decode_neighbour_into on the same values)
+                    if codec.decode_neighbour_t(msg.unpacked(), src, ns) is None:
+                        rep.logged_nbr.append((ns.time_usec, tuple(ns.e_m), bool(ns.valid)))
+                continue
+            if mid == _LPNC and state_sysid(msg, codec) not in (None, sysid):
+                continue  # another vehicle's state (a log of several links)
+            clock.t_ns = last_in_ns = ts * 1000
+            link.pending.append(msg)
+            loop.poll()
+            if loop.have_new_state:
+                tick_due = True
+        if tick_due:
+            state_tick()  # the log ends after a state: its answer is the replay's extra one
         if progress is not None:
             progress(n_entries, n_entries)
     finally:
-        run.link.close()
+        link.close()
     rep.wall_s = time.perf_counter() - wall0
     rep.cpu_s = time.process_time() - cpu0
     rep.realtime = bool(rep.logged) and not any(k[1] & 1 for k in rep.logged)
-    rep.replayed = run.link.actuators
-    rep.replayed_nbr = run.link.neighbours
-    rep.loop_errors = run.loop.count.errors
+    rep.replayed = link.actuators
+    rep.replayed_nbr = link.neighbours
+    rep.loop_errors = loop.count.errors
     for k in range(rep.compared):
         if rep.logged[k] != rep.replayed[k]:
             rep.first_diff = k

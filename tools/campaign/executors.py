@@ -26,7 +26,7 @@ def _worker_init() -> None:
     pool_worker_dies_with_parent()
 
 
-def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, dict]]:  # noqa: C901, PLR0915 -- process-pool driver; not split yet
+def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, dict]]:
     """A process pool (spawned workers: no state inherited from the parent, one BLAS thread).
 
     At most `workers` runs are in flight, so when a worker dies (a crash in native code, the OOM
@@ -41,74 +41,98 @@ def _run_local(tasks: list[RunTask], workers: int) -> Iterable[tuple[RunTask, di
     suspects: deque[RunTask] = deque()
     try:
         while queue or suspects:
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                       initializer=_worker_init)
-            inflight: dict[Any, tuple[RunTask, bool]] = {}  # future -> (task, run alone?)
-            broken = False
+            life = _PoolLife(ctx, workers, queue, suspects)
             try:
-                while not broken and (queue or suspects or inflight):
-                    # Fill: a suspect runs alone; otherwise up to `workers` runs at once.
-                    while True:
-                        if suspects:
-                            if inflight:
-                                break
-                            source, alone = suspects, True
-                        elif queue and len(inflight) < workers:
-                            source, alone = queue, False
-                        else:
-                            break
-                        t = source.popleft()
-                        try:
-                            inflight[pool.submit(execute_run, t)] = (t, alone)
-                        except (BrokenProcessPool, OSError, RuntimeError):
-                            # The pool broke before a future told us (CPython may then fail
-                            # while spawning a replacement worker with OSError).
-                            source.appendleft(t)
-                            broken = True
-                            break
-                        if alone:
-                            break
-                    if broken and not inflight:
-                        break
-                    done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        task, alone = inflight.pop(fut)
-                        try:
-                            row = fut.result()
-                        except BrokenProcessPool:
-                            broken = True
-                            if alone:
-                                yield task, failed_row(task, "worker process died")
-                            else:
-                                suspects.append(task)
-                            continue
-                        except Exception as exc:  # pickling errors and the like
-                            row = failed_row(task, _one_line(exc))
-                        yield task, row
-                if broken:
-                    # The pool fails every run still in flight at once; those that finished
-                    # before the break keep their rows.
-                    for fut in list(inflight):
-                        task, alone = inflight.pop(fut)
-                        try:
-                            row = fut.result(timeout=60)
-                        except BrokenProcessPool:
-                            suspects.append(task)
-                            continue
-                        except Exception as exc:
-                            row = failed_row(task, _one_line(exc))
-                        yield task, row
+                yield from life.rows()
             except KeyboardInterrupt as exc:
-                _stop_workers_on_signal(pool, exc)
+                _stop_workers_on_signal(life.pool, exc)
                 raise
             finally:
-                pool.shutdown(wait=not broken, cancel_futures=True)
+                life.pool.shutdown(wait=not life.broken, cancel_futures=True)
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+class _PoolLife:
+    """One process pool, from its start until the queue is done or a dead worker breaks it:
+    runs submitted from `queue` (up to `workers` at once) or from `suspects` (one alone), and
+    their rows as they finish. After a break, the runs it took down are put in `suspects`."""
+
+    def __init__(self, ctx, workers: int, queue: deque, suspects: deque) -> None:
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                        initializer=_worker_init)
+        self.workers, self.queue, self.suspects = workers, queue, suspects
+        self.inflight: dict[Any, tuple[RunTask, bool]] = {}  # future -> (task, run alone?)
+        self.broken = False
+
+    def rows(self) -> Iterable[tuple[RunTask, dict]]:
+        while not self.broken and (self.queue or self.suspects or self.inflight):
+            self._fill()
+            if self.broken and not self.inflight:
+                break
+            yield from self._finished()
+        if self.broken:
+            yield from self._after_break()
+
+    def _fill(self) -> None:
+        """A suspect runs alone; otherwise up to `workers` runs at once."""
+        inflight = self.inflight
+        while True:
+            if self.suspects:
+                if inflight:
+                    return
+                source, alone = self.suspects, True
+            elif self.queue and len(inflight) < self.workers:
+                source, alone = self.queue, False
+            else:
+                return
+            t = source.popleft()
+            try:
+                inflight[self.pool.submit(execute_run, t)] = (t, alone)
+            except (BrokenProcessPool, OSError, RuntimeError):
+                # The pool broke before a future told us (CPython may then fail while spawning
+                # a replacement worker with OSError).
+                source.appendleft(t)
+                self.broken = True
+                return
+            if alone:
+                return
+
+    def _finished(self) -> Iterable[tuple[RunTask, dict]]:
+        """The rows of the runs that finish next (a wait for the first)."""
+        done, _ = wait(list(self.inflight), return_when=FIRST_COMPLETED)
+        for fut in done:
+            task, alone = self.inflight.pop(fut)
+            try:
+                row = fut.result()
+            except BrokenProcessPool:
+                self.broken = True
+                if alone:
+                    yield task, failed_row(task, "worker process died")
+                else:
+                    self.suspects.append(task)
+                continue
+            except Exception as exc:  # pickling errors and the like
+                row = failed_row(task, _one_line(exc))
+            yield task, row
+
+    def _after_break(self) -> Iterable[tuple[RunTask, dict]]:
+        """The pool fails every run still in flight at once; those that finished before the
+        break keep their rows, the others are suspects."""
+        for fut in list(self.inflight):
+            task, _ = self.inflight.pop(fut)
+            try:
+                row = fut.result(timeout=60)
+            except BrokenProcessPool:
+                self.suspects.append(task)
+                continue
+            except Exception as exc:
+                row = failed_row(task, _one_line(exc))
+            yield task, row
 
 
 def _stop_workers_on_signal(pool: ProcessPoolExecutor, exc: KeyboardInterrupt) -> None:

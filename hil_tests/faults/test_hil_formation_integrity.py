@@ -112,6 +112,12 @@ def _check_tables(flight, fault: str, controller: str, sc) -> dict:
         assert DISARM_AT_S <= run["table_until_s"] < DISARM_AT_S + 2.0
         assert f"over t <= {run['table_until_s']:g} s only:" in title, title
         assert "Table III, each UAV over the ticks its own error is known (UAV1 t <= " in table
+    # the shape error: the fleet's grows with the UAV that left, the others' stays a formation's
+    shape = doc["_shape"][controller]
+    print(f"shape error after the transient: the fleet's {shape['max_m']:.3f} m, among the UAVs "
+          f"still flying the formation {shape['flying_max_m']:.3f} m")
+    assert shape["left"] and shape["flying_max_m"] < shape["max_m"]
+    assert "among the UAVs still flying the formation max" in table
     return _others_max_e_m(doc, controller, sc)
 
 

@@ -103,6 +103,10 @@ def run(args) -> int:
         print(f"  formation shape error max {_fmt(res.shape['max_m'])} m after the transient, "
               f"{_fmt(res.shape['final_m'])} m at the end (positions against one common "
               "formation; Table III's e_i is against each UAV's own θ_i)")
+        if res.shape.get("left"):
+            print(f"  among the UAVs still flying the formation: max "
+                  f"{_fmt(res.shape['flying_max_m'])} m after the transient, "
+                  f"{_fmt(res.shape['flying_final_m'])} m at the end (metrics.json _shape)")
     fly = res.summary or {}
     if fly:
         print(f"  deadline misses {fly.get('deadline_misses_total')}; "

@@ -470,6 +470,9 @@ class FlightRecord:
     theta_rad: np.ndarray  # float64[T, N]: θ_i the firmware used at each tick (NaN: unknown)
     e_fw_m: np.ndarray  # float64[T, N, 3]: the error the firmware itself reported (NBR e_m)
     tlog_notes: dict  # per sysid: reader counts and any error
+    # bool[T, N]: the vehicle flew the formation at that tick (its NBR said valid; False where
+    # it said not, or sent none: silent, killed)
+    flying: np.ndarray
 
     @property
     def t_s(self) -> np.ndarray:
@@ -497,6 +500,7 @@ def load_record(folder: Path | str) -> FlightRecord:
     n_t, n = len(t_us), len(sysids)
     theta = np.full((n_t, n), np.nan)
     e_fw = np.full((n_t, n, 3), np.nan)
+    flying = np.zeros((n_t, n), dtype=bool)
     row_of = {int(t): k for k, t in enumerate(t_us)}
     notes = {}
     ns = NeighbourState()
@@ -521,13 +525,14 @@ def load_record(folder: Path | str) -> FlightRecord:
             # the vehicle does not fly the formation (issue 12): in failsafe, LEAVE or after a
             # divergence the law did not step and θ is the last one, held, not this tick's; a
             # disarmed vehicle's law still steps (its θ moves), and its error is its own.
+            flying[k, i] = ns.valid
             if ns.valid or ns.theta_rad != last_theta:
                 e_fw[k, i] = ns.e_m
                 theta[k, i] = ns.theta_rad
                 last_theta = ns.theta_rad
         notes[str(sysid)] = {"records": reader.records, "decoded": reader.decoded,
                              "errors": reader.n_errors, "stop_reason": reader.stop_reason}
-    return FlightRecord(sc, sysids, t_us, truth, fields, theta, e_fw, notes)
+    return FlightRecord(sc, sysids, t_us, truth, fields, theta, e_fw, notes, flying)
 
 
 def tracking_error(rec: FlightRecord) -> np.ndarray:
@@ -786,7 +791,8 @@ def analyse_run(folder: Path | str, *, status_hint: str | None = None,
                          "transient_s": sc.scenario.transient_s, "tick_us": sc.scenario.tick_us},
            "_fly": procs}
     pos = rec.truth[:, :, [rec.fields.index(f) for f in ("x_m", "y_m", "z_m")]]
-    doc["_shape"] = {kind: shape_summary(sc, rec.sysids, rec.t_s, pos, rec.theta_rad)}
+    doc["_shape"] = {kind: shape_summary(sc, rec.sysids, rec.t_s, pos, rec.theta_rad,
+                                         rec.flying)}
     out = RunFolder(folder)
     out.write_metrics(doc)
     title = (f"Table III, {sc.scenario.name} flown in SITL ({sc.scenario.backend}, "

@@ -87,3 +87,34 @@ def test_no_steady_state_sample_gives_nan_not_zero(paper_a):
 def test_positions_of_the_wrong_shape_are_refused_in_one_line(paper_a):
     with pytest.raises(ValueError, match=r"expected \[T, N, 3\] with T = 2, got \[2, 3\]"):
         shape_error_m(paper_a, np.zeros(2), np.zeros((2, 3)))
+
+
+def test_the_shape_among_the_uavs_flying_the_formation(paper_a):
+    """`shape_error_among_m`: where all fly it is the fleet's shape error, bit for bit; a UAV
+    that left is not in it (nor in the mean), and a sample with one UAV flying has none."""
+    from tools.analysis.shape import shape_error_among_m
+
+    t = np.array([0.0, 20.0, 30.0, 40.0])
+    pos = _offsets(paper_a, t) + 50.0
+    pos[:, 1] += [0.0, 0.0, 300.0]  # UAV 2 far off its slot all along
+    pos[3, 2] += [6.0, 0.0, 0.0]  # 40 s: UAV 3 6 m off
+    flying = np.ones((4, 3), dtype=bool)
+    s_all = shape_error_m(paper_a, t, pos)
+    assert shape_error_among_m(paper_a, t, pos, flying).tobytes() == s_all.tobytes()
+    flying[2:, 1] = False  # UAV 2 left at 30 s
+    flying[1, 1:] = False  # 20 s: UAV 1 alone
+    s = shape_error_among_m(paper_a, t, pos, flying)
+    assert s[0].tobytes() == s_all[0].tobytes() and np.isnan(s[1]).all()
+    assert np.isnan(s[2:, 1]).all()
+    np.testing.assert_allclose(s[2, [0, 2]], 0.0, atol=1e-9)  # the two that fly are in shape
+    np.testing.assert_allclose(s[3, [0, 2]], 3.0, rtol=1e-12)  # 6 m apart: 3 m from their mean
+    summary = shape_summary(paper_a, (1, 2, 3), t, pos, flying=flying)
+    assert summary["left"] and summary["max_m"] > 190.0
+    assert summary["flying_max_m"] == pytest.approx(3.0) == summary["flying_final_m"]
+    line = format_shape("dob", summary, paper_a.scenario.transient_s)
+    assert "among the UAVs still flying the formation max 3 m, 3 m at the end" in line
+    whole = shape_summary(paper_a, (1, 2, 3), t, pos, flying=np.ones((4, 3), dtype=bool))
+    assert not whole["left"] and whole["flying_max_m"] == whole["max_m"]
+    assert "still flying" not in format_shape("dob", whole, paper_a.scenario.transient_s)
+    with pytest.raises(ValueError, match=r"flying: expected \[T, N\] = \[4, 3\], got \[4, 2\]"):
+        shape_error_among_m(paper_a, t, pos, flying[:, :2])

@@ -46,6 +46,19 @@ def offsets_eval(base, change_t, delta, n, ramp_s, t_s, i):
     return x0, x1, x2, v0, v1, v2, a0, a1, a2
 
 
+@deferred_kernel
+def offsets_positions_into(base, change_t, delta, n, ramp_s, t_s, out):
+    """out[T, N, 3] = Δp_i(t_s[k]) for every k and i: `offsets_eval`'s positions over a series
+    (offline analysis), in one call instead of one per sample and vehicle."""
+    for k in range(t_s.shape[0]):
+        for i in range(n):
+            x0, x1, x2, _v0, _v1, _v2, _a0, _a1, _a2 = offsets_eval(base, change_t, delta, n,
+                                                                     ramp_s, t_s[k], i)
+            out[k, i, 0] = x0
+            out[k, i, 1] = x1
+            out[k, i, 2] = x2
+
+
 class FormationOffsets:
     def __init__(self, formation_section, n_vehicles: int):
         base = np.asarray(formation_section.offsets_m, dtype=np.float64)
@@ -81,10 +94,8 @@ class FormationOffsets:
     def positions_m(self, t_s) -> np.ndarray:
         """Δp[T, N, 3] at the times t_s[T] (s), for offline analysis (allocates; not for a
         tick)."""
-        t_s = np.asarray(t_s, dtype=np.float64)
+        t_s = np.ascontiguousarray(t_s, dtype=np.float64)
         out = np.empty((t_s.shape[0], self.n, 3))
-        d1, d2 = np.empty(3), np.empty(3)
-        for k, t in enumerate(t_s.tolist()):
-            for i in range(self.n):
-                self.eval_into(t, i, out[k, i], d1, d2)
+        offsets_positions_into(self.base_flat, self.change_t, self.delta_flat, self.n,
+                               self.ramp_s, t_s, out)
         return out

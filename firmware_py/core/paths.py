@@ -88,6 +88,22 @@ def path_eval(kind, pp, theta):
             pp[3], pp[4], pp[5], 0.0, 0.0, 0.0)
 
 
+@deferred_kernel
+def path_positions_into(kind, pp, theta, out):
+    """out[T, N, 3] = p0(θ[T, N]) for every finite θ, NaN where θ is not (offline analysis:
+    `path_eval`'s positions over a series in one call)."""
+    for k in range(theta.shape[0]):
+        for i in range(theta.shape[1]):
+            th = theta[k, i]
+            if not math.isfinite(th):
+                out[k, i, 0] = out[k, i, 1] = out[k, i, 2] = math.nan
+                continue
+            x0, x1, x2, _d0, _d1, _d2, _a0, _a1, _a2 = path_eval(kind, pp, th)
+            out[k, i, 0] = x0
+            out[k, i, 1] = x1
+            out[k, i, 2] = x2
+
+
 class LeaderPath:
     """Base class: subclasses set `kind` and `pp` (the compiled evaluation's inputs)."""
 
@@ -105,6 +121,13 @@ class LeaderPath:
         p[0] = v[0]; p[1] = v[1]; p[2] = v[2]
         dp[0] = v[3]; dp[1] = v[4]; dp[2] = v[5]
         ddp[0] = v[6]; ddp[1] = v[7]; ddp[2] = v[8]
+
+    def positions(self, theta: np.ndarray) -> np.ndarray:
+        """p0(θ)[T, N, 3] of θ[T, N] (NaN where θ is not finite; allocates, for tools)."""
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        out = np.empty((*theta.shape, 3))
+        path_positions_into(self.kind, self.pp, theta, out)
+        return out
 
     def position(self, theta: float) -> np.ndarray:
         v = self._eval(float(theta))

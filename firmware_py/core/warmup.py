@@ -61,6 +61,12 @@ def warm_up() -> float:
 
     il.update(2000, 0.1, 0.0, _St(), iout)
     il.hold_altitude_gamma(1000.0, 990.0)
+    from .offsets import FormationOffsets
+    from .paths import make_path
+
+    # the analyses' series (formation fly, replay, the shape error)
+    FormationOffsets(sc.formation, 2).positions_m(np.array([0.0, 0.02]))
+    make_path(sc.leader.path, sc.leader.params).positions(np.array([[0.0, np.nan]]))
     return time.perf_counter() - t0
 
 

@@ -541,21 +541,8 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
     sc = rec.scenario
     path = make_path(sc.leader.path, sc.leader.params)
     offsets = FormationOffsets(sc.formation, len(rec.sysids)).positions_m(rec.t_s)
-    p0, d1, d2 = np.zeros(3), np.zeros(3), np.zeros(3)
-    ix, iy, iz = (rec.fields.index(f) for f in ("x_m", "y_m", "z_m"))
-    e = np.full((len(rec.time_usec), len(rec.sysids), 3), np.nan)
-    for k in range(len(rec.time_usec)):
-        for i in range(len(rec.sysids)):
-            th = rec.theta_rad[k, i]
-            if not math.isfinite(th):
-                continue
-            dp = offsets[k, i]
-            path.eval_into(float(th), p0, d1, d2)
-            st = rec.truth[k, i]
-            e[k, i, 0] = st[ix] - dp[0] - p0[0]
-            e[k, i, 1] = st[iy] - dp[1] - p0[1]
-            e[k, i, 2] = st[iz] - dp[2] - p0[2]
-    return e
+    pos = rec.truth[:, :, [rec.fields.index(f) for f in ("x_m", "y_m", "z_m")]]
+    return pos - offsets - path.positions(rec.theta_rad)  # (p − Δp) − p0, as the firmware
 
 
 # θ_i is unknown on the ticks a vehicle's law did not step: its firmware silent (killed, its

@@ -69,6 +69,7 @@ def test_unknown_path_and_zero_direction_are_refused():
 def test_deferred_kernels_same_numbers_in_python_and_compiled():
     """paths' and offsets' kernels run as Python until the compiled step is imported
     (blocks.compile_deferred); both modes execute the same source and give the same bits."""
+    import firmware_py.core.formation  # noqa: F401 -- imports compile the deferred kernels
     from firmware_py.core import offsets, paths
 
     rng = np.random.default_rng(4)
@@ -83,3 +84,21 @@ def test_deferred_kernels_same_numbers_in_python_and_compiled():
             assert offsets.offsets_eval(base, cht, delta, 3, 2.0, t, i) == \
                 offsets.offsets_eval.py_func(base, cht, delta, 3, 2.0, t, i)
     assert type(paths.path_eval).__name__ == "CPUDispatcher"
+
+
+@pytest.mark.parametrize("name", list(PATH_PARAMS))
+def test_positions_over_a_series_are_the_evaluation_at_each_theta(name):
+    """`positions` (one compiled call over θ[T, N], for the analyses) gives `position` at each θ
+    bit for bit, and NaN where θ is not finite (a tick whose θ is unknown)."""
+    path = make_path(name, _defaults(name))
+    theta = np.random.default_rng(9).uniform(-3.0, 9.0, (50, 3))
+    theta[[4, 17], [1, 2]] = np.nan
+    theta[30, 0] = np.inf
+    got = path.positions(theta)
+    assert got.shape == (50, 3, 3)
+    for k in range(50):
+        for i in range(3):
+            if np.isfinite(theta[k, i]):
+                assert got[k, i].tobytes() == path.position(theta[k, i]).tobytes()
+            else:
+                assert np.isnan(got[k, i]).all()

@@ -207,6 +207,31 @@ def _decode(msgid, data, p0, plen, pay, iv, v, b) -> int:
 
 
 @njit(cache=True)
+def neighbour_records(data, offsets, skip_compid, pay, iv_out, v_out, ok):
+    """The "NBR" rows of a clean tlog's DEBUG_FLOAT_ARRAY frames (their offsets from
+    tlog_scan.scan): ok[k] when frame k's sender component is not `skip_compid` and it is an NBR
+    that `codec.decode_neighbour_t` accepts, with time_usec, topology and valid in iv_out[k] and
+    `_decode`'s values in v_out[k] (e_m, f̃, ė, f̃', θ = hi + lo)."""
+    iv = np.zeros(9, dtype=np.uint64)
+    v = np.zeros(13, dtype=np.float64)
+    b = np.zeros(10, dtype=np.float64)  # the NBR checks use no bound
+    for k in range(offsets.shape[0]):
+        p = offsets[k]
+        if data[p] == MAGIC_V2:
+            hdr, compid = HDR_V2, data[p + 6]
+        else:
+            hdr, compid = HDR_V1, data[p + 4]
+        ok[k] = (compid != skip_compid
+                 and _decode(350, data, p + hdr, np.int64(data[p + 1]), pay, iv, v, b) == KIND_NBR)
+        if ok[k]:
+            iv_out[k, 0] = iv[0]
+            iv_out[k, 1] = iv[1]
+            iv_out[k, 2] = iv[2]
+            for j in range(13):
+                v_out[k, j] = v[j]
+
+
+@njit(cache=True)
 def _header(data, i, n):
     """The frame header at data[i] (a magic byte), as FrameScanner._one_frame reads it:
     (status, header length, payload length, incompat flags, seq, sysid, compid, msgid, frame

@@ -325,6 +325,32 @@ class TlogReader:
             yield ts, _fast_message(bytearray(data[p:p + flen]), hdr, plen, msgid)
 
 
+def neighbour_rows(reader: "TlogReader", sysid: int, skip_compid: int):
+    """The NBR rows that `sysid` sent in a clean log, decoded by the compiled receive path's own
+    checks (rx_kernel.neighbour_records): (time_usec uint64[K], valid bool[K], e_m [K, 3],
+    θ [K]) in file order, the rows `codec.decode_neighbour_t` accepts, from a sender component
+    other than `skip_compid`. None when the log is not clean (the caller reads it with
+    `iter_msgid` instead); the reader's counts are then those `iter_msgid` leaves."""
+    import numpy as np
+
+    from . import rx_kernel, tlog_scan  # compiled: imported where they are used
+
+    found = tlog_scan.scan(reader._data, _DFA, sysid)
+    if found is None:
+        return None
+    records, _ts, offsets = found
+    reader.records += records
+    reader.decoded += records
+    reader.end_offset = reader.size
+    n = len(offsets)
+    iv = np.zeros((n, 3), dtype=np.uint64)
+    v = np.zeros((n, 13), dtype=np.float64)
+    ok = np.zeros(n, dtype=np.bool_)
+    rx_kernel.neighbour_records(np.frombuffer(reader._data, dtype=np.uint8), offsets,
+                                int(skip_compid), rx_kernel.shared_scan().pay, iv, v, ok)
+    return iv[ok, 0], iv[ok, 2] == 1, v[ok, 0:3], v[ok, 12]
+
+
 def _decode(frame: bytearray, hdr: int, plen: int, msgid: int):
     """The pymavlink message of a CRC-checked frame (raises what pymavlink raises)."""
     v2 = hdr == HDR_V2

@@ -46,6 +46,7 @@ from firmware_py.core.paths import make_path
 from firmware_py.core.warmup import warm_up
 from firmware_py.scenario import CONTROLLERS, Scenario, learning_law, load_scenario
 from mavlink_bridge import codec, open_link, read_tlog, rx_kernel
+from mavlink_bridge.tlog import neighbour_rows
 from tools.analysis import plots
 from tools.analysis.acmi import COLORS, AcmiObject, export_tracks
 from tools.analysis.metrics import TrackingMetrics, format_table
@@ -510,29 +511,41 @@ def load_record(folder: Path | str) -> FlightRecord:
             notes[str(sysid)] = {"error": f"{path.name}: missing"}
             continue
         # Only the DEBUG_FLOAT_ARRAY records, and of them only this vehicle's own NBR rows are
-        # unpacked (as replay reads them); the counts are those of a full decode.
+        # decoded (as replay reads them); the counts are those of a full decode.
         reader = read_tlog(path)
         last_theta = None  # the θ of the last tick on which this vehicle's law stepped
-        for _ts, msg in reader.iter_msgid(codec.MSG_DEBUG_FLOAT_ARRAY, sysid):
-            if msg.get_srcComponent() == SIM_COMPID or msg.name != "NBR":
-                continue
-            if codec.decode_neighbour_t(msg.unpacked(), sysid, ns) is not None:
-                continue
-            k = row_of.get(int(ns.time_usec))
+        for t_usec, valid, e_m, theta_rad in _own_neighbour_rows(reader, sysid, ns):
+            k = row_of.get(t_usec)
             if k is None:
                 continue
             # The NBR of tick k carries e_k and the θ_k it was computed on. `valid` False says
             # the vehicle does not fly the formation (issue 12): in failsafe, LEAVE or after a
             # divergence the law did not step and θ is the last one, held, not this tick's; a
             # disarmed vehicle's law still steps (its θ moves), and its error is its own.
-            flying[k, i] = ns.valid
-            if ns.valid or ns.theta_rad != last_theta:
-                e_fw[k, i] = ns.e_m
-                theta[k, i] = ns.theta_rad
-                last_theta = ns.theta_rad
+            flying[k, i] = valid
+            if valid or theta_rad != last_theta:
+                e_fw[k, i] = e_m
+                theta[k, i] = theta_rad
+                last_theta = theta_rad
         notes[str(sysid)] = {"records": reader.records, "decoded": reader.decoded,
                              "errors": reader.n_errors, "stop_reason": reader.stop_reason}
     return FlightRecord(sc, sysids, t_us, truth, fields, theta, e_fw, notes, flying)
+
+
+def _own_neighbour_rows(reader, sysid: int, ns: NeighbourState):
+    """(time_usec, valid, e_m, θ) of each NBR row `sysid` sent, in file order, that the codec
+    accepts: of a clean log by the compiled receive path's checks in one pass
+    (tlog.neighbour_rows), of any other through `iter_msgid` and `decode_neighbour_t`."""
+    rows = neighbour_rows(reader, sysid, SIM_COMPID)
+    if rows is not None:
+        t_usec, valid, e_m, theta = rows
+        yield from zip(t_usec.tolist(), valid.tolist(), e_m, theta.tolist())
+        return
+    for _ts, msg in reader.iter_msgid(codec.MSG_DEBUG_FLOAT_ARRAY, sysid):
+        if msg.get_srcComponent() == SIM_COMPID or msg.name != "NBR":
+            continue
+        if codec.decode_neighbour_t(msg.unpacked(), sysid, ns) is None:
+            yield int(ns.time_usec), bool(ns.valid), ns.e_m, ns.theta_rad
 
 
 def tracking_error(rec: FlightRecord) -> np.ndarray:

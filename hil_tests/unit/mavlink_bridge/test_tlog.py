@@ -4,11 +4,17 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
 from firmware_py.base.errors import UserError
-from firmware_py.base.structs import ActuatorCommand, NeighbourState, VehicleState
+from firmware_py.base.structs import (
+    ActuatorCommand,
+    FormationTelemetry,
+    NeighbourState,
+    VehicleState,
+)
 from hil_tests.support.bridge_helpers import drain
 from mavlink_bridge import open_link, read_tlog
 from mavlink_bridge.tlog import TlogWriter
@@ -322,3 +328,76 @@ def test_a_foreign_log_is_read_record_by_record(foreign_tlog, monkeypatch):
     assert os.path.getsize(foreign_tlog) >= tlog.CLEAN_WALK_MIN_BYTES
     r = read_tlog(foreign_tlog, lazy=True)
     assert sum(1 for _ in r) == r.decoded and r.undecoded["AHRS2"] > 0
+
+
+def _nbr_log(tmp_path):
+    """A tlog of DEBUG_FLOAT_ARRAY records written by real links: NBR rows of vehicle 2 (valid,
+    invalid, with a held θ, far θ), FORM rows, rows the codec refuses (layout, non-finite, out of
+    range, a wrong name), rows of another sender and of the simulator's component."""
+    import struct
+
+    from mavlink_bridge import codec
+
+    path = tmp_path / "nbr.tlog"
+    w = TlogWriter(path)
+    links = {(s, c): open_link("udpin:127.0.0.1:0", sysid=s, compid=c) for s, c in
+             ((2, 1), (3, 1), (2, 51))}
+    rng = np.random.default_rng(5)
+    head = struct.Struct("<QH10s16f")
+    try:
+        for k in range(300):
+            for (s, _c), ln in links.items():
+                n = NeighbourState(s)
+                n.time_usec = 2000 * k
+                n.e_m[:] = rng.normal(0.0, 3.0, 3)
+                n.ftilde_m_s[:] = rng.normal(0.0, 1.0, 3)
+                n.theta_rad = 1234.5678 + 0.01 * (k // 3)
+                n.valid = k % 7 != 0
+                n.topology = k % 2
+                payload = codec.neighbour_payload(n)
+                if k % 11 == 5:  # a layout the codec does not know
+                    payload = payload[:8] + struct.pack("<H", 2) + payload[10:]
+                elif k % 13 == 6:  # a NaN
+                    vals = list(head.unpack(payload))
+                    vals[4] = float("nan")
+                    payload = head.pack(*vals)
+                elif k % 17 == 7:  # valid neither 0 nor 1
+                    vals = list(head.unpack(payload))
+                    vals[17] = 0.5  # data[14]
+                    payload = head.pack(*vals)
+                elif k % 19 == 8:
+                    payload = payload[:10] + b"NBRX" + payload[14:]
+                ln._tlog = w
+                ln.send_payload(codec.MSG_DEBUG_FLOAT_ARRAY, payload)
+                if k % 5 == 0:
+                    t = FormationTelemetry(s)
+                    t.time_usec = 2000 * k
+                    ln.send_telemetry(t)
+    finally:
+        for ln in links.values():
+            ln._tlog = None
+            ln.close()
+        w.close()
+    return path
+
+
+def test_the_compiled_nbr_rows_are_the_codec_s(tmp_path):
+    """tlog.neighbour_rows (the compiled receive path's NBR checks over a clean log's records) gives
+    the rows that iter_msgid and decode_neighbour_t give, in order, to the bit, and the same
+    counts; a log that is not clean gives None."""
+    from mavlink_bridge import codec
+    from mavlink_bridge.tlog import neighbour_rows
+
+    path = _nbr_log(tmp_path)
+    fast, slow = read_tlog(path), read_tlog(path)
+    t_usec, valid, e_m, theta = neighbour_rows(fast, 2, 51)
+    want, ns = [], NeighbourState()
+    for _ts, msg in slow.iter_msgid(codec.MSG_DEBUG_FLOAT_ARRAY, 2):
+        if msg.get_srcComponent() != 51 and msg.name == "NBR" and \
+                codec.decode_neighbour_t(msg.unpacked(), 2, ns) is None:
+            want.append((ns.time_usec, ns.valid, tuple(ns.e_m), ns.theta_rad))
+    got = list(zip(t_usec.tolist(), valid.tolist(), map(tuple, e_m.tolist()), theta.tolist()))
+    assert got == want and 150 < len(got) < 300 and not all(valid) and any(valid)
+    assert _counts(fast) == _counts(slow)
+    for damage in ("truncated", "corrupt"):
+        assert neighbour_rows(read_tlog(_damaged(tmp_path, path, damage)), 2, 51) is None

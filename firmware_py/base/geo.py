@@ -61,6 +61,15 @@ class LocalFrame:
     def geodetic_from_paper(self, x_m: float, y_m: float, z_m: float) -> tuple[float, float, float]:
         return self.geodetic_from_ned(x_m, y_m, -z_m)
 
+    def geodetic_from_paper_arrays(self, x_m, y_m, z_m) -> tuple:
+        """`geodetic_from_paper` on numpy arrays, element by element, to the same bits (the
+        same operations in the same order; numpy's degrees is math's x·(180/π))."""
+        import numpy as np
+
+        lat = self.lat0_deg + np.degrees(x_m / self._m_per_rad_lat)
+        lon = self.lon0_deg + np.degrees(y_m / self._m_per_rad_lon)
+        return lat, lon, self.alt0_m - (-z_m)
+
 
 def paper_from_ned(n: float, e: float, d: float) -> tuple[float, float, float]:
     """Vectors (positions, velocities, wind): the paper frame is NED with the third axis negated."""

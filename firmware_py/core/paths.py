@@ -104,6 +104,24 @@ def path_positions_into(kind, pp, theta, out):
             out[k, i, 2] = x2
 
 
+@deferred_kernel
+def path_tangents_into(kind, pp, theta, p_out, dp_out):
+    """p_out[T, 3], dp_out[T, 3] = p0(θ[T]), p0'(θ[T]); NaN where θ is not finite."""
+    for k in range(theta.shape[0]):
+        th = theta[k]
+        if not math.isfinite(th):
+            for j in range(3):
+                p_out[k, j] = dp_out[k, j] = math.nan
+            continue
+        x0, x1, x2, d0, d1, d2, _a0, _a1, _a2 = path_eval(kind, pp, th)
+        p_out[k, 0] = x0
+        p_out[k, 1] = x1
+        p_out[k, 2] = x2
+        dp_out[k, 0] = d0
+        dp_out[k, 1] = d1
+        dp_out[k, 2] = d2
+
+
 class LeaderPath:
     """Base class: subclasses set `kind` and `pp` (the compiled evaluation's inputs)."""
 
@@ -128,6 +146,13 @@ class LeaderPath:
         out = np.empty((*theta.shape, 3))
         path_positions_into(self.kind, self.pp, theta, out)
         return out
+
+    def tangents(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(p0(θ), p0'(θ)) [T, 3] each of θ[T] (NaN where θ is not finite; for tools)."""
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        p, dp = np.empty((theta.shape[0], 3)), np.empty((theta.shape[0], 3))
+        path_tangents_into(self.kind, self.pp, theta, p, dp)
+        return p, dp
 
     def position(self, theta: float) -> np.ndarray:
         v = self._eval(float(theta))

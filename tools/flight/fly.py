@@ -719,29 +719,36 @@ def write_acmi(rec: FlightRecord, folder: Path, rate_hz: float = 20.0) -> int:
     n_t = len(rec.time_usec)
     tracks = {}
     for i, sysid in enumerate(rec.sysids):
-        poses = np.full((n_t, 6), np.nan)
-        for k in range(n_t):
-            st = rec.truth[k, i]
-            lat, lon, alt = frame.geodetic_from_paper(st[ix], st[iy], st[iz])
-            poses[k] = (lat, lon, alt, st[ir], st[ip], st[ipsi])
+        st = rec.truth[:, i]
+        poses = np.empty((n_t, 6))
+        poses[:, 0], poses[:, 1], poses[:, 2] = frame.geodetic_from_paper_arrays(
+            st[:, ix], st[:, iy], st[:, iz])
+        poses[:, 3], poses[:, 4], poses[:, 5] = st[:, ir], st[:, ip], st[:, ipsi]
         tracks[sysid] = (AcmiObject(sysid, f"UAV {sysid}", "Air+FixedWing",
                                     COLORS[i % len(COLORS)],
                                     {"Pilot": f"{sc.controller.kind}", "Group": "formation"}),
                          poses)
-    # The virtual leader: p0 at the mean of the vehicles' path parameters, heading along the path.
+    # The virtual leader: p0 at the mean of the vehicles' path parameters (those known on the
+    # tick), heading along the path.
     path = make_path(sc.leader.path, sc.leader.params)
-    p, dp, ddp = np.zeros(3), np.zeros(3), np.zeros(3)
-    leader = np.full((n_t, 6), np.nan)
-    for k in range(n_t):
+    known = np.isfinite(rec.theta_rad)
+    n_known = known.sum(axis=1)
+    theta_mean = np.full(n_t, np.nan)
+    some = n_known > 0
+    every = n_known == known.shape[1]
+    theta_mean[every] = rec.theta_rad[every].mean(axis=1)  # each row's own mean, as below
+    for k in np.flatnonzero(some & ~every):  # a tick with some θ unknown (rare)
         th = rec.theta_rad[k]
-        th = th[np.isfinite(th)]
-        if th.size == 0:
-            continue
-        path.eval_into(float(th.mean()), p, dp, ddp)
-        lat, lon, alt = frame.geodetic_from_paper(p[0], p[1], p[2])
-        yaw = math.atan2(dp[1], dp[0])
-        pitch = math.atan2(dp[2], math.hypot(dp[0], dp[1]))
-        leader[k] = (lat, lon, alt, 0.0, pitch, yaw)
+        theta_mean[k] = th[known[k]].mean()
+    p, dp = path.tangents(theta_mean)
+    leader = np.full((n_t, 6), np.nan)
+    leader[:, 0], leader[:, 1], leader[:, 2] = frame.geodetic_from_paper_arrays(
+        p[:, 0], p[:, 1], p[:, 2])
+    leader[:, 3] = 0.0
+    # math's atan2 and hypot, not numpy's (which differ from them in the last bit)
+    leader[:, 4] = [math.atan2(z, math.hypot(x, y)) for x, y, z in dp.tolist()]
+    leader[:, 5] = [math.atan2(y, x) for x, y, _z in dp.tolist()]
+    leader[~some] = np.nan
     leader_id = max(rec.sysids) + 1
     tracks[leader_id] = (AcmiObject(leader_id, "virtual leader", "Navaid+Static", "Grey",
                                     {"Shape": "waypoint.obj"}), leader)

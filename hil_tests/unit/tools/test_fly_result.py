@@ -178,3 +178,44 @@ def test_the_command_prints_each_uav_own_rows_after_the_note(monkeypatch, capsys
     assert out[k + 1:k + 3] == [
         "    UAV1: IAE x/y/z 4.5 / 1.5 / 1.5 m·s, max |e| 0.75 / 0.25 / 0.25 m",
         "    UAV2: IAE x/y/z 1.5 / 1.5 / 1.5 m·s, max |e| 0.25 / 0.25 / 0.25 m"]
+
+
+def test_the_acmi_poses_are_the_per_sample_computation(monkeypatch, tmp_path):
+    """write_acmi computes its poses over whole arrays: the UAVs' and the virtual leader's (p0 at
+    the mean of the θ known on each tick, a tick with none left out) are those of the per-sample
+    scalar computation, to the bit."""
+    import math
+
+    import numpy as np
+
+    from firmware_py.base.geo import LocalFrame
+    from firmware_py.scenario import load_scenario
+
+    sc = load_scenario("jsbsim-b")
+    fields = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "psi_rad")
+    rng = np.random.default_rng(6)
+    n_t, n = 400, 3
+    truth = rng.normal(0.0, 500.0, (n_t, n, len(fields)))
+    theta = rng.uniform(0.0, 6.0, (n_t, n))
+    theta[150:, 1] = np.nan  # UAV 2 silent
+    theta[200:205, :] = np.nan  # no θ known at all
+    rec = fly.FlightRecord(sc, (1, 2, 3), np.arange(n_t) * 2000, truth, fields, theta,
+                           np.zeros((n_t, n, 3)), {}, np.ones((n_t, n), dtype=bool))
+    tracks = {}
+    monkeypatch.setattr(fly, "export_tracks", lambda path, t, tr, **k: tracks.update(tr) or 0)
+    monkeypatch.setattr(fly, "read_status", lambda folder: {})
+    fly.write_acmi(rec, tmp_path)
+    frame = LocalFrame.from_origin(sc.origin)
+    path = fly.make_path(sc.leader.path, sc.leader.params)
+    p, dp, ddp = np.zeros(3), np.zeros(3), np.zeros(3)
+    leader = np.full((n_t, 6), np.nan)
+    for k in range(n_t):
+        for i in range(n):
+            x, y, z, r, q, s = truth[k, i]
+            assert tuple(tracks[i + 1][1][k]) == (*frame.geodetic_from_paper(x, y, z), r, q, s)
+        th = theta[k][np.isfinite(theta[k])]
+        if th.size:
+            path.eval_into(float(th.mean()), p, dp, ddp)
+            leader[k] = (*frame.geodetic_from_paper(p[0], p[1], p[2]), 0.0,
+                         math.atan2(dp[2], math.hypot(dp[0], dp[1])), math.atan2(dp[1], dp[0]))
+    assert tracks[4][1].tobytes() == leader.tobytes()

@@ -38,3 +38,19 @@ def test_round_trip_is_exact_to_rounding(xyz):
     f = LocalFrame(-33.9, 151.2, 20.0)
     back = f.paper_from_geodetic(*f.geodetic_from_paper(*xyz))
     assert back == pytest.approx(xyz, abs=1e-6)
+
+
+def test_the_array_form_is_the_scalar_one_element_by_element():
+    """`geodetic_from_paper_arrays` (the ACMI export's) gives `geodetic_from_paper` of each
+    element to the bit, NaN where a coordinate is NaN."""
+    import numpy as np
+
+    f = LocalFrame(47.397742, 8.545594, 488.0)
+    rng = np.random.default_rng(2)
+    x, y, z = rng.normal(0.0, 3000.0, (3, 500))
+    x[7] = np.nan
+    lat, lon, alt = f.geodetic_from_paper_arrays(x, y, z)
+    for k in range(500):
+        want = f.geodetic_from_paper(float(x[k]), float(y[k]), float(z[k]))
+        got = (float(lat[k]), float(lon[k]), float(alt[k]))
+        assert got == want or (k == 7 and np.isnan(got[0]) and got[1:] == want[1:]), k

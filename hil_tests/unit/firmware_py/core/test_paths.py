@@ -102,3 +102,17 @@ def test_positions_over_a_series_are_the_evaluation_at_each_theta(name):
                 assert got[k, i].tobytes() == path.position(theta[k, i]).tobytes()
             else:
                 assert np.isnan(got[k, i]).all()
+
+
+@pytest.mark.parametrize("name", list(PATH_PARAMS))
+def test_tangents_over_a_series_are_the_derivatives_at_each_theta(name):
+    path = make_path(name, _defaults(name))
+    theta = np.random.default_rng(10).uniform(-3.0, 9.0, 60)
+    theta[[3, 40]] = np.nan
+    p, dp = path.tangents(theta)
+    for k, th in enumerate(theta):
+        if np.isnan(th):
+            assert np.isnan(p[k]).all() and np.isnan(dp[k]).all()
+            continue
+        p_k, dp_k, _ = path.derivatives(th)
+        assert p[k].tobytes() == p_k.tobytes() and dp[k].tobytes() == dp_k.tobytes()

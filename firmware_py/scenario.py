@@ -390,58 +390,83 @@ def _check_number(where: str, key: str, spec: Field, value: Any, as_int: bool) -
     return value
 
 
-def _check_value(where: str, key: str, spec: Field, value: Any) -> Any:  # noqa: C901 -- one branch per schema field type; not split yet
-    kind = spec.kind
-    if kind == "float":
-        return _check_number(where, key, spec, value, as_int=False)
-    if kind == "int":
-        return _check_number(where, key, spec, value, as_int=True)
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise field_error(where, key, "true or false", value)
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise field_error(where, key, "a string", value)
-        if spec.choices is not None and value not in spec.choices:
-            raise field_error(where, key, "one of " + ", ".join(spec.choices), value)
-        return value
-    if kind == "strs3":
-        if not isinstance(value, list) or len(value) != 3:
-            raise field_error(where, key, "a list of 3 strings", value)
-        return [_check_value(where, f"{key}[{i}]", Field("str", choices=spec.choices), v)
-                for i, v in enumerate(value)]
-    if kind == "table":
-        if not isinstance(value, dict):
-            raise field_error(where, key, "a table", value)
-        return dict(value)
-    if kind == "vec3":
-        if not isinstance(value, list) or len(value) != 3:
-            raise field_error(where, key, "a list of 3 numbers", value)
-        elem = Field("float", lo=spec.lo, hi=spec.hi)
-        return [_check_number(where, f"{key}[{i}]", elem, v, False) for i, v in enumerate(value)]
-    if kind in ("floats", "ints"):
-        if not isinstance(value, list):
-            raise field_error(where, key, "a list of numbers", value)
-        elem = Field(kind[:-1], lo=spec.lo, hi=spec.hi)
-        return [_check_number(where, f"{key}[{i}]", elem, v, kind == "ints")
-                for i, v in enumerate(value)]
-    if kind == "matrix":
-        if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
-            raise field_error(where, key, "a non-empty list of rows", value)
-        width = len(value[0])
-        rows = []
-        for i, row in enumerate(value):
-            if len(row) != width:
-                raise field_error(where, f"{key}[{i}]", f"a row of {width} numbers", row)
-            rows.append([_check_number(where, f"{key}[{i}][{j}]", Field("float"), v, False)
-                         for j, v in enumerate(row)])
-        return rows
-    if kind == "matrices":
-        if not isinstance(value, list):
-            raise field_error(where, key, "a list of matrices", value)
-        return [_check_value(where, f"{key}[{i}]", Field("matrix"), m) for i, m in enumerate(value)]
-    raise AssertionError(f"unknown field kind {kind}")
+def _check_bool(where: str, key: str, spec: Field, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise field_error(where, key, "true or false", value)
+    return value
+
+
+def _check_str(where: str, key: str, spec: Field, value: Any) -> str:
+    if not isinstance(value, str):
+        raise field_error(where, key, "a string", value)
+    if spec.choices is not None and value not in spec.choices:
+        raise field_error(where, key, "one of " + ", ".join(spec.choices), value)
+    return value
+
+
+def _check_strs3(where: str, key: str, spec: Field, value: Any) -> list:
+    if not isinstance(value, list) or len(value) != 3:
+        raise field_error(where, key, "a list of 3 strings", value)
+    elem = Field("str", choices=spec.choices)
+    return [_check_str(where, f"{key}[{i}]", elem, v) for i, v in enumerate(value)]
+
+
+def _check_table(where: str, key: str, spec: Field, value: Any) -> dict:
+    if not isinstance(value, dict):
+        raise field_error(where, key, "a table", value)
+    return dict(value)
+
+
+def _check_vec3(where: str, key: str, spec: Field, value: Any) -> list:
+    if not isinstance(value, list) or len(value) != 3:
+        raise field_error(where, key, "a list of 3 numbers", value)
+    elem = Field("float", lo=spec.lo, hi=spec.hi)
+    return [_check_number(where, f"{key}[{i}]", elem, v, False) for i, v in enumerate(value)]
+
+
+def _check_numbers(where: str, key: str, spec: Field, value: Any) -> list:
+    """kind "floats" or "ints": a list of numbers, each within the field's bounds."""
+    if not isinstance(value, list):
+        raise field_error(where, key, "a list of numbers", value)
+    elem = Field(spec.kind[:-1], lo=spec.lo, hi=spec.hi)
+    return [_check_number(where, f"{key}[{i}]", elem, v, spec.kind == "ints")
+            for i, v in enumerate(value)]
+
+
+def _check_matrix(where: str, key: str, spec: Field, value: Any) -> list:
+    if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+        raise field_error(where, key, "a non-empty list of rows", value)
+    width = len(value[0])
+    rows = []
+    for i, row in enumerate(value):
+        if len(row) != width:
+            raise field_error(where, f"{key}[{i}]", f"a row of {width} numbers", row)
+        rows.append([_check_number(where, f"{key}[{i}][{j}]", Field("float"), v, False)
+                     for j, v in enumerate(row)])
+    return rows
+
+
+def _check_matrices(where: str, key: str, spec: Field, value: Any) -> list:
+    if not isinstance(value, list):
+        raise field_error(where, key, "a list of matrices", value)
+    return [_check_matrix(where, f"{key}[{i}]", Field("matrix"), m) for i, m in enumerate(value)]
+
+
+# one checker per schema field kind: (where, key, spec, value) → the checked value
+_CHECKERS = {
+    "float": lambda where, key, spec, value: _check_number(where, key, spec, value, False),
+    "int": lambda where, key, spec, value: _check_number(where, key, spec, value, True),
+    "bool": _check_bool, "str": _check_str, "strs3": _check_strs3, "table": _check_table,
+    "vec3": _check_vec3, "floats": _check_numbers, "ints": _check_numbers,
+    "matrix": _check_matrix, "matrices": _check_matrices,
+}
+
+
+def _check_value(where: str, key: str, spec: Field, value: Any) -> Any:
+    check = _CHECKERS.get(spec.kind)
+    if check is None:
+        raise AssertionError(f"unknown field kind {spec.kind}")
+    return check(where, key, spec, value)
 
 
 def _check_fields(where: str, prefix: str, spec: dict[str, Field], given: dict[str, Any],

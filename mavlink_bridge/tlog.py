@@ -35,8 +35,9 @@ _MAX_ERRORS_KEPT = 100
 _RESYNC_WINDOW_US = 3600 * 1_000_000
 # From this size on, iteration first walks the file with the compiled scan (tlog_scan.py): on a
 # clean file it checks every frame and CRC at once, and the records are then read without the
-# per-record framing and CRC of the full reader (a 120 s firmware log, 421 000 records: 1.7 →
-# 0.7 s). Below it, loading the compiled walk would cost more than it saves.
+# per-record framing and CRC of the full reader (a 120 s firmware log, 421 000 records, lazy:
+# 0.65 → 0.45 s, the kernel's load included). Below it, loading the kernel costs more than it
+# saves.
 CLEAN_WALK_MIN_BYTES = 1 << 20
 
 
@@ -329,8 +330,8 @@ def neighbour_rows(reader: "TlogReader", sysid: int, skip_compid: int):
     """The NBR rows that `sysid` sent in a clean log, decoded by the compiled receive path's own
     checks (rx_kernel.neighbour_records): (time_usec uint64[K], valid bool[K], e_m [K, 3],
     θ [K]) in file order, the rows `codec.decode_neighbour_t` accepts, from a sender component
-    other than `skip_compid`. None when the log is not clean (the caller reads it with
-    `iter_msgid` instead); the reader's counts are then those `iter_msgid` leaves."""
+    other than `skip_compid`; the reader's counts are then those `iter_msgid` leaves. None when
+    the log is not clean (the counts untouched: the caller reads it with `iter_msgid`)."""
     import numpy as np
 
     from . import rx_kernel, tlog_scan  # compiled: imported where they are used

@@ -555,7 +555,7 @@ def tracking_error(rec: FlightRecord) -> np.ndarray:
     path = make_path(sc.leader.path, sc.leader.params)
     offsets = FormationOffsets(sc.formation, len(rec.sysids)).positions_m(rec.t_s)
     pos = rec.truth[:, :, [rec.fields.index(f) for f in ("x_m", "y_m", "z_m")]]
-    return pos - offsets - path.positions(rec.theta_rad)  # (p − Δp) − p0, as the firmware
+    return pos - offsets - path.positions(rec.theta_rad)  # (p − Δp) − p0, per element
 
 
 # θ_i is unknown on the ticks a vehicle's law did not step: its firmware silent (killed, its

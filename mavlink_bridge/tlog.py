@@ -210,7 +210,6 @@ class TlogReader:
         """The records of a file the compiled walk found clean (every frame whole, of a known
         common-dialect id, its CRC right): what `_iter_records` yields for it, with the same
         counts, without checking each frame again."""
-        lazy = self.lazy
         data = self._data
         for ts, p in zip(ts_us.tolist(), offsets.tolist()):
             self.records += 1
@@ -223,23 +222,28 @@ class TlogReader:
                 flen = HDR_V1 + plen + 2
                 msgid = data[p + 5]
             self.end_offset = p + flen
-            frame = bytearray(data[p:p + flen])
-            if lazy and msgid in FAST_UNPACK:
-                self.decoded += 1
-                yield ts, _fast_message(frame, hdr, plen, msgid)
-                continue
+            msg = self._message(bytearray(data[p:p + flen]), hdr, plen, msgid, p - 8)
+            if msg is not None:
+                yield ts, msg
+
+    def _message(self, frame: bytearray, hdr: int, plen: int, msgid: int, offset: int):
+        """The message of the CRC-checked frame of the record at `offset` (a FastMessage of a
+        per-tick id when lazy), counted as decoded; None, the error recorded, when pymavlink
+        refuses it."""
+        if self.lazy and msgid in FAST_UNPACK:
+            msg = _fast_message(frame, hdr, plen, msgid)
+        else:
             try:
                 msg = _decode(frame, hdr, plen, msgid)
             except Exception as e:  # a frame pymavlink refuses although its CRC is right
-                self._error(p - 8, f"undecodable message id {msgid}: {e}")
-                continue
-            self.decoded += 1
-            yield ts, msg
+                self._error(offset, f"undecodable message id {msgid}: {e}")
+                return None
+        self.decoded += 1
+        return msg
 
     def _iter_records(self):
         """Record by record: each frame's start, length and CRC checked here, a corrupt region
         reported (with its offset) and skipped or the end of the reading."""
-        lazy = self.lazy
         data = self._data
         n = len(data)
         o = 0
@@ -280,21 +284,10 @@ class TlogReader:
                     self.on_undecoded(ts, bytes(data[p:p + flen]), msgid)
                 o += 8 + flen
                 continue
-            frame = bytearray(data[p:p + flen])
-            if lazy and msgid in FAST_UNPACK:
-                o += 8 + flen
-                self.decoded += 1
-                yield ts, _fast_message(frame, hdr, plen, msgid)
-                continue
-            try:
-                msg = _decode(frame, hdr, plen, msgid)
-            except Exception as e:  # a frame pymavlink refuses although its CRC is right
-                self._error(o, f"undecodable message id {msgid}: {e}")
-                o += 8 + flen
-                continue
+            msg = self._message(bytearray(data[p:p + flen]), hdr, plen, msgid, o)
             o += 8 + flen
-            self.decoded += 1
-            yield ts, msg
+            if msg is not None:
+                yield ts, msg
 
     def iter_msgid(self, msgid: int, sysid: int | None = None):
         """(timestamp_us, FastMessage) of the records of one per-tick message id

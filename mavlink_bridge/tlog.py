@@ -298,25 +298,36 @@ class TlogReader:
         filtered, so its errors, resync and counts are the usual ones."""
         if msgid not in FAST_UNPACK:
             raise ValueError(f"iter_msgid: message id {msgid} is not one of the per-tick ones")
-        from . import tlog_scan  # compiled: imported where it is used
-
-        found = tlog_scan.scan(self._data, msgid, sysid)
+        found = self._clean_records_of(msgid, sysid)
         if found is None:
             self.lazy = True
             for ts, msg in self._iter_records():  # not clean: no second walk
                 if msg.get_msgId() == msgid and (sysid is None or msg.get_srcSystem() == sysid):
                     yield ts, msg
             return
-        records, ts_us, offsets = found
-        self.records += records
-        self.decoded += records
-        self.end_offset = self.size
+        ts_us, offsets = found
         data = self._data
         for ts, p in zip(ts_us.tolist(), offsets.tolist()):
             v2 = data[p] == MAGIC_V2
             hdr, plen = (HDR_V2 if v2 else HDR_V1), data[p + 1]
             flen = hdr + plen + 2 + (SIG_LEN if v2 and data[p + 2] & IFLAG_SIGNED else 0)
             yield ts, _fast_message(bytearray(data[p:p + flen]), hdr, plen, msgid)
+
+
+    def _clean_records_of(self, msgid: int, sysid: int | None):
+        """(timestamps µs, frame offsets) of the records of `msgid` (from `sysid`, when given) of a
+        clean file, walked once by the compiled scan, the counts then those a full iteration
+        leaves; None (the counts untouched) when the file is not clean."""
+        from . import tlog_scan  # compiled: imported where it is used
+
+        found = tlog_scan.scan(self._data, msgid, sysid)
+        if found is None:
+            return None
+        records, ts_us, offsets = found
+        self.records += records
+        self.decoded += records
+        self.end_offset = self.size
+        return ts_us, offsets
 
 
 def neighbour_rows(reader: "TlogReader", sysid: int, skip_compid: int):
@@ -327,15 +338,12 @@ def neighbour_rows(reader: "TlogReader", sysid: int, skip_compid: int):
     the log is not clean (the counts untouched: the caller reads it with `iter_msgid`)."""
     import numpy as np
 
-    from . import rx_kernel, tlog_scan  # compiled: imported where they are used
+    from . import rx_kernel  # compiled: imported where it is used
 
-    found = tlog_scan.scan(reader._data, _DFA, sysid)
+    found = reader._clean_records_of(_DFA, sysid)
     if found is None:
         return None
-    records, _ts, offsets = found
-    reader.records += records
-    reader.decoded += records
-    reader.end_offset = reader.size
+    offsets = found[1]
     n = len(offsets)
     iv = np.zeros((n, 3), dtype=np.uint64)
     v = np.zeros((n, 13), dtype=np.float64)

@@ -89,22 +89,6 @@ def path_eval(kind, pp, theta):
 
 
 @deferred_kernel
-def path_positions_into(kind, pp, theta, out):
-    """out[T, N, 3] = p0(θ[T, N]) for every finite θ, NaN where θ is not (offline analysis:
-    `path_eval`'s positions over a series in one call)."""
-    for k in range(theta.shape[0]):
-        for i in range(theta.shape[1]):
-            th = theta[k, i]
-            if not math.isfinite(th):
-                out[k, i, 0] = out[k, i, 1] = out[k, i, 2] = math.nan
-                continue
-            x0, x1, x2, _d0, _d1, _d2, _a0, _a1, _a2 = path_eval(kind, pp, th)
-            out[k, i, 0] = x0
-            out[k, i, 1] = x1
-            out[k, i, 2] = x2
-
-
-@deferred_kernel
 def path_tangents_into(kind, pp, theta, p_out, dp_out):
     """p_out[T, 3], dp_out[T, 3] = p0(θ[T]), p0'(θ[T]); NaN where θ is not finite."""
     for k in range(theta.shape[0]):
@@ -141,11 +125,9 @@ class LeaderPath:
         ddp[0] = v[6]; ddp[1] = v[7]; ddp[2] = v[8]
 
     def positions(self, theta: np.ndarray) -> np.ndarray:
-        """p0(θ)[T, N, 3] of θ[T, N] (NaN where θ is not finite; allocates, for tools)."""
-        theta = np.ascontiguousarray(theta, dtype=np.float64)
-        out = np.empty((*theta.shape, 3))
-        path_positions_into(self.kind, self.pp, theta, out)
-        return out
+        """p0(θ) [..., 3] of θ of any shape (NaN where θ is not finite; allocates, for tools)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        return self.tangents(theta.reshape(-1))[0].reshape(*theta.shape, 3)
 
     def tangents(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(p0(θ), p0'(θ)) [T, 3] each of θ[T] (NaN where θ is not finite; for tools)."""

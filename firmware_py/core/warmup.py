@@ -66,9 +66,7 @@ def warm_up() -> float:
 
     # the analyses' series (formation fly, replay, the shape error)
     FormationOffsets(sc.formation, 2).positions_m(np.array([0.0, 0.02]))
-    path = make_path(sc.leader.path, sc.leader.params)
-    path.positions(np.array([[0.0, np.nan]]))
-    path.tangents(np.array([0.0, np.nan]))
+    make_path(sc.leader.path, sc.leader.params).tangents(np.array([0.0, np.nan]))
     return time.perf_counter() - t0
 
 

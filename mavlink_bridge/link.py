@@ -113,6 +113,16 @@ class Link:
         self.closed = False
 
     @property
+    def neighbour_sink(self):
+        """Where an accepted NBR goes instead of the poll's handler: `sink(sysid, time_usec, row,
+        valid)` (FrameScanner.neighbour_sink); None, the default, for the handler."""
+        return self.rx.neighbour_sink
+
+    @neighbour_sink.setter
+    def neighbour_sink(self, sink) -> None:
+        self.rx.neighbour_sink = sink
+
+    @property
     def datagram_link(self) -> bool:
         """UDP: a readable socket holds at least one whole datagram, read with one call (a
         stream's bytes may be part of a frame, and tcpin's connections come and go)."""

@@ -4,9 +4,13 @@ messages' fields read and checked, in one call per datagram.
 `FrameScanner.ingest_datagram` hands a whole UDP datagram to `scan_datagram`, which does what
 `_one_frame` does for each frame in it (frame start, header flags, length, known message id, CRC
 with its crc_extra; junk runs counted as one parse error each) and, for each frame with a good
-CRC, what the codec's `decode_*_t` checks of the five per-tick messages do. What stays in Python
-is per accepted frame: the sender and sequence checks, the counters by message name, the tlog
-record, the struct written and the handler called (scanner.py).
+CRC, what the codec's `decode_*_t` checks of the five per-tick messages do. `ingest` then does
+what `FrameScanner._checked` does before a frame's typed delivery: the sender check
+(`allowed_sysids`) and the sequence-gap count, on the scanner's own arrays, which its Python path
+shares; and when every frame admitted is a per-tick one, the datagram's tlog records, in order,
+stamped with the datagram's one read time. What stays in Python is per admitted frame: the
+counters by message name (per datagram when the kernel logged it), the struct written and the
+handler called (scanner.py).
 
 The contract with the Python path, which stays beside it (`FrameScanner.rx_kernel = False`) and
 which the tests compare it with:
@@ -31,7 +35,7 @@ from numba import njit
 from .frames import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
 from .tlog_scan import EXTRA, KNOWN, _x25
 
-__all__ = ["MAX_BYTES", "Scan", "byte_view", "scan_datagram", "shared_scan", "warm_up",
+__all__ = ["MAX_BYTES", "Scan", "byte_view", "ingest", "scan_datagram", "shared_scan", "warm_up",
            "warm_up_once"]
 
 MAX_BYTES = 16384  # a larger datagram goes through the Python path (loopback sends ≤ 8 KiB)
@@ -47,6 +51,22 @@ KIND_NBR = 5  # DEBUG_FLOAT_ARRAY "NBR", accepted
 
 # counters of the framing (indices into Scan.counts)
 C_PARSE, C_JUNK, C_TRUNC, C_UNKNOWN, C_CRC = range(5)
+
+# a frame's record (a row of Scan.rec), as scan_datagram and ingest write it
+(R_START, R_LEN, R_HDR, R_PLEN, R_MSGID, R_SEQ, R_SYSID, R_COMPID, R_INCOMPAT, R_KIND,
+ R_ADMITTED) = range(11)
+N_REC = 11
+
+# what ingest's admission found (indices into Scan.stats): frames of senders not allowed,
+# sequence gaps of the link's peers and of the others, frames admitted, of them not per-tick
+# (KIND_OTHER), and the bytes of tlog records written into Scan.tlog (0: none written)
+S_UNKNOWN_SENDER, S_SEQ_GAPS, S_SEQ_GAPS_FORWARDED, S_ADMITTED, S_OTHER, S_TLOG_BYTES = range(6)
+N_STATS = 6
+# Scan.masks rows: the senders admitted (allowed_sysids) and the link's direct peers
+# (peer_sysids), one byte per system id; a scanner's sequence state is one int16 per
+# (sysid << 8 | compid), −1 for a sender not heard yet
+M_ALLOWED, M_PEER = 0, 1
+TLOG_STAMP_BYTES = 8
 
 # receive bounds (codec.py's, passed in so that one source decides them)
 _B_AIRSPEED, _B_ROLL, _B_PITCH, _B_SURFACE, _B_THR_MIN, _B_THR_MAX, _B_PHI_C, _B_GAMMA_C, \
@@ -293,11 +313,62 @@ def scan_datagram(data, n, decode, rec, iv, v, counts, pay, b) -> int:
             i += flen
             continue
         r = rec[k]
-        r[0], r[1], r[2], r[3], r[4] = i, flen, hdr, plen, msgid
-        r[5], r[6], r[7], r[8] = seq, sysid, compid, incompat
-        r[9] = _decode(msgid, data, i + hdr, plen, pay, iv[k], v[k], b) if decode else KIND_OTHER
+        r[R_START], r[R_LEN], r[R_HDR], r[R_PLEN], r[R_MSGID] = i, flen, hdr, plen, msgid
+        r[R_SEQ], r[R_SYSID], r[R_COMPID], r[R_INCOMPAT] = seq, sysid, compid, incompat
+        r[R_KIND] = (_decode(msgid, data, i + hdr, plen, pay, iv[k], v[k], b) if decode
+                     else KIND_OTHER)
+        r[R_ADMITTED] = 0
         k += 1
         i += flen
+    return k
+
+
+@njit(cache=True)
+def _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log) -> None:
+    """FrameScanner._checked's sender check and `_sequence` for each of the k frames, in order,
+    into rec[:, R_ADMITTED] and stats; then, when `log` and every admitted frame is a per-tick
+    one, their tlog records (tlog.py's format: the big-endian µs stamp `t_us`, the frame) into
+    `tlog`."""
+    stats[:] = 0
+    for r in range(k):
+        sysid, compid, seq = rec[r, R_SYSID], rec[r, R_COMPID], rec[r, R_SEQ]
+        if masks[M_ALLOWED, sysid] == 0:
+            stats[S_UNKNOWN_SENDER] += 1
+            continue
+        key = (sysid << 8) | compid
+        last = np.int64(last_seq[key])
+        if last >= 0 and seq != last:  # the same seq again is a duplicate, not a loss
+            gap = (seq - last - 1) & 0xFF
+            if masks[M_PEER, sysid]:
+                stats[S_SEQ_GAPS] += gap
+            else:
+                stats[S_SEQ_GAPS_FORWARDED] += gap
+        last_seq[key] = seq
+        rec[r, R_ADMITTED] = 1
+        stats[S_ADMITTED] += 1
+        if rec[r, R_KIND] == KIND_OTHER:
+            stats[S_OTHER] += 1
+    if not log or stats[S_OTHER] != 0 or stats[S_ADMITTED] == 0:
+        return
+    m = 0
+    for r in range(k):
+        if rec[r, R_ADMITTED]:
+            for j in range(TLOG_STAMP_BYTES):
+                tlog[m + j] = (t_us >> (8 * (TLOG_STAMP_BYTES - 1 - j))) & 0xFF
+            m += TLOG_STAMP_BYTES
+            start, flen = rec[r, R_START], rec[r, R_LEN]
+            for j in range(flen):
+                tlog[m + j] = data[start + j]
+            m += flen
+    stats[S_TLOG_BYTES] = m
+
+
+@njit(cache=True)
+def ingest(data, n, decode, rec, iv, v, counts, pay, b, masks, last_seq, stats, tlog, t_us,
+           log) -> int:
+    """`scan_datagram`, then `_admit` on the frames it found: one call per datagram."""
+    k = scan_datagram(data, n, decode, rec, iv, v, counts, pay, b)
+    _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log)
     return k
 
 
@@ -308,10 +379,13 @@ class Scan:
     def __init__(self) -> None:
         from . import codec
 
-        self.rec = np.zeros((MAX_FRAMES, 10), dtype=np.int64)
+        self.rec = np.zeros((MAX_FRAMES, N_REC), dtype=np.int64)
         self.iv = np.zeros((MAX_FRAMES, 9), dtype=np.uint64)
         self.v = np.zeros((MAX_FRAMES, 13), dtype=np.float64)
         self.counts = np.zeros(5, dtype=np.int64)
+        self.stats = np.zeros(N_STATS, dtype=np.int64)
+        # a datagram's tlog records: its bytes and a stamp per frame
+        self.tlog = np.zeros(MAX_BYTES + TLOG_STAMP_BYTES * MAX_FRAMES, dtype=np.uint8)
         self.pay = np.zeros(256, dtype=np.uint8)  # 8-byte aligned (numpy's allocation)
         self.bounds = np.array([codec.AIRSPEED_MAX_M_S, codec.ROLL_LIMIT_RAD,
                                 codec.PITCH_LIMIT_RAD, codec.SURFACE_LIMIT, codec.THROTTLE_MIN,
@@ -336,8 +410,8 @@ def shared_scan() -> Scan:
 
 
 def warm_up() -> float:
-    """Compile `scan_datagram` (or load it from numba's cache) on one frame of each per-tick
-    message, before a process's loop starts; returns the seconds it took."""
+    """Compile `ingest` (or load it from numba's cache) on one frame of each per-tick message,
+    before a process's loop starts; returns the seconds it took."""
     import time
 
     from firmware_py.base.structs import ActuatorCommand, NeighbourState, VehicleState

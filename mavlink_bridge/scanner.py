@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import struct
+import time
+
+import numpy as np
 
 from firmware_py.base.structs import (
     ActuatorCommand,
@@ -75,13 +78,24 @@ class FrameScanner:
         self.counters = counters
         self._key = key  # the signing key (None: an unsigned link)
         self.mav = mav  # the link's pymavlink MAVLink object (its signing state)
+        # allowed_sysids and peer_sysids as the compiled admission reads them (rx_kernel.py:
+        # M_ALLOWED, M_PEER rows, one byte per system id); set through the properties below
+        self._masks = np.ones((2, 256), dtype=np.uint8)
         self.allowed_sysids = allowed_sysids
         self.peer_sysids = peer_sysids
         self._tlog = tlog
         self._stream_ts: dict = {}  # (link_id, sysid, compid) → last accepted signing timestamp
-        self._last_seq: dict = {}  # (sysid << 8 | compid) → last sequence number
+        # (sysid << 8 | compid) → last sequence number, −1 before the first: the Python path and
+        # the compiled admission count gaps on the same array
+        self._last_seq = np.full(1 << 16, -1, dtype=np.int16)
+        self._last_seq_py = memoryview(self._last_seq)  # its items as Python ints (Python path)
         self._sink = None  # the current read's handler
         self._n_delivered = 0
+        # An accepted DEBUG_FLOAT_ARRAY "NBR" goes to neighbour_sink(sysid, time_usec, row,
+        # valid) instead of the handler when one is set (the firmware's: MavPort), by every path;
+        # row = e (3), f̃ (3), ė (3), f̃̇ (3), θ as floats. The compiled path then writes no
+        # NeighbourState: `neighbours` is only the handler's.
+        self.neighbour_sink = None
         # per-sender typed buffers, allocated on a sender's first message (≤ 256 each)
         self.states: dict = {}
         self.actuators: dict = {}
@@ -95,6 +109,35 @@ class FrameScanner:
         self.rx_kernel = True
         self._view_src = None  # the receive buffer whose uint8 view is cached in _view
         self._view = None
+
+    @property
+    def allowed_sysids(self):
+        """The senders admitted (None: every one); others are dropped as unknown_sender."""
+        return self._allowed_sysids
+
+    @allowed_sysids.setter
+    def allowed_sysids(self, sysids) -> None:
+        self._allowed_sysids = sysids
+        self._set_mask(0, sysids)
+
+    @property
+    def peer_sysids(self):
+        """The systems at the other end of the link (None: every sender): the gaps of other
+        senders' sequences are counted as seq_gaps_forwarded."""
+        return self._peer_sysids
+
+    @peer_sysids.setter
+    def peer_sysids(self, sysids) -> None:
+        self._peer_sysids = sysids
+        self._set_mask(1, sysids)
+
+    def _set_mask(self, row: int, sysids) -> None:
+        mask = self._masks[row]
+        mask[:] = 1 if sysids is None else 0
+        if sysids is not None:
+            for s in sysids:
+                if 0 <= s < 256:  # another id is no MAVLink system: it admits no frame
+                    mask[s] = 1
 
     def begin(self, handler) -> None:
         self._sink = handler
@@ -248,8 +291,9 @@ class FrameScanner:
     def _sequence(self, sysid, compid, seq) -> None:
         """Count the messages missing from this sender's sequence numbers."""
         key = (sysid << 8) | compid
-        last = self._last_seq.get(key)
-        if last is not None and seq != last:  # the same seq again is a duplicate, not a loss
+        seqs = self._last_seq_py
+        last = seqs[key]
+        if last >= 0 and seq != last:  # the same seq again is a duplicate, not a loss
             gap = (seq - last - 1) & 0xFF
             if gap:
                 peers = self.peer_sysids
@@ -257,7 +301,7 @@ class FrameScanner:
                     self.counters.seq_gaps += gap
                 else:
                     self.counters.seq_gaps_forwarded += gap
-        self._last_seq[key] = seq
+        seqs[key] = seq
 
     def _slow_frame(self, frame, hdr, plen, msgid, seq, sysid, compid, incompat) -> None:
         """A message through pymavlink's classes (any id the fast path does not decode)."""
@@ -274,13 +318,16 @@ class FrameScanner:
         self._typed(msg, msgid, sysid)
 
     def _ingest_compiled(self, buf, n) -> bool:
-        """`ingest_datagram` through the compiled scan (rx_kernel.py): its framing counts and the
-        frames it found, each admitted as `_checked` does (sender, sequence), a per-tick message
-        it accepted delivered by `_deliver_compiled`, every other frame through `_fast_frame` or
-        `_slow_frame` as before. False (nothing done): a datagram too large for its buffers.
-        The datagram's framing refusals are counted before its frames are handed over (the
-        Python path counts each where it meets it): only a handler reading the link's counters
-        in the middle of a datagram could tell."""
+        """`ingest_datagram` through the compiled kernel (rx_kernel.ingest): its framing counts,
+        the frames it found and admitted as `_checked` does (sender, sequence), each per-tick
+        message it accepted delivered by `_deliver_compiled`, every other frame through
+        `_fast_frame` or `_slow_frame` as before. When every frame admitted is a per-tick one
+        (a flight's datagrams) the kernel also wrote their tlog records, stamped with one read of
+        the clock for the datagram. False (nothing done): a datagram too large for its buffers.
+        The datagram's refusals and gaps are counted before its frames are handed over, and its
+        frames logged before they are handled (the Python path counts and logs each where it
+        meets it): only a handler reading the link's counters or log in the middle of a
+        datagram could tell."""
         rk = _rx_kernel()
         if n > rk.MAX_BYTES:
             return False
@@ -288,8 +335,10 @@ class FrameScanner:
         if buf is not self._view_src:
             self._view = rk.byte_view(buf)
             self._view_src = buf
-        k = rk.scan_datagram(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts, sc.pay,
-                             sc.bounds)
+        tl = self._tlog
+        k = rk.ingest(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts, sc.pay,
+                      sc.bounds, self._masks, self._last_seq, sc.stats, sc.tlog,
+                      0 if tl is None else time.time_ns() // 1000, tl is not None)
         c = self.counters
         pe, jb, tr, un, ce = sc.counts.tolist()
         if pe or jb or tr or un or ce:
@@ -300,17 +349,31 @@ class FrameScanner:
             c.crc_errors += ce
         if not k:
             return True
+        unknown, gaps, gaps_fwd, n_admitted, _other, tlog_bytes = sc.stats.tolist()
+        if unknown:
+            c.dropped["unknown_sender"] += unknown
+        if gaps:
+            c.seq_gaps += gaps
+        if gaps_fwd:
+            c.seq_gaps_forwarded += gaps_fwd
         # read out before any handler runs: the buffers are shared by every link
         recs, ivs, vs = sc.rec[:k].tolist(), sc.iv[:k].tolist(), sc.v[:k].tolist()
-        allowed = self.allowed_sysids
-        for (i, flen, hdr, plen, msgid, seq, sysid, compid, incompat, kind), iv, v in zip(
-                recs, ivs, vs):
-            frame = buf[i:i + flen]
-            if allowed is not None and sysid not in allowed:
-                c.dropped["unknown_sender"] += 1
+        logged = tlog_bytes > 0
+        if logged:  # every admitted frame a per-tick one, logged by the kernel
+            tl.write_records(sc.tlog[:tlog_bytes], n_admitted)
+            c.msgs_in += n_admitted
+        by_type = c.in_by_type
+        for (i, flen, hdr, plen, msgid, seq, sysid, compid, incompat, kind, admitted), iv, v in \
+                zip(recs, ivs, vs):
+            if not admitted:
                 continue
-            self._sequence(sysid, compid, seq)
+            frame = buf[i:i + flen]
             if kind != rk.KIND_OTHER:
+                if logged:  # _count_in's name count; its message count and record are made
+                    name = NAMES[msgid]
+                    by_type[name] = by_type.get(name, 0) + 1
+                else:
+                    self._count_in(msgid, frame)
                 self._deliver_compiled(kind, frame, hdr, plen, msgid, seq, sysid, compid,
                                        incompat, iv, v)
             elif msgid in FAST_UNPACK and self.fast_rx:  # refused, FORM, another name
@@ -333,10 +396,14 @@ class FrameScanner:
                           v) -> None:
         """A per-tick message the compiled scan accepted: counted, logged, written into the
         sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
-        results, without its unpack and checks)."""
-        self._count_in(msgid, frame)
+        results, without its unpack and checks). Counted and logged by the caller."""
         mname = obj = None
         if kind == _rk.KIND_NBR:
+            sink = self.neighbour_sink
+            if sink is not None:
+                self._n_delivered += 1
+                sink(sysid, iv[0], v, iv[2] == 1)  # v: the row, θ its 13th value
+                return
             mname = "NBR"
             obj = self.neighbours.get(sysid)
             if obj is None:
@@ -449,8 +516,17 @@ class FrameScanner:
         if reason is not None:
             self.counters.dropped[reason] += 1
             return
+        if mname == "NBR" and self.neighbour_sink is not None:
+            self._to_neighbour_sink(obj)
+            return
         self._n_delivered += 1
         self._sink(FastMessage(frame, hdr, plen, msgid, seq, sysid, compid, incompat, mname), obj)
+
+    def _to_neighbour_sink(self, nb) -> None:
+        """An accepted NBR, decoded into its NeighbourState, to the neighbour sink."""
+        self._n_delivered += 1
+        self.neighbour_sink(nb.sysid, nb.time_usec, [*nb.e_m, *nb.ftilde_m_s, *nb.edot_m_s,
+                                                    *nb.ftilde_dot_m_s2, nb.theta_rad], nb.valid)
 
     def _signature_ok(self, frame, signed, sysid, compid) -> bool:
         if not signed:
@@ -517,6 +593,9 @@ class FrameScanner:
                 obj = t
         if reason is not None:
             self.counters.dropped[reason] += 1
+            return
+        if type(obj) is NeighbourState and self.neighbour_sink is not None:
+            self._to_neighbour_sink(obj)
             return
         self._n_delivered += 1
         self._sink(msg, obj)

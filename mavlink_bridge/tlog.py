@@ -59,6 +59,12 @@ class TlogWriter:
         self._f.write(frame)
         self.records += 1
 
+    def write_records(self, data, count: int) -> None:
+        """`count` whole records already in the format (the compiled receive path writes a
+        datagram's: rx_kernel.ingest)."""
+        self._f.write(data)
+        self.records += count
+
     def flush(self) -> None:
         self._f.flush()
 

@@ -15,6 +15,10 @@ the same drain as its tick-(k−1) one; the law must still see the tick-(k−1) 
 in-process loop, or the flight would depend on process scheduling. So each neighbour has the
 row in use and one staged row (the newest sample, not yet old enough).
 
+A sample comes in as the receive path's values (`on_row`: the link's neighbour sink hands each
+accepted NBR straight to it, docs/mavlink.md) or as a NeighbourState (`on_neighbour`, the same
+checks).
+
 Each row's θ_j (the NBR `theta_rad`) is kept beside it and written to `nbr_theta[N]` when `fill`
 is given one: the path-parameter coordination (core/coordination.py) uses it with the same
 validity and weights as the consensus. A non-finite θ_j does not drop the row here (the paper's
@@ -74,19 +78,25 @@ class NeighbourGraph:
         self.returns = 0
 
     def on_neighbour(self, ns, now_us: int) -> bool:
-        """Store a NeighbourState heard at `now_us`. False (and counted) for a stranger, itself,
-        or a non-finite sample."""
-        i = self.index_of.get(ns.sysid)
+        """Store a NeighbourState heard at `now_us`: `on_row` of its fields."""
+        return self.on_row(ns.sysid, now_us, [*ns.e_m, *ns.ftilde_m_s, *ns.edot_m_s,
+                                              *ns.ftilde_dot_m_s2, ns.theta_rad], ns.valid)
+
+    def on_row(self, sysid: int, now_us: int, row, valid) -> bool:
+        """Store the NBR row of `sysid` heard at `now_us`: row = e (3), f̃ (3), ė (3), f̃̇ (3), θ
+        (the receive path's values, rx_kernel's NBR layout). False (and counted) for a
+        stranger, itself, or a non-finite value among the twelve (θ is the coordination's to
+        judge)."""
+        i = self.index_of.get(sysid)
         if i is None or i == self.own_index:
             self.unknown_sender += 1
             return False
-        e, f, ed, fd = ns.e_m, ns.ftilde_m_s, ns.edot_m_s, ns.ftilde_dot_m_s2
-        tot = sum(e) + sum(f) + sum(ed) + sum(fd)
+        tot = sum(row)
         if tot - tot != 0.0:  # x - x == 0 only for finite x
             # a non-finite element, or finite ones whose sum overflows: decide element-wise
-            for k in range(3):
-                a, b, c, d = e[k], f[k], ed[k], fd[k]
-                if a - a != 0.0 or b - b != 0.0 or c - c != 0.0 or d - d != 0.0:
+            for k in range(12):
+                a = row[k]
+                if a - a != 0.0:
                     self.rejected += 1
                     return False
         has = self.has_staged[i]
@@ -98,14 +108,10 @@ class NeighbourGraph:
             return False
         if has and self.staged_us[i] < now_us:
             self._promote(i)  # the staged sample is older than this one: it becomes the row
-        r = self.staged[i]
-        r[0:3] = e
-        r[3:6] = f
-        r[6:9] = ed
-        r[9:12] = fd
+        self.staged[i][:] = row[:12]
         self.staged_us[i] = now_us
-        self.staged_theta[i] = ns.theta_rad
-        self.staged_valid[i] = bool(ns.valid)
+        self.staged_theta[i] = row[12]
+        self.staged_valid[i] = bool(valid)
         self.has_staged[i] = True
         self.received += 1
         return True

@@ -261,6 +261,11 @@ class VehicleLoop:
         self.neighbours.on_neighbour(ns, ns.time_usec if self.pacing == "lockstep"
                                      else self.now_us())
 
+    def on_neighbour_row(self, sysid: int, time_usec: int, row, valid: bool) -> None:
+        """`on_neighbour` of an NBR as the receive path's values (`NeighbourGraph.on_row`)."""
+        self.neighbours.on_row(sysid, time_usec if self.pacing == "lockstep" else self.now_us(),
+                               row, valid)
+
     def on_param_request_list(self, port) -> None:
         self.param_queue = [(port, i) for i in range(len(PARAMS))]
 

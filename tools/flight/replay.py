@@ -271,6 +271,14 @@ class ReplayLink:
 
     datagram_link = False  # fed by the replay, never selected on
 
+    @property
+    def neighbour_sink(self):
+        return self.parser.neighbour_sink
+
+    @neighbour_sink.setter
+    def neighbour_sink(self, sink) -> None:  # the parsing Link's, as a flight's link's
+        self.parser.neighbour_sink = sink
+
     def fds(self):
         return []
 

@@ -37,13 +37,29 @@ INT_SPECIALS = (-2**31, 2**31 - 1, 900000000, 900000001, -1800000001, 0)
 
 
 class Recorder:
-    """A tlog that keeps the frames it is given."""
+    """A tlog that keeps the frames it is given, one by one or as the compiled path's block of
+    whole records (tlog.py's format: an 8-byte big-endian µs stamp, then the frame)."""
 
     def __init__(self) -> None:
         self.frames: list[bytes] = []
+        self.stamps_us: list[int] = []
 
     def write(self, frame, t_us=None) -> None:
         self.frames.append(bytes(frame))
+
+    def write_records(self, data, count: int) -> None:
+        data = bytes(data)
+        i = 0
+        for _ in range(count):
+            self.stamps_us.append(int.from_bytes(data[i:i + 8], "big"))
+            f = i + 8
+            if data[f] == 0xFD:
+                flen = 12 + data[f + 1] + (13 if data[f + 2] & 1 else 0)
+            else:
+                flen = 8 + data[f + 1]
+            self.frames.append(data[f:f + flen])
+            i = f + flen
+        assert i == len(data), "the block holds exactly `count` records"
 
 
 def _snapshot(obj):
@@ -291,6 +307,14 @@ def test_the_compiled_scan_delivers_and_counts_what_the_python_path_does(options
             assert c.dropped[reason] > 0, reason
     if "allowed_sysids" in options:
         assert c.dropped["unknown_sender"] > 0 and c.seq_gaps_forwarded > 0
+    # the kernel logged the datagrams of per-tick frames only as blocks (the same frames, in the
+    # same order, as the Python path's one by one: compared above), and the rest frame by frame;
+    # with fast_rx off no frame is a per-tick one to it
+    assert not rec_off.stamps_us
+    if fast_rx:
+        assert rec_on.stamps_us and len(rec_on.stamps_us) < len(rec_on.frames)
+    else:
+        assert not rec_on.stamps_us
 
 
 def test_a_latitude_of_int32_minimum_is_refused_as_out_of_range():
@@ -312,3 +336,57 @@ def test_a_latitude_of_int32_minimum_is_refused_as_out_of_range():
     rx = FrameScanner(Counters())
     assert rx.rx_kernel and rx.feed(bytes(g)) == 1  # the float channel only
     assert rx.counters.dropped["out_of_range"] == 1
+
+
+@pytest.mark.parametrize("kernel,fast_rx", [(True, True), (False, True), (False, False)],
+                         ids=["compiled", "python", "pymavlink-decode"])
+def test_the_neighbour_sink_gets_what_the_handler_would_in_the_same_order(kernel, fast_rx):
+    """With a neighbour sink (the firmware's), each accepted NBR goes to it as (sysid,
+    time_usec, row, valid) at the point where the handler would have had it, and nothing
+    else changes: the other messages, the counters, the delivered counts and the tlog."""
+    runs = []
+    for sink in (False, True):
+        rec = Recorder()
+        sc = FrameScanner(Counters(), tlog=rec)
+        sc.rx_kernel, sc.fast_rx = kernel, fast_rx
+        got: list = []
+
+        def h(msg, obj, got=got):
+            if type(obj) is NeighbourState:
+                got.append(("NBR", obj.sysid, obj.time_usec, repr((*obj.e_m, *obj.ftilde_m_s,
+                            *obj.edot_m_s, *obj.ftilde_dot_m_s2, obj.theta_rad)), obj.valid))
+            else:
+                got.append((msg.get_msgId(), bytes(msg.get_msgbuf()), _snapshot(obj)))
+
+        if sink:
+            sc.neighbour_sink = lambda sysid, t, row, valid, got=got: got.append(
+                ("NBR", sysid, t, repr(tuple(row)), valid))
+        delivered = [sc.feed(d, h) for d in _datagrams(seed=5, count=3000)]
+        runs.append((got, delivered, sc.counters.as_dict(), rec.frames))
+    (plain, sunk) = runs
+    assert plain == sunk
+    n_nbr = sum(1 for g in plain[0] if g[0] == "NBR")
+    assert n_nbr > 100 and len(plain[0]) > n_nbr  # both kinds of delivery were exercised
+
+
+def test_allowed_and_peer_sysids_set_after_construction_reach_the_compiled_admission():
+    """The compiled admission reads the sender sets as byte masks: a set given later, or an id
+    no MAVLink system has, must decide as the Python path's set test does."""
+    sent = _sent_frames()
+    data = b"".join(sent)
+    senders = {f[5] if f[0] == 0xFD else f[3] for f in sent}
+    assert len(senders) > 1
+    keep = min(senders)
+    (on, _), (off, _) = _pair()
+    for sc in (on, off):
+        sc.allowed_sysids = {keep, 999, -1}
+        sc.peer_sysids = frozenset()
+    for _ in range(3):  # a second pass: every sequence gap counted as forwarded
+        assert on.feed(data) == off.feed(data)
+        assert on.counters.as_dict() == off.counters.as_dict()
+    assert on.counters.dropped["unknown_sender"] > 0 and on.counters.msgs_in > 0
+    for sc in (on, off):
+        sc.allowed_sysids = None
+        sc.peer_sysids = None
+    assert on.feed(data) == off.feed(data)
+    assert on.counters.as_dict() == off.counters.as_dict()

@@ -60,6 +60,23 @@ def test_non_finite_or_stranger_neighbour_rejected_and_counted():
     assert not valid.any()
 
 
+def test_a_row_is_judged_by_its_twelve_values_not_its_theta():
+    """`on_row` (the receive path's values): a non-finite θ is kept for the coordination to
+    drop, a non-finite value among the twelve rejects the row, finite values whose sum
+    overflows are kept; `on_neighbour` is the same call."""
+    g = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    row = [0.1] * 12 + [math.nan]
+    assert g.on_row(2, 0, row, True) is True
+    big = [1e308] * 12 + [0.0]
+    assert g.on_row(3, 0, big, True) is True and g.rejected == 0
+    assert g.on_row(3, 1, [0.0] * 11 + [math.inf, 0.0], True) is False and g.rejected == 1
+    nbr, valid, _ = _fill(g, 10, A)
+    theta = np.zeros(3)
+    g.fill(10, A, nbr, valid, np.zeros(3), theta)
+    assert valid.tolist() == [False, True, True] and math.isnan(theta[1])
+    assert nbr[2].ravel().tolist() == big[:12]
+
+
 def test_loop_zeroes_adjacency_of_a_silent_neighbour():
     loop, clock, sim, law, _ = make_loop()  # UAV 1 of jsbsim-a: star about 1, a_12 = a_13 = 1
     timeout_ticks = loop.params.FW_NBR_TMO_MS * 1000 // 2000

@@ -90,6 +90,10 @@ class Link:
         self._out = bytearray()
         self._hold = 0
         self._tlog = None
+        # a state's frames made by the compiled send (tx_kernel.py; off: the Python path below,
+        # which it reproduces byte for byte; the tests compare both). Never on a signing link.
+        self.fast_tx = True
+        self._state_scratch = None  # tx_kernel.StateScratch, on the first state sent
         self._transport = _Udp(kind, host, port) if kind in ("udpin", "udpout") \
             else _Stream(kind, host, port)
         if tlog_path is not None:
@@ -114,8 +118,8 @@ class Link:
 
     @property
     def neighbour_sink(self):
-        """Where an accepted NBR goes instead of the poll's handler: `sink(sysid, time_usec, row,
-        valid)` (FrameScanner.neighbour_sink); None, the default, for the handler."""
+        """Where accepted NBR go instead of the poll's handler: `sink(count, sysids, times_us,
+        valid, rows)` (FrameScanner.neighbour_sink); None, the default, for the handler."""
         return self.rx.neighbour_sink
 
     @neighbour_sink.setter
@@ -237,9 +241,16 @@ class Link:
         self._queue(frame, msgid, flush)
 
     def send_state(self, s: VehicleState, *, flush=True) -> bool:
-        if not _state_finite(s):
+        values = _state_floats(s)
+        if not _all_finite(values):
             self.counters.tx_dropped["non_finite"] += 1
             return False
+        if (self.fast_tx and self._key is None and type(s.time_usec) is int
+                and 0 <= s.time_usec < _INT64_LIMIT
+                and 0 <= s.sysid <= 255
+                and len(self._out) + _tx().STATE_FRAMES_MAX_BYTES <= self._max_dgram
+                and self._send_state_compiled(s, values, flush)):
+            return True
         try:
             lpnc, hsq = codec.state_payloads_head(s)  # the zero tails would be trimmed anyway
         except OverflowError:  # finite, but beyond float32: no state to stand for it
@@ -249,6 +260,37 @@ class Link:
                     codec.MSG_LOCAL_POSITION_NED_COV, False)
         self._queue(self._frame(codec.MSG_HIL_STATE_QUATERNION, hsq),
                     codec.MSG_HIL_STATE_QUATERNION, flush)
+        return True
+
+    def _send_state_compiled(self, s: VehicleState, values, flush: bool) -> bool:
+        """send_state's frames through tx_kernel.state_frames: the same bytes, counts and tlog
+        frames as `_queue` of each (the two records stamped with one clock read). False (nothing
+        sent, nothing changed): a value float32 cannot hold, for the Python path to refuse."""
+        tx = _tx()
+        sc = self._state_scratch
+        if sc is None:
+            sc = self._state_scratch = tx.StateScratch()
+            sc.out_view = memoryview(sc.out)
+            sc.tlog_view = memoryview(sc.tlog)
+        sc.values[:] = values
+        mav = self.mav
+        tl = self._tlog
+        logged = tx.state_frames(sc.values, s.time_usec, float(s.sysid), mav.seq, self.sysid,
+                                 self.compid, sc.pay, sc.out, sc.ends, sc.tlog,
+                                 0 if tl is None else time.time_ns() // 1000, tl is not None)
+        if logged < 0:
+            return False
+        mav.seq = (mav.seq + 2) & 0xFF
+        self._out += sc.out_view[:int(sc.ends[1])]
+        c = self.counters
+        c.msgs_out += 2
+        by_type = c.out_by_type
+        by_type[_NAME_LPNC] = by_type.get(_NAME_LPNC, 0) + 1
+        by_type[_NAME_HSQ] = by_type.get(_NAME_HSQ, 0) + 1
+        if tl is not None:
+            tl.write_records(sc.tlog_view[:logged], 2)
+        if flush and not self._hold:
+            self.flush()
         return True
 
     def send_actuator(self, a: ActuatorCommand, *, flush=True) -> bool:
@@ -333,6 +375,21 @@ class Link:
 
 
 _state_floats = operator.attrgetter(*VehicleState.__slots__[2:])
+_INT64_LIMIT = 1 << 63
+_NAME_LPNC = NAMES[codec.MSG_LOCAL_POSITION_NED_COV]
+_NAME_HSQ = NAMES[codec.MSG_HIL_STATE_QUATERNION]
+_tk = None
+
+
+def _tx():
+    """tx_kernel.py, imported on the first state sent (it imports numba: a process that sends
+    no state does not pay for it; the simulator loads it before its loop, run_sim)."""
+    global _tk
+    if _tk is None:
+        from . import tx_kernel
+
+        _tk = tx_kernel
+    return _tk
 
 
 def _all_finite(values) -> bool:
@@ -340,11 +397,6 @@ def _all_finite(values) -> bool:
     sum means every term is finite, and only a non-finite one (or an overflow) needs the full
     check. OverflowError for an integer no double holds."""
     return math.isfinite(sum(values)) or all(map(math.isfinite, values))
-
-
-def _state_finite(s) -> bool:
-    """`s.is_finite()` (the send path's check)."""
-    return _all_finite(_state_floats(s))
 
 
 _command_floats = operator.attrgetter("aileron", "elevator", "throttle", "rudder", "phi_c_rad",

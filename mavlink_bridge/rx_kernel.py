@@ -59,9 +59,11 @@ N_REC = 11
 
 # what ingest's admission found (indices into Scan.stats): frames of senders not allowed,
 # sequence gaps of the link's peers and of the others, frames admitted, of them not per-tick
-# (KIND_OTHER), and the bytes of tlog records written into Scan.tlog (0: none written)
-S_UNKNOWN_SENDER, S_SEQ_GAPS, S_SEQ_GAPS_FORWARDED, S_ADMITTED, S_OTHER, S_TLOG_BYTES = range(6)
-N_STATS = 6
+# (KIND_OTHER), the bytes of tlog records written into Scan.tlog (0: none written), and the
+# accepted NBR rows copied into Scan.nbr_* (ingest's `rows`)
+S_UNKNOWN_SENDER, S_SEQ_GAPS, S_SEQ_GAPS_FORWARDED, S_ADMITTED, S_OTHER, S_TLOG_BYTES, \
+    S_NBR_ROWS = range(7)
+N_STATS = 7
 # Scan.masks rows: the senders admitted (allowed_sysids) and the link's direct peers
 # (peer_sysids), one byte per system id; a scanner's sequence state is one int16 per
 # (sysid << 8 | compid), −1 for a sender not heard yet
@@ -324,6 +326,22 @@ def scan_datagram(data, n, decode, rec, iv, v, counts, pay, b) -> int:
 
 
 @njit(cache=True)
+def _nbr_rows(k, rec, iv, v, stats, sysid, time_us, valid, row) -> None:
+    """The admitted NBR frames' values, in order: sysid, time_usec, valid and the row (e, f̃, ė,
+    f̃̇, θ) into the Scan.nbr_* arrays, their count into stats."""
+    m = 0
+    for r in range(k):
+        if rec[r, R_ADMITTED] and rec[r, R_KIND] == KIND_NBR:
+            sysid[m] = rec[r, R_SYSID]
+            time_us[m] = np.int64(iv[r, 0])  # a uint64 of 2^63 or more reads negative
+            valid[m] = np.uint8(iv[r, 2])
+            for j in range(13):
+                row[m, j] = v[r, j]
+            m += 1
+    stats[S_NBR_ROWS] = m
+
+
+@njit(cache=True)
 def _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log) -> None:
     """FrameScanner._checked's sender check and `_sequence` for each of the k frames, in order,
     into rec[:, R_ADMITTED] and stats; then, when `log` and every admitted frame is a per-tick
@@ -365,10 +383,13 @@ def _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log) -> None:
 
 @njit(cache=True)
 def ingest(data, n, decode, rec, iv, v, counts, pay, b, masks, last_seq, stats, tlog, t_us,
-           log) -> int:
-    """`scan_datagram`, then `_admit` on the frames it found: one call per datagram."""
+           log, rows, nbr_sysid, nbr_time_us, nbr_valid, nbr_row) -> int:
+    """`scan_datagram`, then `_admit` on the frames it found, then (`rows`: the link has a
+    neighbour sink) `_nbr_rows`: one call per datagram."""
     k = scan_datagram(data, n, decode, rec, iv, v, counts, pay, b)
     _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log)
+    if rows:
+        _nbr_rows(k, rec, iv, v, stats, nbr_sysid, nbr_time_us, nbr_valid, nbr_row)
     return k
 
 
@@ -384,6 +405,11 @@ class Scan:
         self.v = np.zeros((MAX_FRAMES, 13), dtype=np.float64)
         self.counts = np.zeros(5, dtype=np.int64)
         self.stats = np.zeros(N_STATS, dtype=np.int64)
+        # a datagram's accepted NBR rows, for a link's neighbour sink
+        self.nbr_sysid = np.zeros(MAX_FRAMES, dtype=np.int64)
+        self.nbr_time_us = np.zeros(MAX_FRAMES, dtype=np.int64)
+        self.nbr_valid = np.zeros(MAX_FRAMES, dtype=np.uint8)
+        self.nbr_row = np.zeros((MAX_FRAMES, 13), dtype=np.float64)
         # a datagram's tlog records: its bytes and a stamp per frame
         self.tlog = np.zeros(MAX_BYTES + TLOG_STAMP_BYTES * MAX_FRAMES, dtype=np.uint8)
         self.pay = np.zeros(256, dtype=np.uint8)  # 8-byte aligned (numpy's allocation)

@@ -91,11 +91,18 @@ class FrameScanner:
         self._last_seq_py = memoryview(self._last_seq)  # its items as Python ints (Python path)
         self._sink = None  # the current read's handler
         self._n_delivered = 0
-        # An accepted DEBUG_FLOAT_ARRAY "NBR" goes to neighbour_sink(sysid, time_usec, row,
-        # valid) instead of the handler when one is set (the firmware's: MavPort), by every path;
-        # row = e (3), f̃ (3), ė (3), f̃̇ (3), θ as floats. The compiled path then writes no
-        # NeighbourState: `neighbours` is only the handler's.
+        # Accepted DEBUG_FLOAT_ARRAY "NBR" go to neighbour_sink(count, sysids, times_us, valid,
+        # rows) instead of the handler when one is set (the firmware's: MavPort), by every path:
+        # arrays of at least `count` (int64 sysids, int64 time_usec, uint8 valid, float64 [., 13]:
+        # e, f̃, ė, f̃̇, θ), valid only during the call; a time_usec of 2^63 or more (MAVLink's is
+        # uint64) reads negative, as int64 of its bits. The compiled path hands over a
+        # datagram's rows at once, before its other messages, and writes no NeighbourState:
+        # `neighbours` is only the handler's.
         self.neighbour_sink = None
+        self._one_sysid = np.zeros(1, dtype=np.int64)  # one row for the sink (Python paths)
+        self._one_time_us = np.zeros(1, dtype=np.int64)
+        self._one_valid = np.zeros(1, dtype=np.uint8)
+        self._one_row = np.zeros((1, 13))
         # per-sender typed buffers, allocated on a sender's first message (≤ 256 each)
         self.states: dict = {}
         self.actuators: dict = {}
@@ -336,51 +343,74 @@ class FrameScanner:
             self._view = rk.byte_view(buf)
             self._view_src = buf
         tl = self._tlog
+        sink = self.neighbour_sink
         k = rk.ingest(self._view, n, self.fast_rx, sc.rec, sc.iv, sc.v, sc.counts, sc.pay,
                       sc.bounds, self._masks, self._last_seq, sc.stats, sc.tlog,
-                      0 if tl is None else time.time_ns() // 1000, tl is not None)
-        c = self.counters
-        pe, jb, tr, un, ce = sc.counts.tolist()
-        if pe or jb or tr or un or ce:
-            c.parse_errors += pe
-            c.junk_bytes += jb
-            c.truncated += tr
-            c.unknown_msgid += un
-            c.crc_errors += ce
+                      0 if tl is None else time.time_ns() // 1000, tl is not None,
+                      sink is not None, sc.nbr_sysid, sc.nbr_time_us, sc.nbr_valid, sc.nbr_row)
         if not k:
+            self._count_scan(sc.counts, None)
             return True
-        unknown, gaps, gaps_fwd, n_admitted, _other, tlog_bytes = sc.stats.tolist()
-        if unknown:
-            c.dropped["unknown_sender"] += unknown
-        if gaps:
-            c.seq_gaps += gaps
-        if gaps_fwd:
-            c.seq_gaps_forwarded += gaps_fwd
+        c = self.counters
+        n_admitted, tlog_bytes, n_rows = self._count_scan(sc.counts, sc.stats)
         # read out before any handler runs: the buffers are shared by every link
         recs, ivs, vs = sc.rec[:k].tolist(), sc.iv[:k].tolist(), sc.v[:k].tolist()
         logged = tlog_bytes > 0
         if logged:  # every admitted frame a per-tick one, logged by the kernel
             tl.write_records(sc.tlog[:tlog_bytes], n_admitted)
             c.msgs_in += n_admitted
+        nbr = rk.KIND_NBR if n_rows else -1  # the kind the sink has taken
+        if n_rows:
+            self._n_delivered += n_rows
+            sink(n_rows, sc.nbr_sysid, sc.nbr_time_us, sc.nbr_valid, sc.nbr_row)
         by_type = c.in_by_type
         for (i, flen, hdr, plen, msgid, seq, sysid, compid, incompat, kind, admitted), iv, v in \
                 zip(recs, ivs, vs):
             if not admitted:
                 continue
-            frame = buf[i:i + flen]
             if kind != rk.KIND_OTHER:
                 if logged:  # _count_in's name count; its message count and record are made
                     name = NAMES[msgid]
                     by_type[name] = by_type.get(name, 0) + 1
+                    if kind == nbr:
+                        continue
+                    frame = buf[i:i + flen]
                 else:
+                    frame = buf[i:i + flen]
                     self._count_in(msgid, frame)
+                    if kind == nbr:
+                        continue
                 self._deliver_compiled(kind, frame, hdr, plen, msgid, seq, sysid, compid,
                                        incompat, iv, v)
-            elif msgid in FAST_UNPACK and self.fast_rx:  # refused, FORM, another name
+                continue
+            frame = buf[i:i + flen]
+            if msgid in FAST_UNPACK and self.fast_rx:  # refused, FORM, another name
                 self._fast_frame(buf, frame, i, hdr, plen, msgid, seq, sysid, compid, incompat)
             else:
                 self._slow_frame(frame, hdr, plen, msgid, seq, sysid, compid, incompat)
         return True
+
+    def _count_scan(self, counts, stats) -> tuple:
+        """The counters of a datagram's framing (counts) and, when it had frames, of their
+        admission (stats); returns (frames admitted, tlog bytes written, NBR rows taken out)."""
+        c = self.counters
+        pe, jb, tr, un, ce = counts.tolist()
+        if pe or jb or tr or un or ce:
+            c.parse_errors += pe
+            c.junk_bytes += jb
+            c.truncated += tr
+            c.unknown_msgid += un
+            c.crc_errors += ce
+        if stats is None:
+            return 0, 0, 0
+        unknown, gaps, gaps_fwd, n_admitted, _other, tlog_bytes, n_rows = stats.tolist()
+        if unknown:
+            c.dropped["unknown_sender"] += unknown
+        if gaps:
+            c.seq_gaps += gaps
+        if gaps_fwd:
+            c.seq_gaps_forwarded += gaps_fwd
+        return n_admitted, tlog_bytes, n_rows
 
     def _count_in(self, msgid, frame) -> None:
         """An intact message from an admitted sender: counted by name and logged, whether or not
@@ -398,12 +428,7 @@ class FrameScanner:
         sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
         results, without its unpack and checks). Counted and logged by the caller."""
         mname = obj = None
-        if kind == _rk.KIND_NBR:
-            sink = self.neighbour_sink
-            if sink is not None:
-                self._n_delivered += 1
-                sink(sysid, iv[0], v, iv[2] == 1)  # v: the row, θ its 13th value
-                return
+        if kind == _rk.KIND_NBR:  # (with a neighbour sink, an NBR never comes here)
             mname = "NBR"
             obj = self.neighbours.get(sysid)
             if obj is None:
@@ -523,10 +548,15 @@ class FrameScanner:
         self._sink(FastMessage(frame, hdr, plen, msgid, seq, sysid, compid, incompat, mname), obj)
 
     def _to_neighbour_sink(self, nb) -> None:
-        """An accepted NBR, decoded into its NeighbourState, to the neighbour sink."""
+        """An accepted NBR, decoded into its NeighbourState, to the neighbour sink as one row."""
         self._n_delivered += 1
-        self.neighbour_sink(nb.sysid, nb.time_usec, [*nb.e_m, *nb.ftilde_m_s, *nb.edot_m_s,
-                                                    *nb.ftilde_dot_m_s2, nb.theta_rad], nb.valid)
+        self._one_sysid[0] = nb.sysid
+        t = nb.time_usec
+        self._one_time_us[0] = t - (1 << 64) if t >= 1 << 63 else t  # int64 of its bits
+        self._one_valid[0] = 1 if nb.valid else 0
+        self._one_row[0] = [*nb.e_m, *nb.ftilde_m_s, *nb.edot_m_s, *nb.ftilde_dot_m_s2,
+                            nb.theta_rad]
+        self.neighbour_sink(1, self._one_sysid, self._one_time_us, self._one_valid, self._one_row)
 
     def _signature_ok(self, frame, signed, sysid, compid) -> bool:
         if not signed:

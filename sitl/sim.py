@@ -58,7 +58,7 @@ import numpy as np
 from firmware_py.base.errors import UserError
 from firmware_py.base.structs import ActuatorCommand, VehicleState
 from firmware_py.base.timer_slack import TIMER_SLACK_NS, set_timer_slack_ns
-from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link, rx_kernel
+from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link, rx_kernel, tx_kernel
 from sitl.backend import TRUTH_FIELDS, Backend
 from sitl.jsbsim_backend import JSBSimBackend
 from sitl.kinematic_backend import KinematicBackend
@@ -858,6 +858,7 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
             connect_timeout_s: float = 0.0, summary_path: Path | None = None) -> SimResult:
     """The whole process: backend, links, heartbeats, loop, files. Returns the result."""
     rx_kernel.warm_up_once()  # the datagram scan loaded before the first answer arrives
+    tx_kernel.warm_up_once()  # and the state's frames before the first state is sent
     backend = make_backend(scenario, backend_name)
     backend.reset()
     base = scenario.sitl.base_port if base_port is None else base_port

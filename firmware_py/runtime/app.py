@@ -29,6 +29,7 @@ from pathlib import Path
 
 from firmware_py.base.errors import UserError
 from firmware_py.core.warmup import warm_up_once
+from firmware_py.runtime import neighbours
 from firmware_py.runtime.clock import MonotonicClock
 from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.phase import PhaseKeeper
@@ -77,7 +78,8 @@ class Host:
 
         * the compiled core's kernels, loaded from numba's cache on their first call: the law's
           step took 23–37 ms on its first call and the inner loop 4–7 ms (2026-12-17, idle);
-          the receive path's datagram scan (mavlink_bridge/rx_kernel.py) likewise;
+          the receive path's datagram scan (mavlink_bridge/rx_kernel.py) and the neighbour
+          table's (runtime/neighbours.py) likewise;
         * the start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects), collected and
           frozen: that full collection takes ~85 ms here (57–113 ms measured in `formation
           timing`), and done at tick 10 it was a hole of that length in the flight (in real
@@ -85,6 +87,7 @@ class Host:
           `freeze_after` ticks then only walks what the first ticks allocated."""
         warm_up_once()
         rx_kernel.warm_up_once()
+        neighbours.warm_up_once()
         self.loops[0].gc.freeze()
 
     def _sim_time_done(self, duration_us: int | None) -> bool:

@@ -1,8 +1,8 @@
 """The glue between `VehicleLoop` and a `mavlink_bridge` link: a `Port` on a real MAVLink link.
 
 Inputs (from `link.poll`): HIL_STATE_QUATERNION (+ LOCAL_POSITION_NED_COV, decoded by the link
-into a `VehicleState`) → `on_state`; DEBUG_FLOAT_ARRAY "NBR" → `on_neighbour_row` (the link's
-neighbour sink: the row's values, no message object); PARAM_REQUEST_LIST,
+into a `VehicleState`) → `on_state`; DEBUG_FLOAT_ARRAY "NBR" → `on_neighbour_rows` (the link's
+neighbour sink: a datagram's rows as arrays, no message object); PARAM_REQUEST_LIST,
 PARAM_REQUEST_READ, PARAM_SET and COMMAND_LONG addressed to this system (or to all, id 0) → the
 parameter and command handlers; the ground-station requests of `gcs_protocol.GCS_REQUEST_TYPES`
 (COMMAND_INT, REQUEST_DATA_STREAM, the mission list, MAVLink FTP) → `loop.gcs_protocol`.
@@ -40,7 +40,7 @@ class MavPort:
         self._loop = None
         self._handler = self._handle  # bound once: no new bound method per poll
         # the neighbours' NBR rows straight to the loop's table (no message object per row)
-        link.neighbour_sink = self._on_neighbour_row
+        link.neighbour_sink = self._on_neighbour_rows
 
     def fds(self):
         return self.link.fds()
@@ -57,8 +57,8 @@ class MavPort:
         self._loop = loop
         self.link.poll(self._handler, max_datagrams)
 
-    def _on_neighbour_row(self, sysid: int, time_usec: int, row, valid: bool) -> None:
-        self._loop.on_neighbour_row(sysid, time_usec, row, valid)
+    def _on_neighbour_rows(self, count: int, sysids, times_us, valid, rows) -> None:
+        self._loop.on_neighbour_rows(count, sysids, times_us, valid, rows)
 
     def _handle(self, msg, obj) -> None:
         loop = self._loop

@@ -15,9 +15,11 @@ the same drain as its tick-(k−1) one; the law must still see the tick-(k−1) 
 in-process loop, or the flight would depend on process scheduling. So each neighbour has the
 row in use and one staged row (the newest sample, not yet old enough).
 
-A sample comes in as the receive path's values (`on_row`: the link's neighbour sink hands each
-accepted NBR straight to it, docs/mavlink.md) or as a NeighbourState (`on_neighbour`, the same
-checks).
+Samples come in as the receive path's values, a datagram's rows at a time (`on_rows`: the
+link's neighbour sink hands them over as arrays, docs/mavlink.md), or one by one (`on_row`, or
+`on_neighbour` of a NeighbourState): the same compiled checks (`_stage`). The table is arrays
+(one row of each per neighbour) that `_stage` and `_fill` read and write: the per-row and
+per-tick work is one compiled call each.
 
 Each row's θ_j (the NBR `theta_rad`) is kept beside it and written to `nbr_theta[N]` when `fill`
 is given one: the path-parameter coordination (core/coordination.py) uses it with the same
@@ -34,150 +36,223 @@ formation has fallen apart (vehicle.py tells the GCS once).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+# the table's arrays: R[2, N, 12] rows (e, f̃, ė, f̃̇), T[2, N] their θ, U[2, N] their stamps (µs),
+# in use ([IN_USE]) and staged (the newest sample, not yet old enough: [STAGED]); F[5, N] flags
+IN_USE, STAGED = 0, 1
+F_HAS_STAGED, F_EVER_HEARD, F_SENDER_VALID, F_STAGED_VALID = range(4)
+N_FLAGS = 4
+# counters (C): samples staged, from strangers or itself, with a non-finite value, older than the
+# one held, and neighbours timed out and back
+C_RECEIVED, C_UNKNOWN_SENDER, C_REJECTED, C_STALE, C_DROPOUTS, C_RETURNS = range(6)
+N_COUNTERS = 6
+ROW = 12  # an NBR row's values before its θ (rows given to _stage are ROW + 1 long)
+
+
+@njit(cache=True)
+def _promote(i, R, T, U, F) -> None:
+    """Neighbour i's staged sample becomes the one in use."""
+    for j in range(ROW):
+        R[IN_USE, i, j] = R[STAGED, i, j]
+    T[IN_USE, i] = T[STAGED, i]
+    U[IN_USE, i] = U[STAGED, i]
+    F[F_SENDER_VALID, i] = F[F_STAGED_VALID, i]
+    F[F_EVER_HEARD, i] = 1
+    F[F_HAS_STAGED, i] = 0
+
+
+@njit(cache=True)
+def _stage(k, sysids, stamps_us, valid, rows, index, own, R, T, U, F, C) -> int:
+    """Stage rows[:k] (e, f̃, ė, f̃̇, θ) of senders sysids[:k], heard at stamps_us[:k], in order;
+    returns how many were taken. Refused and counted: a stranger or this vehicle, a non-finite
+    value among the twelve (θ is the coordination's to judge) or a negative stamp (a time_usec
+    of 2^63 or more, read as int64: rejected), a sample older than the one held
+    (lockstep stamps: a duplicate of an earlier tick arriving late must not replace a newer
+    one)."""
+    taken = 0
+    for r in range(k):
+        s = sysids[r]
+        i = index[s] if 0 <= s < index.shape[0] else -1
+        if i < 0 or i == own:
+            C[C_UNKNOWN_SENDER] += 1
+            continue
+        finite = True
+        for j in range(ROW):
+            x = rows[r, j]
+            if x - x != 0.0:  # x - x == 0 only for finite x
+                finite = False
+        now = stamps_us[r]
+        if not finite or now < 0:  # a stamp beyond int64 (MAVLink's time_usec is uint64)
+            C[C_REJECTED] += 1
+            continue
+        has = F[F_HAS_STAGED, i] != 0
+        if (has and now < U[STAGED, i]) or (F[F_EVER_HEARD, i] != 0 and now < U[IN_USE, i]):
+            C[C_STALE] += 1
+            continue
+        if has and U[STAGED, i] < now:
+            _promote(i, R, T, U, F)  # the staged sample is older than this one: it is in use
+        for j in range(ROW):
+            R[STAGED, i, j] = rows[r, j]
+        T[STAGED, i] = rows[r, ROW]
+        U[STAGED, i] = now
+        F[F_STAGED_VALID, i] = 1 if valid[r] else 0
+        F[F_HAS_STAGED, i] = 1
+        C[C_RECEIVED] += 1
+        taken += 1
+    return taken
+
+
+@njit(cache=True)
+def _fill(now_us, strict, own, timeout_us, arow_in, R, T, U, F, C, present, nbr, nbr_valid,
+          adjacency_row, nbr_theta) -> int:
+    """NeighbourGraph.fill's work (its docstring); returns how many neighbours are in the
+    graph."""
+    n = R.shape[1]
+    for j in range(n):
+        su = U[STAGED, j]
+        if F[F_HAS_STAGED, j] != 0 and (su < now_us or (not strict and su == now_us)):
+            _promote(j, R, T, U, F)
+    for j in range(n):
+        for a in range(4):
+            for b in range(3):
+                nbr[j, a, b] = R[IN_USE, j, 3 * a + b]
+        nbr_theta[j] = T[IN_USE, j]
+    count = 0
+    for j in range(n):
+        if j == own:
+            nbr_valid[j] = False
+            adjacency_row[j] = 0.0
+            continue
+        ok = (F[F_EVER_HEARD, j] != 0 and F[F_SENDER_VALID, j] != 0
+              and now_us - U[IN_USE, j] <= timeout_us)
+        if ok != present[j]:
+            if ok:
+                C[C_RETURNS] += 1
+            else:
+                C[C_DROPOUTS] += 1
+            present[j] = ok
+        nbr_valid[j] = ok
+        adjacency_row[j] = arow_in[j] if ok else 0.0
+        if ok:
+            count += 1
+    return count
+
+
+_warm = False
+
+
+def warm_up_once() -> None:
+    """Load `_stage` and `_fill` from numba's cache (their first call) before a loop's first
+    tick (Host.prepare): 0.1–0.5 s that must not land in one."""
+    global _warm
+    if _warm:
+        return
+    _warm = True
+    g = NeighbourGraph([1, 2], 0, 100_000, strict=True)
+    g.on_rows(1, np.array([2], np.int64), np.array([0], np.int64), np.ones(1, np.uint8),
+              np.zeros((1, ROW + 1)))
+    g.fill(2000, np.ones((2, 2)), np.zeros((2, 4, 3)), np.zeros(2, bool), np.zeros(2),
+           np.zeros(2))
+
+
+class _Counter:
+    """An int property over one of the table's counters."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def __get__(self, obj, owner=None):
+        return self if obj is None else int(obj.C[self.k])
+
+    def __set__(self, obj, value) -> None:
+        obj.C[self.k] = value
 
 
 class NeighbourGraph:
-    """The table itself. Per-neighbour state is plain Python (lists of ints, bools and floats,
-    one preallocated 12-float list per row): the per-message and per-tick work reads and writes
-    no numpy scalar; `fill` writes the law's arrays with one assignment each. `present` (who was
-    in the graph at the last fill) stays a numpy array: split_groups and the tests read it."""
+    """The table itself: arrays allocated once (module docstring), the compiled `_stage` and
+    `_fill` over them. `present` (who was in the graph at the last fill) is a bool array:
+    split_groups and the tests read it."""
+
+    received = _Counter(C_RECEIVED)
+    unknown_sender = _Counter(C_UNKNOWN_SENDER)
+    rejected = _Counter(C_REJECTED)
+    stale = _Counter(C_STALE)
+    dropouts = _Counter(C_DROPOUTS)
+    returns = _Counter(C_RETURNS)
 
     def __init__(self, sysids: list[int], own_index: int, timeout_us: int,
                  strict: bool = False) -> None:
         n = self.n = len(sysids)
         self.index_of = {s: i for i, s in enumerate(sysids)}
+        # sysid → index (−1: a stranger), as the compiled staging reads it
+        self._index = np.full(256, -1, dtype=np.int64)
+        for i, s in enumerate(sysids):
+            if 0 <= s < 256:
+                self._index[s] = i
         self.own_index = own_index
         self.timeout_us = int(timeout_us)
         # strict (lockstep, stamps are tick times): only samples stamped before `now` are used;
         # else (real time, stamps are arrival times) samples stamped up to `now`.
         self.strict = bool(strict)
-        # rows as the law takes them, flat: e (3), f̃ (3), ė (3), f̃̇ (3)
-        self.rows = [[0.0] * 12 for _ in range(n)]    # the row in use
-        self.heard_us = [0] * n
-        self.staged = [[0.0] * 12 for _ in range(n)]  # the newest sample, not yet in use
-        self.staged_us = [0] * n
-        self.staged_valid = [False] * n
-        self.has_staged = [False] * n
-        self.ever_heard = [False] * n
-        self.sender_valid = [False] * n
+        self.R = np.zeros((2, n, ROW))
+        self.T = np.zeros((2, n))
+        self.U = np.zeros((2, n), dtype=np.int64)
+        self.F = np.zeros((N_FLAGS, n), dtype=np.uint8)
+        self.C = np.zeros(N_COUNTERS, dtype=np.int64)
         self.present = np.zeros(n, dtype=bool)  # in the graph as of the last fill
-        self.theta = [0.0] * n         # θ_j of the row in use
-        self.staged_theta = [0.0] * n  # θ_j of the staged row
-        self._valid = [False] * n  # fill's scratch: nbr_valid and the adjacency row
-        self._arow = [0.0] * n
-        self._nbr = None  # the last `nbr` filled and its [N, 12] view (None: not viewable)
-        self._nbr_flat = None
         self._alive = np.zeros(n, dtype=bool)  # split_groups: vertices, and visited marks
         self._seen = np.zeros(n, dtype=bool)
         self._stack = np.zeros(n, dtype=np.int64)
-        self.received = 0
-        self.unknown_sender = 0
-        self.rejected = 0
-        self.stale = 0  # older than the sample held: dropped
-        self.dropouts = 0
-        self.returns = 0
+        # one row's scratch (on_row), and the θ a fill without nbr_theta writes into
+        self._one_sysid = np.zeros(1, dtype=np.int64)
+        self._one_stamp = np.zeros(1, dtype=np.int64)
+        self._one_valid = np.zeros(1, dtype=np.uint8)
+        self._one_row = np.zeros((1, ROW + 1))
+        self._stamps = np.zeros(256, dtype=np.int64)  # on_rows' arrival stamps (real time)
+        self._theta_scratch = np.zeros(n)
+
+    def on_rows(self, count: int, sysids, times_us, valid, rows, now_us: int | None = None) -> int:
+        """Stage a datagram's rows (arrays of at least `count`: int64 sysids, int64 time_usec,
+        uint8 valid, float64 rows of e, f̃, ė, f̃̇, θ), heard at their own times (`now_us` None:
+        the senders' tick times, lockstep; a uint64 time_usec of 2^63 or more, read as int64, is
+        negative and refused) or all at `now_us` (real time: arrival). Returns how many were
+        taken; the rest are counted."""
+        if now_us is not None:
+            stamps = self._stamps if count <= self._stamps.shape[0] else np.empty(count, np.int64)
+            stamps[:count] = now_us
+            times_us = stamps
+        return _stage(count, sysids, times_us, valid, rows, self._index, self.own_index, self.R,
+                      self.T, self.U, self.F, self.C)
+
+    def on_row(self, sysid: int, now_us: int, row, valid) -> bool:
+        """Stage one row (e, f̃, ė, f̃̇, θ) of `sysid` heard at `now_us`: `on_rows` of one."""
+        if not 0 <= sysid < 256:  # no MAVLink system: a stranger
+            self.unknown_sender += 1
+            return False
+        if not -(1 << 63) <= now_us < (1 << 63):
+            self.rejected += 1
+            return False
+        self._one_sysid[0] = sysid
+        self._one_stamp[0] = now_us
+        self._one_valid[0] = 1 if valid else 0
+        self._one_row[0] = row
+        return _stage(1, self._one_sysid, self._one_stamp, self._one_valid, self._one_row,
+                      self._index, self.own_index, self.R, self.T, self.U, self.F, self.C) == 1
 
     def on_neighbour(self, ns, now_us: int) -> bool:
         """Store a NeighbourState heard at `now_us`: `on_row` of its fields."""
         return self.on_row(ns.sysid, now_us, [*ns.e_m, *ns.ftilde_m_s, *ns.edot_m_s,
                                               *ns.ftilde_dot_m_s2, ns.theta_rad], ns.valid)
 
-    def on_row(self, sysid: int, now_us: int, row, valid) -> bool:
-        """Store the NBR row of `sysid` heard at `now_us`: row = e (3), f̃ (3), ė (3), f̃̇ (3), θ
-        (the receive path's values, rx_kernel's NBR layout). False (and counted) for a
-        stranger, itself, or a non-finite value among the twelve (θ is the coordination's to
-        judge)."""
-        i = self.index_of.get(sysid)
-        if i is None or i == self.own_index:
-            self.unknown_sender += 1
-            return False
-        tot = sum(row)
-        if tot - tot != 0.0:  # x - x == 0 only for finite x
-            # a non-finite element, or finite ones whose sum overflows: decide element-wise
-            for k in range(12):
-                a = row[k]
-                if a - a != 0.0:
-                    self.rejected += 1
-                    return False
-        has = self.has_staged[i]
-        if ((has and now_us < self.staged_us[i])
-                or (self.ever_heard[i] and now_us < self.heard_us[i])):
-            # Older than a sample already held (lockstep stamps: a duplicate of an earlier tick,
-            # e.g. re-sent with a lost answer, arriving late): it must not replace a newer one.
-            self.stale += 1
-            return False
-        if has and self.staged_us[i] < now_us:
-            self._promote(i)  # the staged sample is older than this one: it becomes the row
-        self.staged[i][:] = row[:12]
-        self.staged_us[i] = now_us
-        self.staged_theta[i] = row[12]
-        self.staged_valid[i] = bool(valid)
-        self.has_staged[i] = True
-        self.received += 1
-        return True
-
-    def _promote(self, i: int) -> None:
-        # the two preallocated rows change places: the staged one is in use, the old one is the
-        # next stage (its content is dead until a sample is staged into it)
-        self.rows[i], self.staged[i] = self.staged[i], self.rows[i]
-        self.theta[i] = self.staged_theta[i]
-        self.heard_us[i] = self.staged_us[i]
-        self.sender_valid[i] = self.staged_valid[i]
-        self.ever_heard[i] = True
-        self.has_staged[i] = False
-
-    def _write_rows(self, nbr: np.ndarray) -> None:
-        """nbr[N, 4, 3] = the rows in use, in one assignment through a cached [N, 12] view."""
-        if nbr is not self._nbr:
-            self._nbr = nbr
-            try:
-                flat = nbr.view()
-                flat.shape = (self.n, 12)  # raises rather than copy (a non-contiguous nbr)
-            except (AttributeError, ValueError):
-                flat = None
-            self._nbr_flat = flat
-        flat = self._nbr_flat
-        if flat is not None:
-            flat[...] = self.rows
-        else:
-            nbr[...] = np.reshape(self.rows, nbr.shape)
-
     def fill(self, now_us: int, adjacency, nbr: np.ndarray, nbr_valid: np.ndarray,
              adjacency_row: np.ndarray, nbr_theta: np.ndarray | None = None) -> int:
         """Fill the law's inputs (and the neighbours' θ_j into `nbr_theta`, if given); returns how
         many neighbours are in the graph."""
-        own = self.own_index
-        has, sus = self.has_staged, self.staged_us
-        strict = self.strict
-        for j in range(self.n):
-            if has[j] and (sus[j] < now_us or (not strict and sus[j] == now_us)):
-                self._promote(j)
-        self._write_rows(nbr)
-        if nbr_theta is not None:
-            nbr_theta[...] = self.theta
-        ever, sv, heard, tmo = self.ever_heard, self.sender_valid, self.heard_us, self.timeout_us
-        present = self.present.tolist()  # one read (split_groups' input; tests may set it)
-        arow_in = adjacency[own].tolist()
-        valid, arow = self._valid, self._arow
-        count = 0
-        for j in range(self.n):
-            if j == own:
-                valid[j] = False
-                arow[j] = 0.0
-                continue
-            ok = ever[j] and sv[j] and now_us - heard[j] <= tmo
-            if ok != present[j]:
-                if ok:
-                    self.returns += 1
-                else:
-                    self.dropouts += 1
-                self.present[j] = ok
-            valid[j] = ok
-            arow[j] = arow_in[j] if ok else 0.0
-            count += ok
-        nbr_valid[...] = valid
-        adjacency_row[...] = arow
-        return count
+        return _fill(now_us, self.strict, self.own_index, self.timeout_us,
+                     adjacency[self.own_index], self.R, self.T, self.U, self.F, self.C,
+                     self.present, nbr, nbr_valid, adjacency_row,
+                     self._theta_scratch if nbr_theta is None else nbr_theta)
 
     def split_groups(self, adjacency, own_in: bool) -> int:
         """The number of connected groups among the vehicles flying the formation as of the last

@@ -261,10 +261,11 @@ class VehicleLoop:
         self.neighbours.on_neighbour(ns, ns.time_usec if self.pacing == "lockstep"
                                      else self.now_us())
 
-    def on_neighbour_row(self, sysid: int, time_usec: int, row, valid: bool) -> None:
-        """`on_neighbour` of an NBR as the receive path's values (`NeighbourGraph.on_row`)."""
-        self.neighbours.on_row(sysid, time_usec if self.pacing == "lockstep" else self.now_us(),
-                               row, valid)
+    def on_neighbour_rows(self, count: int, sysids, times_us, valid, rows) -> None:
+        """`on_neighbour` of a datagram's NBR rows as the receive path's arrays
+        (`NeighbourGraph.on_rows`): the same stamps, one clock read for them in real time."""
+        self.neighbours.on_rows(count, sysids, times_us, valid, rows,
+                                None if self.pacing == "lockstep" else self.now_us())
 
     def on_param_request_list(self, port) -> None:
         self.param_queue = [(port, i) for i in range(len(PARAMS))]

@@ -44,8 +44,9 @@ from firmware_py.base.structs import NeighbourState
 from firmware_py.core.offsets import FormationOffsets
 from firmware_py.core.paths import make_path
 from firmware_py.core.warmup import warm_up
+from firmware_py.runtime import neighbours as neighbour_table
 from firmware_py.scenario import CONTROLLERS, Scenario, learning_law, load_scenario
-from mavlink_bridge import codec, open_link, read_tlog, rx_kernel
+from mavlink_bridge import codec, open_link, read_tlog, rx_kernel, tx_kernel
 from mavlink_bridge.tlog import neighbour_rows
 from tools.analysis import plots
 from tools.analysis.acmi import COLORS, AcmiObject, export_tracks
@@ -195,9 +196,12 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     wall0 = time.perf_counter()
     # The compiled core compiled, or loaded from numba's cache, once here before the firmwares
     # start: N processes with a cold cache would each compile it (11–19 s) at the same time;
-    # the receive path's datagram scan too (5 s cold).
+    # the receive path's datagram scan (5 s cold), the state's send and the neighbour table's
+    # kernels too.
     warm_up()
     rx_kernel.warm_up_once()
+    tx_kernel.warm_up_once()
+    neighbour_table.warm_up_once()
     flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, groups, progress=progress,
                      ready_timeout_s=ready_timeout_s, stop_deadline_s=stop_deadline_s,
                      timeout_s=timeout_s)

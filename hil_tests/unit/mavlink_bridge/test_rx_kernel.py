@@ -340,33 +340,47 @@ def test_a_latitude_of_int32_minimum_is_refused_as_out_of_range():
 
 @pytest.mark.parametrize("kernel,fast_rx", [(True, True), (False, True), (False, False)],
                          ids=["compiled", "python", "pymavlink-decode"])
-def test_the_neighbour_sink_gets_what_the_handler_would_in_the_same_order(kernel, fast_rx):
+def test_the_neighbour_sink_gets_what_the_handler_would(kernel, fast_rx):
     """With a neighbour sink (the firmware's), each accepted NBR goes to it as (sysid,
-    time_usec, row, valid) at the point where the handler would have had it, and nothing
-    else changes: the other messages, the counters, the delivered counts and the tlog."""
+    time_usec, valid, row) instead of to the handler, in the order they came (the compiled path:
+    a datagram's rows at once, before its other messages), and nothing else changes: the other
+    messages and their order, the counters, the delivered counts and the tlog."""
     runs = []
     for sink in (False, True):
         rec = Recorder()
         sc = FrameScanner(Counters(), tlog=rec)
         sc.rx_kernel, sc.fast_rx = kernel, fast_rx
-        got: list = []
+        rows: list = []
+        others: list = []
+        calls: list = []
 
-        def h(msg, obj, got=got):
+        def h(msg, obj, rows=rows, others=others):
             if type(obj) is NeighbourState:
-                got.append(("NBR", obj.sysid, obj.time_usec, repr((*obj.e_m, *obj.ftilde_m_s,
-                            *obj.edot_m_s, *obj.ftilde_dot_m_s2, obj.theta_rad)), obj.valid))
+                rows.append((obj.sysid, obj.time_usec, obj.valid, repr((
+                    *obj.e_m, *obj.ftilde_m_s, *obj.edot_m_s, *obj.ftilde_dot_m_s2,
+                    obj.theta_rad))))
             else:
-                got.append((msg.get_msgId(), bytes(msg.get_msgbuf()), _snapshot(obj)))
+                others.append((msg.get_msgId(), bytes(msg.get_msgbuf()), _snapshot(obj)))
+
+        def to_sink(count, sysids, times_us, valid, vals, rows=rows, calls=calls):
+            calls.append(count)
+            for r in range(count):
+                rows.append((int(sysids[r]), int(times_us[r]) % (1 << 64), bool(valid[r]),
+                             repr(tuple(vals[r].tolist()))))
 
         if sink:
-            sc.neighbour_sink = lambda sysid, t, row, valid, got=got: got.append(
-                ("NBR", sysid, t, repr(tuple(row)), valid))
+            sc.neighbour_sink = to_sink
         delivered = [sc.feed(d, h) for d in _datagrams(seed=5, count=3000)]
-        runs.append((got, delivered, sc.counters.as_dict(), rec.frames))
+        runs.append((rows, others, delivered, sc.counters.as_dict(), rec.frames, calls))
     (plain, sunk) = runs
-    assert plain == sunk
-    n_nbr = sum(1 for g in plain[0] if g[0] == "NBR")
-    assert n_nbr > 100 and len(plain[0]) > n_nbr  # both kinds of delivery were exercised
+    assert plain[:5] == sunk[:5]
+    assert len(plain[0]) > 100 and len(plain[1]) > 100  # both kinds of delivery were exercised
+    calls = sunk[5]
+    assert sum(calls) == len(plain[0]) and not plain[5]
+    if kernel:
+        assert len(calls) < len(plain[0])  # a datagram's rows in one call
+    else:
+        assert set(calls) == {1}
 
 
 def test_allowed_and_peer_sysids_set_after_construction_reach_the_compiled_admission():

@@ -114,3 +114,22 @@ def test_a_sample_of_the_current_tick_waits_for_the_next_tick():
     g2.on_neighbour(neighbour(3, 1.0), 2000)
     _, valid, _ = _fill(g2, 2000, A)
     assert not valid.any()
+
+
+def test_a_time_beyond_int64_is_refused_in_lockstep_and_unused_in_real_time():
+    """MAVLink's time_usec is uint64; the table's stamps are int64. In lockstep the row's time is
+    its stamp, so one of 2^63 or more is refused (counted as rejected): held, it would have made
+    every later sample of that neighbour stale. In real time the stamp is the arrival."""
+    def rows(t):  # the receive path's int64 of the uint64's bits
+        return (1, np.array([2], np.int64), np.array([t], np.uint64).view(np.int64),
+                np.ones(1, np.uint8), np.zeros((1, 13)))
+
+    g = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000, strict=True)
+    assert g.on_rows(*rows(2**63)) == 0 and g.rejected == 1
+    assert g.on_rows(*rows(2**64 - 1)) == 0 and g.rejected == 2
+    assert g.on_rows(*rows(2**63 - 1)) == 1 and g.received == 1
+    assert g.on_row(2, 2**63, [0.0] * 13, True) is False and g.rejected == 3
+    rt = NeighbourGraph([1, 2, 3], own_index=0, timeout_us=100_000)
+    assert rt.on_rows(*rows(2**64 - 1), now_us=5_000) == 1
+    _, valid, _ = _fill(rt, 6_000, A)
+    assert valid.tolist() == [False, True, False]

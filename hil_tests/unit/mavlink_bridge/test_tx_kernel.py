@@ -1,0 +1,154 @@
+"""The compiled state send (tx_kernel.py) against the Python send path it stands in for, back to
+back: the same states sent by two links, one with `fast_tx` on and one off, and after every state
+the same datagram bytes, counters, sequence number and tlog frames.
+
+The states are random (positions to ±1e6 m, angles past ±2π, rates, airspeeds, geodetic values,
+each field sometimes one of the values the encode rounds, clamps or cannot hold: ties of round(),
+the int16, int32 and uint16 bounds and just past them, float32's largest value and past it,
+±0.0, tiny subnormals), sent alone or after other frames already batched (the simulator's NBR).
+"""
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import pytest
+
+from firmware_py.base.structs import NeighbourState, VehicleState
+from mavlink_bridge.link import Link
+
+STATES = 20000
+F32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+SPECIALS = (0.0, -0.0, 0.005, -0.005, 0.015, 0.025, 327.665, 327.675, -327.675, 327.67, 655.35,
+            655.355, 655.365, -0.004999, 1e-45, -1e-45, 1e-300, F32_MAX, -F32_MAX,
+            F32_MAX * (1 + 2**-25), F32_MAX * (1 + 2**-23), 1e39, -1e39, 214.74836475,
+            214.74836465, -214.74836485, 3.4e38, math.pi, -math.pi, 7.0, 1e6, -1e6)
+GEO = (90.0, -90.0, 180.0, -180.0, 214.7483647, 214.74836475, -214.7483648, -214.74836485, 1e10,
+       -1e10, 0.00000005, 0.00000015, 2147483.647, 2147483.6475, -2147483.6485)
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, frame, t_us=None) -> None:
+        self.frames.append(bytes(frame))
+
+    def write_records(self, data, count: int) -> None:
+        data = bytes(data)
+        i = 0
+        for _ in range(count):
+            f = i + 8
+            flen = 12 + data[f + 1] + (13 if data[f + 2] & 1 else 0)
+            self.frames.append(data[f:f + flen])
+            i = f + flen
+        assert i == len(data)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _links():
+    out = []
+    for fast in (True, False):
+        link = Link("udpin:127.0.0.1:0", sysid=250, compid=51)
+        sent: list = []
+        link._transport.write = lambda data, counters, sent=sent: sent.append(bytes(data)) or True
+        link._tlog = Recorder()
+        link.fast_tx = fast
+        out.append((link, sent))
+    return out
+
+
+def _value(rng, scale, specials=SPECIALS):
+    r = rng.random()
+    if r < 0.25:
+        return rng.choice(specials)
+    if r < 0.3:
+        return float(rng.randrange(-3, 4))
+    return rng.uniform(-scale, scale)
+
+
+def _state(rng) -> VehicleState:
+    s = VehicleState(rng.choice((1, 2, 7, 255, 0)))
+    s.time_usec = rng.choice((0, 2000, rng.randrange(0, 1 << 40), (1 << 63) - 1, 1 << 63))
+    for name, scale in (("x_m", 1e6), ("y_m", 1e6), ("z_m", 1e4), ("vx_m_s", 400.0),
+                        ("vy_m_s", 400.0), ("vz_m_s", 400.0), ("roll_rad", 7.0),
+                        ("pitch_rad", 7.0), ("yaw_rad", 50.0), ("gamma_rad", 2.0),
+                        ("rollspeed_rad_s", 20.0), ("pitchspeed_rad_s", 20.0),
+                        ("yawspeed_rad_s", 20.0), ("airspeed_m_s", 700.0)):
+        setattr(s, name, _value(rng, scale))
+    s.lat_deg = _value(rng, 90.0, GEO)
+    s.lon_deg = _value(rng, 180.0, GEO)
+    s.alt_m = _value(rng, 1e4, GEO)
+    return s
+
+
+def test_the_compiled_state_send_is_the_python_send_byte_for_byte():
+    (fast, sent_fast), (slow, sent_slow) = _links()
+    rng = random.Random(2026)
+    refused = batched = 0
+    ns = NeighbourState(3)
+    compiled = []
+    kernel_send = fast._send_state_compiled
+    fast._send_state_compiled = lambda *a: compiled.append(kernel_send(*a)) or compiled[-1]
+    try:
+        for k in range(STATES):
+            s = _state(rng)
+            if rng.random() < 0.3:  # the simulator batches the routed NBR ahead of the state
+                batched += 1
+                for link in (fast, slow):
+                    link.send_neighbour(ns, flush=False)
+            try:
+                r_slow = slow.send_state(s)
+            except (OverflowError, struct.error) as e:  # a time_usec struct cannot pack
+                with pytest.raises(type(e)):
+                    fast.send_state(s)
+                slow._out.clear()
+                fast._out.clear()
+                continue
+            r_fast = fast.send_state(s)
+            assert r_fast == r_slow, k
+            refused += not r_slow
+            assert sent_fast == sent_slow, k
+            assert fast.counters.as_dict() == slow.counters.as_dict(), k
+            assert fast.mav.seq == slow.mav.seq, k
+            assert fast._tlog.frames == slow._tlog.frames, k
+            sent_fast.clear()
+            sent_slow.clear()
+            fast._tlog.frames.clear()
+            slow._tlog.frames.clear()
+    finally:
+        fast.close()
+        slow.close()
+    # every outcome was reached: refusals (float32 overflow), batches, plain sends
+    assert refused > 100 and batched > 1000
+    assert compiled.count(True) > STATES // 2 and 0 < compiled.count(False) <= refused
+    assert fast.counters.tx_dropped["out_of_range"] == refused
+
+
+def test_a_state_the_compiled_send_cannot_take_goes_the_python_way():
+    """A signing link, a time_usec of another type or beyond int64, a sysid no MAVLink system
+    has: the Python path, whose result (frames or refusal) stands."""
+    (fast, sent_fast), (slow, sent_slow) = _links()
+    try:
+        for t, sid in ((2.5e6, 1), ((1 << 63) + 5, 1), (2000, 300), (2000, -1)):
+            s = VehicleState(sid)
+            s.time_usec, s.airspeed_m_s = t, 30.0
+            outcomes = []
+            for link in (fast, slow):
+                try:
+                    outcomes.append(link.send_state(s))
+                except (OverflowError, struct.error) as e:
+                    outcomes.append(type(e))
+                link._out.clear()
+            assert outcomes[0] == outcomes[1]
+        assert sent_fast == sent_slow
+        assert fast._state_scratch is None  # the kernel was not asked
+    finally:
+        fast.close()
+        slow.close()

@@ -270,8 +270,6 @@ class Link:
         sc = self._state_scratch
         if sc is None:
             sc = self._state_scratch = tx.StateScratch()
-            sc.out_view = memoryview(sc.out)
-            sc.tlog_view = memoryview(sc.tlog)
         sc.values[:] = values
         mav = self.mav
         tl = self._tlog

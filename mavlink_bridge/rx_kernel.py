@@ -7,8 +7,9 @@ with its crc_extra; junk runs counted as one parse error each) and, for each fra
 CRC, what the codec's `decode_*_t` checks of the five per-tick messages do. `ingest` then does
 what `FrameScanner._checked` does before a frame's typed delivery: the sender check
 (`allowed_sysids`) and the sequence-gap count, on the scanner's own arrays, which its Python path
-shares; and when every frame admitted is a per-tick one, the datagram's tlog records, in order,
-stamped with the datagram's one read time. What stays in Python is per admitted frame: the
+shares; when every frame admitted is a per-tick one, the datagram's tlog records, in order,
+stamped with the datagram's one read time; and for a link with a neighbour sink, the accepted
+NBR rows copied out for it (`_nbr_rows`). What stays in Python is per admitted frame: the
 counters by message name (per datagram when the kernel logged it), the struct written and the
 handler called (scanner.py).
 

@@ -424,9 +424,9 @@ class FrameScanner:
 
     def _deliver_compiled(self, kind, frame, hdr, plen, msgid, seq, sysid, compid, incompat, iv,
                           v) -> None:
-        """A per-tick message the compiled scan accepted: counted, logged, written into the
-        sender's struct with the codec's `decode_*_t` assignments, handed over (`_fast_frame`'s
-        results, without its unpack and checks). Counted and logged by the caller."""
+        """A per-tick message the compiled scan accepted (counted and logged by the caller):
+        written into the sender's struct with the codec's `decode_*_t` assignments and handed
+        over (`_fast_frame`'s results, without its unpack and checks)."""
         mname = obj = None
         if kind == _rk.KIND_NBR:  # (with a neighbour sink, an NBR never comes here)
             mname = "NBR"

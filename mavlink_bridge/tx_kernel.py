@@ -176,6 +176,9 @@ class StateScratch:
         self.out = np.zeros(STATE_FRAMES_MAX_BYTES, dtype=np.uint8)
         self.ends = np.zeros(2, dtype=np.int64)
         self.tlog = np.zeros(STATE_FRAMES_MAX_BYTES + 2 * TLOG_STAMP_BYTES, dtype=np.uint8)
+        # the two as buffers a bytearray and a file take slices of without a copy to bytes
+        self.out_view = memoryview(self.out)
+        self.tlog_view = memoryview(self.tlog)
 
 
 _warm = False

@@ -52,6 +52,7 @@ from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.vehicle import STEP_REANSWER, VehicleLoop
 from firmware_py.scenario import load_scenario, parse_override
 from mavlink_bridge import codec, dialect, open_link, read_tlog
+from mavlink_bridge.frames import FastMessage
 from mavlink_bridge.link import actuator_wire
 from mavlink_bridge.transport import MAX_READS_PER_POLL
 from tools.analysis.metrics import AXES, TrackingMetrics
@@ -266,6 +267,7 @@ class ReplayLink:
         self.mav = self.parser.mav
         self.url = "replay"
         self.pending: list = []  # messages of the log reader
+        self.pending_datagram = False  # the pending messages came in one datagram
         self.actuators: list[tuple] = []  # wire-precision keys, see actuator_key
         self.neighbours: list[tuple[int, tuple, bool]] = []  # (time_usec, e_m, valid)
 
@@ -284,9 +286,16 @@ class ReplayLink:
 
     def poll(self, handler, max_datagrams: int = MAX_READS_PER_POLL) -> int:
         """As `Link.poll`: the pending logged messages, each fed as the datagram it came in, at
-        most `max_datagrams` of them (the rest wait for the next poll)."""
+        most `max_datagrams` of them (the rest wait for the next poll). `pending_datagram`
+        says that the pending messages are one datagram's frames (`reexecute`): they are fed
+        together, as the link read them, when each is a frame the log reader checked."""
         n = 0
-        if len(self.pending) <= max_datagrams:
+        if self.pending_datagram:
+            self.pending_datagram = False
+            frames, self.pending = self.pending, []
+            if all(type(f) is FastMessage for f in frames):
+                return self.parser.feed(b"".join([f._frame for f in frames]), handler)
+        elif len(self.pending) <= max_datagrams:
             frames, self.pending = self.pending, []
         else:
             frames, self.pending = self.pending[:max_datagrams], self.pending[max_datagrams:]
@@ -473,6 +482,17 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     answered_last = False
     tick_due = False  # a state was polled; its tick runs before the firmware's next output
     last_in_ns = clock.t_ns
+    pending_ts = None  # the stamp of the inputs waiting in link.pending (None: none wait)
+
+    def feed_pending() -> None:
+        # The inputs logged with one stamp since the last feed: the compiled receive path logs a
+        # datagram's frames with one read of the clock, so they are fed as that one datagram.
+        nonlocal tick_due, pending_ts
+        link.pending_datagram = len(link.pending) > 1
+        pending_ts = None
+        loop.poll()
+        if loop.have_new_state:
+            tick_due = True
 
     def state_tick() -> None:
         nonlocal tick_due, last_state_usec, answered_last
@@ -494,6 +514,9 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
                 progress(n_entry, n_entries)
             mid = msg.get_msgId()
             src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+            if pending_ts is not None and (ts != pending_ts or (src == sysid
+                                                                and comp != SIM_COMPID)):
+                feed_pending()
             if src == sysid and comp != SIM_COMPID:  # an output of the logged firmware
                 if tick_due:
                     # Everything polled up to now was drained before the tick's law ran.
@@ -523,9 +546,9 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
                 continue  # another vehicle's state (a log of several links)
             clock.t_ns = last_in_ns = ts * 1000
             link.pending.append(msg)
-            loop.poll()
-            if loop.have_new_state:
-                tick_due = True
+            pending_ts = ts
+        if pending_ts is not None:
+            feed_pending()
         if tick_due:
             state_tick()  # the log ends after a state: its answer is the replay's extra one
         if progress is not None:

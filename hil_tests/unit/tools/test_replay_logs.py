@@ -543,3 +543,32 @@ def test_reading_a_log_leaves_the_collector_as_it_found_it(foreign_tlog, enabled
         assert gc.isenabled() == enabled and log.records > 0
     finally:
         (gc.enable if was else gc.disable)()
+
+
+def test_inputs_logged_with_one_stamp_are_fed_as_their_datagram(flown, monkeypatch) -> None:
+    """The compiled receive path logs a datagram's per-tick frames with one stamp: the replay
+    feeds each such run of inputs as that one datagram (through the same compiled path), and a
+    log whose frames were stamped one by one is fed frame by frame. Exact both ways."""
+    from mavlink_bridge.link import Link
+    from tools.flight import replay as rp
+
+    log = rp.read_log(flown / "firmware1_sim.tlog")
+    sysid = 1
+    inputs = [(ts, m) for ts, m in log.entries
+              if not (m.get_srcSystem() == sysid and m.get_srcComponent() != rp.SIM_COMPID)]
+    runs = 1 + sum(1 for (a, _), (b, _) in zip(inputs, inputs[1:]) if a != b)
+    assert runs < len(inputs) // 2  # the flight's log: state and NBR frames share stamps
+    fed: list = []
+    feed = Link.feed
+    monkeypatch.setattr(Link, "feed", lambda self, data, handler=None: fed.append(data)
+                        or feed(self, data, handler))
+    rep = rp.reexecute(log, sysid, rp.find_scenario(log.path, None))
+    assert rep.exact and rep.states_fed > 0
+    grouped = len(fed)
+    assert 0 < grouped <= runs
+    # the same log with every record stamped apart: no datagram is rebuilt, the same outputs
+    apart = rp.LogContents(**{**log.__dict__, "entries": [(ts + k, m) for k, (ts, m)
+                                                         in enumerate(log.entries)]})
+    fed.clear()
+    rep2 = rp.reexecute(apart, sysid, rp.find_scenario(log.path, None))
+    assert rep2.exact and not fed and rep2.replayed == rep.replayed

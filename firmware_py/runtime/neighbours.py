@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 
 # the table's arrays: R[2, N, 12] rows (e, f̃, ė, f̃̇), T[2, N] their θ, U[2, N] their stamps (µs),
-# in use ([IN_USE]) and staged (the newest sample, not yet old enough: [STAGED]); F[5, N] flags
+# in use ([IN_USE]) and staged (the newest sample, not yet old enough: [STAGED]); F[4, N] flags
 IN_USE, STAGED = 0, 1
 F_HAS_STAGED, F_EVER_HEARD, F_SENDER_VALID, F_STAGED_VALID = range(4)
 N_FLAGS = 4
@@ -65,11 +65,11 @@ def _promote(i, R, T, U, F) -> None:
 @njit(cache=True)
 def _stage(k, sysids, stamps_us, valid, rows, index, own, R, T, U, F, C) -> int:
     """Stage rows[:k] (e, f̃, ė, f̃̇, θ) of senders sysids[:k], heard at stamps_us[:k], in order;
-    returns how many were taken. Refused and counted: a stranger or this vehicle, a non-finite
-    value among the twelve (θ is the coordination's to judge) or a negative stamp (a time_usec
-    of 2^63 or more, read as int64: rejected), a sample older than the one held
-    (lockstep stamps: a duplicate of an earlier tick arriving late must not replace a newer
-    one)."""
+    returns how many were taken. Refused and counted: a stranger or this vehicle
+    (unknown_sender); a non-finite value among the twelve (θ is the coordination's to judge)
+    or a negative stamp, i.e. a time_usec of 2^63 or more read as int64 (rejected); a sample
+    older than the one held (stale: in lockstep a duplicate of an earlier tick arriving late
+    must not replace a newer one)."""
     taken = 0
     for r in range(k):
         s = sysids[r]

@@ -244,12 +244,13 @@ def test_filtered_forwarding_is_not_counted_as_loss_but_real_loss_is():
                     s.counters.msgs_in == want for s in sims)), [s.counters.msgs_in for s in sims]
                 lost = k == lost_tick
                 if lost:
-                    # The NBR the router just forwarded to firmware 1 must be in the proxy before
-                    # the cut, or a loaded machine drops it too (the proxy's thread had not read
-                    # it yet): the cut is for the state datagram alone.
-                    wait_for(lambda: (proxy.counters()["routes"][0][DOWN]["received"]
+                    # The NBR the router just forwarded to firmware 1 must be through the proxy
+                    # before the cut, or a loaded machine drops it too: the cut is for the state
+                    # datagram alone. Received is not enough: a datagram read but still in the
+                    # proxy's send heap is dropped by the cut as well (a CI run counted 2).
+                    wait_for(lambda: (proxy.counters()["routes"][0][DOWN]["forwarded"]
                                       == sims[0].counters.datagrams_out), 3.0, 0.005,
-                             what="the proxy holding every datagram sent to firmware 1")
+                             what="the proxy passing on every datagram sent to firmware 1")
                     proxy.block(DOWN)
                 for s, st in zip(sims, states):
                     st.time_usec = k

@@ -5,7 +5,8 @@ path (`FrameScanner.rx_kernel` on / off), alternating in one process.
 
 Datagrams, built with the project's own senders: a firmware's (N − 1 forwarded NBR, then the
 state's LOCAL_POSITION_NED_COV and HIL_STATE_QUATERNION), fed to a jsbsim-b firmware's own
-handlers (`MavPort` → `VehicleLoop.on_state` / `on_neighbour`), and the simulator's (one
+handlers (`MavPort` → `VehicleLoop.on_state`, and its neighbour sink → `on_neighbour_rows`),
+and the simulator's (one
 firmware's answer: NBR, SERVO_OUTPUT_RAW, HIL_ACTUATOR_CONTROLS), fed without a handler; both
 links write their tlog, as in a flight. Prints
 µs of CPU per datagram for each, per round, and the ratio off/on.

@@ -38,3 +38,36 @@ def count_waiting_datagrams(sock, buf: bytearray, counts: dict) -> None:
             return
         name = NAMES.get(buf[7] | buf[8] << 8 | buf[9] << 16, "?")
         counts[name] = counts.get(name, 0) + 1
+
+
+class TlogRecorder:
+    """A tlog writer that keeps what a link logs: the frames it is given one by one (`write`)
+    or as the compiled paths' blocks of whole records (`write_records`: tlog.py's format, an
+    8-byte big-endian µs stamp then the frame), the blocks' stamps in `stamps_us`."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+        self.stamps_us: list[int] = []
+
+    def write(self, frame, t_us=None) -> None:
+        self.frames.append(bytes(frame))
+
+    def write_records(self, data, count: int) -> None:
+        data = bytes(data)
+        i = 0
+        for _ in range(count):
+            self.stamps_us.append(int.from_bytes(data[i:i + 8], "big"))
+            f = i + 8
+            if data[f] == 0xFD:
+                flen = 12 + data[f + 1] + (13 if data[f + 2] & 1 else 0)
+            else:
+                flen = 8 + data[f + 1]
+            self.frames.append(data[f:f + flen])
+            i = f + flen
+        assert i == len(data), "the block holds exactly `count` records"
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass

@@ -24,6 +24,7 @@ from firmware_py.base.structs import (
     NeighbourState,
     VehicleState,
 )
+from hil_tests.support.bridge_helpers import TlogRecorder
 from mavlink_bridge import codec
 from mavlink_bridge.counters import Counters
 from mavlink_bridge.frames import CRC_EXTRA, crc_with_extra
@@ -34,32 +35,6 @@ DATAGRAMS = 8000
 SPECIALS = (math.nan, math.inf, -math.inf, 0.0, -0.0, 1.0, -1.0, 1e30, -1e30, 3.4e38,
             math.pi + 1e-3, math.pi / 2 + 1e-3, 1.05, -0.05, 600.0, 255.0, 255.5, 0.5, 1e-45)
 INT_SPECIALS = (-2**31, 2**31 - 1, 900000000, 900000001, -1800000001, 0)
-
-
-class Recorder:
-    """A tlog that keeps the frames it is given, one by one or as the compiled path's block of
-    whole records (tlog.py's format: an 8-byte big-endian µs stamp, then the frame)."""
-
-    def __init__(self) -> None:
-        self.frames: list[bytes] = []
-        self.stamps_us: list[int] = []
-
-    def write(self, frame, t_us=None) -> None:
-        self.frames.append(bytes(frame))
-
-    def write_records(self, data, count: int) -> None:
-        data = bytes(data)
-        i = 0
-        for _ in range(count):
-            self.stamps_us.append(int.from_bytes(data[i:i + 8], "big"))
-            f = i + 8
-            if data[f] == 0xFD:
-                flen = 12 + data[f + 1] + (13 if data[f + 2] & 1 else 0)
-            else:
-                flen = 8 + data[f + 1]
-            self.frames.append(data[f:f + flen])
-            i = f + flen
-        assert i == len(data), "the block holds exactly `count` records"
 
 
 def _snapshot(obj):
@@ -263,7 +238,7 @@ def _datagrams(seed: int, count: int):
 def _pair(**options):
     out = []
     for on in (True, False):
-        rec = Recorder()
+        rec = TlogRecorder()
         sc = FrameScanner(Counters(), tlog=rec, **options)
         sc.rx_kernel = on
         out.append((sc, rec))
@@ -347,7 +322,7 @@ def test_the_neighbour_sink_gets_what_the_handler_would(kernel, fast_rx):
     messages and their order, the counters, the delivered counts and the tlog."""
     runs = []
     for sink in (False, True):
-        rec = Recorder()
+        rec = TlogRecorder()
         sc = FrameScanner(Counters(), tlog=rec)
         sc.rx_kernel, sc.fast_rx = kernel, fast_rx
         rows: list = []

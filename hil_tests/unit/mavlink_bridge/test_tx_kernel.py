@@ -16,6 +16,7 @@ import struct
 import pytest
 
 from firmware_py.base.structs import NeighbourState, VehicleState
+from hil_tests.support.bridge_helpers import TlogRecorder
 from mavlink_bridge.link import Link
 
 STATES = 20000
@@ -28,37 +29,13 @@ GEO = (90.0, -90.0, 180.0, -180.0, 214.7483647, 214.74836475, -214.7483648, -214
        -1e10, 0.00000005, 0.00000015, 2147483.647, 2147483.6475, -2147483.6485)
 
 
-class Recorder:
-    def __init__(self) -> None:
-        self.frames: list[bytes] = []
-
-    def write(self, frame, t_us=None) -> None:
-        self.frames.append(bytes(frame))
-
-    def write_records(self, data, count: int) -> None:
-        data = bytes(data)
-        i = 0
-        for _ in range(count):
-            f = i + 8
-            flen = 12 + data[f + 1] + (13 if data[f + 2] & 1 else 0)
-            self.frames.append(data[f:f + flen])
-            i = f + flen
-        assert i == len(data)
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
 def _links():
     out = []
     for fast in (True, False):
         link = Link("udpin:127.0.0.1:0", sysid=250, compid=51)
         sent: list = []
         link._transport.write = lambda data, counters, sent=sent: sent.append(bytes(data)) or True
-        link._tlog = Recorder()
+        link._tlog = TlogRecorder()
         link.fast_tx = fast
         out.append((link, sent))
     return out

@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from .frames import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
-from .tlog_scan import EXTRA, KNOWN, _x25
+from .tlog_scan import EXTRA, KNOWN, TLOG_STAMP_BYTES, _record, _x25
 
 __all__ = ["MAX_BYTES", "Scan", "byte_view", "ingest", "scan_datagram", "shared_scan", "warm_up",
            "warm_up_once"]
@@ -69,7 +69,6 @@ N_STATS = 7
 # (peer_sysids), one byte per system id; a scanner's sequence state is one int16 per
 # (sysid << 8 | compid), −1 for a sender not heard yet
 M_ALLOWED, M_PEER = 0, 1
-TLOG_STAMP_BYTES = 8
 
 # receive bounds (codec.py's, passed in so that one source decides them)
 _B_AIRSPEED, _B_ROLL, _B_PITCH, _B_SURFACE, _B_THR_MIN, _B_THR_MAX, _B_PHI_C, _B_GAMMA_C, \
@@ -372,13 +371,8 @@ def _admit(data, k, rec, masks, last_seq, stats, tlog, t_us, log) -> None:
     m = 0
     for r in range(k):
         if rec[r, R_ADMITTED]:
-            for j in range(TLOG_STAMP_BYTES):
-                tlog[m + j] = (t_us >> (8 * (TLOG_STAMP_BYTES - 1 - j))) & 0xFF
-            m += TLOG_STAMP_BYTES
-            start, flen = rec[r, R_START], rec[r, R_LEN]
-            for j in range(flen):
-                tlog[m + j] = data[start + j]
-            m += flen
+            start = rec[r, R_START]
+            m = _record(tlog, m, t_us, data, start, start + rec[r, R_LEN])
     stats[S_TLOG_BYTES] = m
 
 

@@ -8,6 +8,8 @@ reported. On a clean file both give the same counts (records = decoded, no error
 
 The record layout is tlog.py's: an 8-byte big-endian timestamp, then one MAVLink 1 or 2 frame.
 The CRC is MAVLink's X.25 (CRC-16/MCRF4XX) over the frame after its magic byte, then crc_extra.
+`_x25` and the record writer `_record` are the ones the compiled receive and send paths use too
+(rx_kernel.py, tx_kernel.py).
 """
 from __future__ import annotations
 
@@ -23,7 +25,21 @@ for _mid, _extra in CRC_EXTRA.items():
     if _mid < _MSGID_TABLE:
         EXTRA[_mid] = _extra[0]
         KNOWN[_mid] = True
-_MIN_RECORD = 8 + HDR_V1 + 2  # the shortest record: a MAVLink 1 frame with an empty payload
+TLOG_STAMP_BYTES = 8  # a record's big-endian µs timestamp
+_MIN_RECORD = TLOG_STAMP_BYTES + HDR_V1 + 2  # the shortest: a MAVLink 1 frame, empty payload
+
+
+@njit(cache=True)
+def _record(tlog, m, t_us, frames, start, end) -> int:
+    """A tlog record of frames[start:end] stamped `t_us`, written at tlog[m:]; returns the index
+    after it."""
+    for j in range(TLOG_STAMP_BYTES):
+        tlog[m + j] = (t_us >> (8 * (TLOG_STAMP_BYTES - 1 - j))) & 0xFF
+    m += TLOG_STAMP_BYTES
+    for j in range(start, end):
+        tlog[m] = frames[j]
+        m += 1
+    return m
 
 
 @njit(cache=True)

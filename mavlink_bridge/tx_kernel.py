@@ -22,7 +22,7 @@ from numba import njit
 
 from .codec import MSG_HIL_STATE_QUATERNION, MSG_LOCAL_POSITION_NED_COV, STATE_LAYOUT_VERSION
 from .frames import CRC_EXTRA, HDR_V2, MAGIC_V2
-from .tlog_scan import _x25
+from .tlog_scan import TLOG_STAMP_BYTES, _record, _x25
 
 __all__ = ["STATE_FRAMES_MAX_BYTES", "StateScratch", "state_frames", "warm_up_once"]
 
@@ -36,7 +36,6 @@ _I32_MIN, _I32_MAX = -2.0**31, 2.0**31 - 1
 (V_X, V_Y, V_Z, V_VX, V_VY, V_VZ, V_ROLL, V_PITCH, V_YAW, V_GAMMA, V_P, V_Q, V_R, V_AIRSPEED,
  V_LAT, V_LON, V_ALT) = range(17)
 N_VALUES = 17
-TLOG_STAMP_BYTES = 8
 
 
 @njit(cache=True)
@@ -126,18 +125,6 @@ def _frame(out, o, pay, size, msgid, seq, sysid, compid, extra) -> int:
     out[end] = crc & 0xFF
     out[end + 1] = crc >> 8
     return end + 2
-
-
-@njit(cache=True)
-def _record(tlog, m, t_us, out, start, end) -> int:
-    """A tlog record (tlog.py's format) of out[start:end] at tlog[m:]; returns the index after."""
-    for j in range(TLOG_STAMP_BYTES):
-        tlog[m + j] = (t_us >> (8 * (TLOG_STAMP_BYTES - 1 - j))) & 0xFF
-    m += TLOG_STAMP_BYTES
-    for j in range(start, end):
-        tlog[m] = out[j]
-        m += 1
-    return m
 
 
 @njit(cache=True)

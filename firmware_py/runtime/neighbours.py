@@ -184,7 +184,6 @@ class NeighbourGraph:
     def __init__(self, sysids: list[int], own_index: int, timeout_us: int,
                  strict: bool = False) -> None:
         n = self.n = len(sysids)
-        self.index_of = {s: i for i, s in enumerate(sysids)}
         # sysid → index (−1: a stranger), as the compiled staging reads it
         self._index = np.full(256, -1, dtype=np.int64)
         for i, s in enumerate(sysids):

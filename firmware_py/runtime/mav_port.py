@@ -71,8 +71,7 @@ class MavPort:
                 return
             loop.on_state(obj, self)
         elif t == "DEBUG_FLOAT_ARRAY":
-            if obj is not None and msg.name == "NBR":
-                loop.on_neighbour(obj, self)
+            pass  # an NBR never comes here (the link's neighbour sink takes it); FORM is the GCS's
         elif t == "PARAM_REQUEST_LIST":
             if msg.target_system in (0, self.sysid):
                 loop.on_param_request_list(self)

@@ -1,6 +1,7 @@
 """What the loop needs of a link (`Port`), and the MAVLink enum values it uses.
 
-A port delivers inputs by calling the loop's `on_state`, `on_neighbour`, `on_param_request_list`,
+A port delivers inputs by calling the loop's `on_state`, `on_neighbour` (or `on_neighbour_rows`
+with a datagram's rows as arrays: MavPort's link hands them over so), `on_param_request_list`,
 `on_param_request_read`, `on_param_set` and `on_command_long` from `poll(loop)`, and offers the
 `send_*` methods below. `mav_port.MavPort` implements it on a `mavlink_bridge` link; the unit
 tests' `FakePort` (hil_tests/support/runtime_fakes.py) records everything. Values are from

@@ -13,8 +13,12 @@ The CRC is MAVLink's X.25 (CRC-16/MCRF4XX) over the frame after its magic byte, 
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from numba import njit
+
+from firmware_py.base.kernel_cache import guard_cache, own_kernels
 
 from .frames import CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
 
@@ -123,3 +127,9 @@ def scan(data: bytes, msgid: int, sysid: int | None = None):
     # the walk builds the big-endian timestamp in an int64: its uint64 view is the reader's value
     # (a damaged timestamp at or past 2⁶³ read as negative before 2026-12-18)
     return int(records), ts[:kept].view(np.uint64), off[:kept]
+
+
+# Numba's cache knows only this file: these kernels also compile in what they import (kernels and
+# constants), so an edit of one of those files must recompile them (firmware_py/base/kernel_cache).
+guard_cache(__file__, own_kernels(globals()),
+            [Path(__file__).with_name(f) for f in ("frames.py", "tlog_scan.py")])

@@ -842,21 +842,29 @@ def open_links(scenario, *, base_port: int, host: str = "127.0.0.1", tlog_dir: P
     return links, gcs
 
 
-def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None:
+def write_json_atomic(path: Path, doc: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc))
     os.replace(tmp, path)  # appears complete, never half written
+
+
+def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None:
+    write_json_atomic(path, {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}})
 
 
 def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockstep",
             base_port: int | None = None, ports_file: Path | None = None,
             gcs_urls: Sequence[str] = (), truth_path: Path | None = None, truth_every: int = 1,
             tlog_dir: Path | None = None, duration_s: float | None = None,
-            connect_timeout_s: float = 0.0, summary_path: Path | None = None) -> SimResult:
-    """The whole process: backend, links, heartbeats, loop, files. Returns the result."""
+            connect_timeout_s: float = 0.0, summary_path: Path | None = None,
+            started_path: Path | None = None) -> SimResult:
+    """The whole process: backend, links, heartbeats, loop, files. Returns the result.
+
+    `started_path`: written (`{"flying": true}`) once every vehicle's HEARTBEAT has been heard,
+    before the first state goes out: from then on a firmware that dies is one vehicle that stops
+    answering (the simulator flies it on `sitl.on_timeout`), not a flight that never began."""
     rx_kernel.warm_up_once()  # the datagram scan loaded before the first answer arrives
     tx_kernel.warm_up_once()  # and the state's frames before the first state is sent
     backend = make_backend(scenario, backend_name)
@@ -884,6 +892,8 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
         log.info("simulator: %d vehicles (%s, %s) on ports %s; waiting for heartbeats",
                  backend.n, backend.name, pacing, [ln.local_port for ln in links])
         sim.wait_heartbeats(connect_timeout_s)
+        if started_path is not None and sim.stop_signal is None:
+            write_json_atomic(started_path, {"flying": True})
         if sim.stop_signal is not None:
             status, reason = sim._stop_status()
             result = SimResult(status, reason + " (before the flight)", 0, 0, 0.0, sim.counters())

@@ -214,45 +214,15 @@ class BSlot(ISlot):
         getattr(obj, self.block)[self.idx] = 1 if value else 0
 
 
-def layout_fingerprint() -> str:
-    """A hash of every source file of the core (the layouts here and in esn.py, and every kernel
-    a cached kernel may have inlined): what the cached kernels were compiled from."""
-    import hashlib
-    from pathlib import Path
-
-    h = hashlib.sha256()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:16]
-
-
 def guard_cache(module_file: str, *dispatchers) -> None:
-    """Numba's on-disk cache is keyed on the kernel's own source file only: a kernel that reads
-    these layouts as compile-time constants, or that has a kernel of another file compiled into
-    it, would keep stale code after an edit of that other file. So each kernel module calls this
-    at import: when any core source changed since its kernels were cached, their cache is
-    flushed (they recompile on first call)."""
+    """`base.kernel_cache.guard_cache` over every source file of the core: a core kernel may read
+    the layouts here and in esn.py as compile-time constants, or have another core file's kernel
+    compiled into it."""
     from pathlib import Path
 
-    marker_dir = Path(module_file).parent / "__pycache__"
-    marker = marker_dir / f"{Path(module_file).stem}.layout-{layout_fingerprint()}"
-    if marker.exists():
-        return
-    for d in dispatchers:
-        cache = getattr(d, "_cache", None)
-        if cache is not None:
-            try:
-                cache.flush()
-            except OSError:
-                pass
-    try:
-        marker_dir.mkdir(exist_ok=True)
-        for old in marker_dir.glob(f"{Path(module_file).stem}.layout-*"):
-            old.unlink(missing_ok=True)
-        marker.touch()
-    except OSError:
-        pass
+    from firmware_py.base.kernel_cache import guard_cache as guard
+
+    guard(module_file, dispatchers, Path(__file__).parent.glob("*.py"))
 
 
 # ---------------------------------------------------------------- deferred kernels

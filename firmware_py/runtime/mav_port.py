@@ -6,7 +6,8 @@ neighbour sink: a datagram's rows as arrays, no message object); PARAM_REQUEST_L
 PARAM_REQUEST_READ, PARAM_SET and COMMAND_LONG addressed to this system (or to all, id 0) → the
 parameter and command handlers; the ground-station requests of `gcs_protocol.GCS_REQUEST_TYPES`
 (COMMAND_INT, REQUEST_DATA_STREAM, the mission list, MAVLink FTP) → `loop.gcs_protocol`.
-Everything else is ignored (counted in `ignored`).
+Everything else is ignored: counted in `ignored` (the firmware's `ignored_messages`), as states
+of another system id are in `foreign_states`.
 
 Parameter values travel as MAVLink floats; INT32 parameters are sent and read as the float of the
 integer (ArduPilot's C-cast convention, what `mavutil.param_set_send` does), not PX4's byte-wise
@@ -70,6 +71,8 @@ class MavPort:
                 self.foreign_states += 1
                 return
             loop.on_state(obj, self)
+        elif t == "LOCAL_POSITION_NED_COV":
+            pass  # the state's other half: the link decodes both into the one VehicleState
         elif t == "DEBUG_FLOAT_ARRAY":
             pass  # an NBR never comes here (the link's neighbour sink takes it); FORM is the GCS's
         elif t == "PARAM_REQUEST_LIST":

@@ -219,6 +219,12 @@ class VehicleLoop:
         reg.register("gc_collections", lambda: self.gc.collections, "garbage collections run")
         reg.register("inner_rejected", lambda: self.inner.rejected_inputs,
                      "inner-loop inputs rejected (non-finite)")
+        # MavPort's own counts (a port that keeps none, as the tests' fakes, adds 0)
+        ports = self.ports
+        reg.register("foreign_states", lambda: sum(getattr(p, "foreign_states", 0) for p in ports),
+                     "simulator states of another system id: dropped")
+        reg.register("ignored_messages", lambda: sum(getattr(p, "ignored", 0) for p in ports),
+                     "messages of a kind this firmware does not use")
         return reg
 
     # ----------------------------------------------------------------------------- inputs

@@ -4,11 +4,13 @@ folder.
 `fly_scenario(...)` starts the simulator (`python -m tools sim …`) and one firmware process per UAV
 (`python -m tools firmware …`) through `tools.flight.procs`, on ports chosen by the system (the
 simulator writes them to a ports file), waits for the simulator to fly the scenario to its end,
-stops every process it started (also on Ctrl-C, SIGTERM or the crash of any of them) and fills the
-run folder:
+stops every process it started (also on Ctrl-C, SIGTERM, the simulator's crash, or a firmware's
+before the flight began; a firmware that dies during the flight takes only its vehicle out, which
+the simulator flies on `sitl.on_timeout`) and fills the run folder:
 
     scenario.toml, scenario.json   what every process flew (overrides applied)
     status.json                    {"status": "running" | "complete" | "incomplete", "reason", …}
+    sim-started.json               the simulator heard every firmware: the flight began
     sim-vehicle<ID>.tlog           the simulator's link to each firmware (both directions)
     firmware<ID>_sim.tlog          the same link seen by the firmware (what it received, in order)
     truth.npz                      ground truth every tick (sitl.sim.TruthRecorder layout)
@@ -58,6 +60,7 @@ from tools.flight.procs import (
     Ready,
     Supervisor,
     _signals_deferred,
+    exit_words,
     signals_as_interrupt,
 )
 from tools.flight.runfolder import STATUS_FILE, RunFolder, utc_now
@@ -66,6 +69,7 @@ from tools.flight.scenario_toml import rebuild, write_scenario_toml
 SIM_COMPID = 51  # sitl.sim.SIM_COMPID: the simulator's component id on each vehicle link
 TRUTH_FILE = "truth.npz"
 PORTS_FILE = "ports.json"
+STARTED_FILE = "sim-started.json"  # the simulator heard every firmware: the flight began
 SCENARIO_FILE = "scenario.toml"
 ACMI_FILE = "flight.acmi"
 
@@ -95,6 +99,8 @@ class FlyResult:
     own_metrics: dict | None = None
     interrupted: bool = False
     timed_out: bool = False  # stopped at `timeout_s` (status "incomplete")
+    # the firmwares that died while the flight went on without them (one line each)
+    firmware_exits: list[str] = field(default_factory=list)
     learning_law: str | None = None  # the proposed controller's learning (None: other kinds)
 
     @property
@@ -210,8 +216,10 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     result = FlyResult(folder, "incomplete" if flight.reason else "complete", flight.reason,
                        sc.scenario.name, kind, interrupted=flight.interrupted,
-                       timed_out=flight.timed_out, learning_law=law)
-    status.update({"ended_utc": utc_now(), "wall_s": round(wall, 3)})
+                       timed_out=flight.timed_out, learning_law=law,
+                       firmware_exits=flight.firmware_exits)
+    status.update({"ended_utc": utc_now(), "wall_s": round(wall, 3),
+                   "firmware_exits": flight.firmware_exits})
     if analyse:
         _analyse_into(result, folder, kind)
     status.update({"status": result.status, "reason": result.reason})
@@ -326,6 +334,9 @@ class _Flight:
         self.reason: str | None = None
         self.interrupted = False
         self.timed_out = False
+        self.firmwares: list = []
+        self.firmware_exits: list[str] = []  # the firmwares the flight went on without
+        self.started_path = folder / STARTED_FILE
 
     def run(self) -> None:
         try:
@@ -334,16 +345,21 @@ class _Flight:
                 # progress.
                 self.watcher = _ProgressWatcher(self.sc) if self.progress else None
                 sim = self._start_sim()
-                firmwares = self._start_firmwares(self.sup.wait_ready(sim)["vehicles"])
+                self.firmwares = self._start_firmwares(self.sup.wait_ready(sim)["vehicles"])
                 if self.watcher is not None:
                     self.bar = self._progress_bar()
                 rc = self.sup.wait_for(sim, on_poll=self._on_poll)
+                reasons = list(self.firmware_exits)
                 if rc != 0:
-                    self.reason = (f"the simulator exited with status {rc}: "
+                    reasons.append(f"the simulator exited with status {rc}: "
                                    f"{sim.last_line() or 'no output'}")
+                elif reasons:
+                    reasons.append("the flight went on to its end without "
+                                   + ("it" if len(reasons) == 1 else "them"))
+                self.reason = "; ".join(reasons) or None
                 # The firmwares have nothing left to answer: stop them (SIGINT: they write
                 # stats).
-                for fw in firmwares:
+                for fw in self.firmwares:
                     fw.expected_exit = True
                 self.sup.check()
         except KeyboardInterrupt:
@@ -367,8 +383,10 @@ class _Flight:
 
     def _start_sim(self):
         folder = self.folder
+        self.started_path.unlink(missing_ok=True)  # one left by an earlier flight in --run-dir
         sim_argv = [*_python(), "sim", "--scenario", str(self.scen_path), f"--{self.pacing}",
                     "--base-port", "0", "--ports-file", str(folder / PORTS_FILE),
+                    "--started-file", str(self.started_path),
                     "--truth", str(folder / TRUTH_FILE), "--tlog-dir", str(folder),
                     "--summary", str(folder / "sim-summary.json"),
                     "--connect-timeout-s", f"{self.ready_timeout_s:g}"]
@@ -418,10 +436,37 @@ class _Flight:
     def _on_poll(self) -> None:
         if self.deadline is not None and time.monotonic() > self.deadline:
             raise _FlightTimedOut()
+        self._note_firmware_exits()
         if self.watcher is not None:
             t = self.watcher.poll()
             if self.bar is not None and t > self.bar.n:
                 self.bar.update(t - self.bar.n)
+
+
+    def _note_firmware_exits(self) -> None:
+        """A firmware that dies once the flight has begun takes one vehicle out, not the
+        flight: the simulator flies that vehicle on `sitl.on_timeout` ("stop" ends the flight),
+        and the others fly on, as the rest of a real formation would. Each such death is said
+        once on stderr and kept for the reason (the flight is then "incomplete"). Before the
+        flight began (the simulator still waiting for every HEARTBEAT), or when no firmware is
+        left, the supervisor's crash check ends the flight at once, as it did for any death."""
+        if not self.started_path.exists():
+            return
+        gone = [fw for fw in self.firmwares
+                if fw.returncode not in (None, 0) and not fw.expected_exit]
+        if not gone or all(fw.returncode is not None for fw in self.firmwares):
+            return
+        for fw in gone:
+            fw.expected_exit = True  # the crash check leaves it alone from now on
+            line = (f"{fw.name} (pid {fw.pid}) {exit_words(fw.returncode)} during the flight; "
+                    f"its last output: {fw.last_line() or 'none'}")
+            self.firmware_exits.append(line)
+            note = (f"formation fly: {line}; the others fly on "
+                    f"(sitl.on_timeout = {self.sc.sitl.on_timeout!r})")
+            if self.bar is not None:
+                self.bar.write(note, file=sys.stderr)
+            else:
+                print(note, file=sys.stderr, flush=True)
 
 
 class _FlightTimedOut(Exception):

@@ -225,16 +225,17 @@ class Supervisor:
         """Wait until `child` exits (any status), checking the others for crashes meanwhile.
 
         Returns its exit status; raises ChildFailed when another child crashed, TimeoutError on
-        timeout."""
+        timeout. `on_poll` runs before the crash check, so it may take a child's exit as
+        expected (`expected_exit = True`) and keep the wait going."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             rc = child.returncode
             if rc is not None:
                 child.expected_exit = True
                 return rc
-            self.check()
             if on_poll is not None:
                 on_poll()
+            self.check()
             if deadline is not None and time.monotonic() > deadline:
                 raise TimeoutError(f"{child.name} still running after {timeout_s:g} s")
             time.sleep(poll_s)

@@ -525,7 +525,8 @@ def decode_actuator_t(t, sysid: int, a: ActuatorCommand):
     return None
 
 
-def decode_neighbour_t(t, sysid: int, n: NeighbourState):
+def neighbour_refusal(t):
+    """Why an NBR payload (its wire tuple) is refused (a DROP_* reason), or None: accepted."""
     if t[1] != NBR_LAYOUT_VERSION:
         return DROP_BAD_LAYOUT
     if not _isfinite(sum(t[3:19])):
@@ -533,6 +534,14 @@ def decode_neighbour_t(t, sysid: int, n: NeighbourState):
     topo, valid = t[16], t[17]
     if not (0.0 <= topo <= 255.0 and topo == int(topo) and (valid == 0.0 or valid == 1.0)):
         return DROP_OUT_OF_RANGE
+    return None
+
+
+def decode_neighbour_t(t, sysid: int, n: NeighbourState):
+    why = neighbour_refusal(t)
+    if why is not None:
+        return why
+    topo, valid = t[16], t[17]
     n.sysid = sysid
     n.time_usec = t[0]
     n.e_m[:] = t[3:6]

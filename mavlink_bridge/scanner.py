@@ -115,6 +115,7 @@ class FrameScanner:
         # (rx_kernel.py; off: the Python path below, which it reproduces; the tests compare both)
         self.rx_kernel = True
         self._view_src = None  # the receive buffer whose uint8 view is cached in _view
+        self._feed_buf = bytearray()  # `feed`'s copy of the datagram it was given
         self._view = None
 
     @property
@@ -156,11 +157,19 @@ class FrameScanner:
 
     def feed(self, data: bytes, handler=None) -> int:
         """Parse `data` as one received datagram; returns the messages delivered."""
-        # begin() and end() inline: the replay feeds every logged frame through here
+        # begin() and end() inline: the replay feeds every logged datagram through here. The
+        # data is copied into one buffer kept for the next feed, as a link reads every datagram
+        # into its one receive buffer: what the handlers get are copies of its frames, and the
+        # compiled path keeps its view of the buffer instead of making one per datagram.
+        n = len(data)
+        buf = self._feed_buf
+        if len(buf) < n:
+            buf = self._feed_buf = bytearray(n)  # grows to the largest datagram fed
+        buf[:n] = data
         self._sink = handler if handler is not None else _discard
         self._n_delivered = 0
         try:
-            self.ingest_datagram(bytearray(data), len(data))
+            self.ingest_datagram(buf, n)
         finally:
             self._sink = None
         return self._n_delivered

@@ -45,7 +45,6 @@ from typing import Any
 
 from firmware_py.base.constants import TICK_US
 from firmware_py.base.errors import UserError
-from firmware_py.base.structs import NeighbourState
 from firmware_py.core.params import CONTROLLER_KINDS, PARAMS, check_value
 from firmware_py.runtime.clock import FakeClock
 from firmware_py.runtime.mav_port import MavPort
@@ -268,6 +267,7 @@ class ReplayLink:
         self.url = "replay"
         self.pending: list = []  # messages of the log reader
         self.pending_datagram = False  # the pending messages came in one datagram
+        self.pending_fast = True  # every pending message is a FastMessage (its frame checked)
         self.actuators: list[tuple] = []  # wire-precision keys, see actuator_key
         self.neighbours: list[tuple[int, tuple, bool]] = []  # (time_usec, e_m, valid)
 
@@ -293,7 +293,7 @@ class ReplayLink:
         if self.pending_datagram:
             self.pending_datagram = False
             frames, self.pending = self.pending, []
-            if all(type(f) is FastMessage for f in frames):
+            if self.pending_fast:
                 return self.parser.feed(b"".join([f._frame for f in frames]), handler)
         elif len(self.pending) <= max_datagrams:
             frames, self.pending = self.pending, []
@@ -476,7 +476,6 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
     loop.start()
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    ns = NeighbourState()
     pending_sor = None
     last_state_usec = None
     answered_last = False
@@ -491,6 +490,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
         link.pending_datagram = len(link.pending) > 1
         pending_ts = None
         loop.poll()
+        link.pending_fast = True
         if loop.have_new_state:
             tick_due = True
 
@@ -507,6 +507,9 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
         loop.lockstep_step(timer_due=False)  # the firmware process's own dispatch: a tick
 
     n_entries = len(log.entries)
+    # A log of this vehicle's link alone holds no other vehicle's state: its LOCAL_POSITION_NED_COV
+    # need not be decoded to tell (log.vehicles counts the states of each sysid)
+    other_states = any(s != sysid for s in log.vehicles)
     try:
         for n_entry, (ts, msg) in enumerate(log.entries):
             # At the top, so that outputs (which `continue` below) are counted as done too.
@@ -538,14 +541,18 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
                             rep.timer_ticks += 1
                     answered_last = True
                 elif mid == _DFA and msg.name == "NBR":
-                    # the link's own decoder (decode_neighbour_into on the same values)
-                    if codec.decode_neighbour_t(msg.unpacked(), src, ns) is None:
-                        rep.logged_nbr.append((ns.time_usec, tuple(ns.e_m), bool(ns.valid)))
+                    # what the link's decoder (decode_neighbour_t) would accept and take of it:
+                    # time_usec, e_m, valid
+                    t = msg.unpacked()
+                    if codec.neighbour_refusal(t) is None:
+                        rep.logged_nbr.append((t[0], t[3:6], t[17] == 1.0))
                 continue
-            if mid == _LPNC and state_sysid(msg, codec) not in (None, sysid):
+            if mid == _LPNC and other_states and state_sysid(msg, codec) not in (None, sysid):
                 continue  # another vehicle's state (a log of several links)
             clock.t_ns = last_in_ns = ts * 1000
             link.pending.append(msg)
+            if type(msg) is not FastMessage:
+                link.pending_fast = False
             pending_ts = ts
         if pending_ts is not None:
             feed_pending()

@@ -442,7 +442,6 @@ class _Flight:
             if self.bar is not None and t > self.bar.n:
                 self.bar.update(t - self.bar.n)
 
-
     def _note_firmware_exits(self) -> None:
         """A firmware that dies once the flight has begun takes one vehicle out, not the
         flight: the simulator flies that vehicle on `sitl.on_timeout` ("stop" ends the flight),

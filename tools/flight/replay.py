@@ -284,6 +284,12 @@ class ReplayLink:
     def fds(self):
         return []
 
+    def add(self, msg) -> None:
+        """One logged input for the next poll."""
+        self.pending.append(msg)
+        if type(msg) is not FastMessage:
+            self.pending_fast = False
+
     def poll(self, handler, max_datagrams: int = MAX_READS_PER_POLL) -> int:
         """As `Link.poll`: the pending logged messages, each fed as the datagram it came in, at
         most `max_datagrams` of them (the rest wait for the next poll). `pending_datagram`
@@ -293,12 +299,15 @@ class ReplayLink:
         if self.pending_datagram:
             self.pending_datagram = False
             frames, self.pending = self.pending, []
-            if self.pending_fast:
+            fast, self.pending_fast = self.pending_fast, True
+            if fast:
                 return self.parser.feed(b"".join([f._frame for f in frames]), handler)
         elif len(self.pending) <= max_datagrams:
             frames, self.pending = self.pending, []
+            self.pending_fast = True
         else:
             frames, self.pending = self.pending[:max_datagrams], self.pending[max_datagrams:]
+            self.pending_fast = all(type(f) is FastMessage for f in self.pending)
         for f in frames:
             n += self.parser.feed_message(f, handler)
         return n
@@ -490,7 +499,6 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
         link.pending_datagram = len(link.pending) > 1
         pending_ts = None
         loop.poll()
-        link.pending_fast = True
         if loop.have_new_state:
             tick_due = True
 
@@ -550,9 +558,7 @@ def reexecute(log: LogContents, sysid: int, scenario, *, overrides: dict | None 
             if mid == _LPNC and other_states and state_sysid(msg, codec) not in (None, sysid):
                 continue  # another vehicle's state (a log of several links)
             clock.t_ns = last_in_ns = ts * 1000
-            link.pending.append(msg)
-            if type(msg) is not FastMessage:
-                link.pending_fast = False
+            link.add(msg)
             pending_ts = ts
         if pending_ts is not None:
             feed_pending()

@@ -56,6 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from firmware_py.base.errors import UserError
+from firmware_py.base.output_files import check_folder, write_json_atomic
 from firmware_py.base.structs import ActuatorCommand, VehicleState
 from firmware_py.base.timer_slack import TIMER_SLACK_NS, set_timer_slack_ns
 from mavlink_bridge import VEHICLE_BROADCAST_MSGIDS, Router, open_link, rx_kernel, tx_kernel
@@ -842,14 +843,6 @@ def open_links(scenario, *, base_port: int, host: str = "127.0.0.1", tlog_dir: P
     return links, gcs
 
 
-def write_json_atomic(path: Path, doc: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc))
-    os.replace(tmp, path)  # appears complete, never half written
-
-
 def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None:
     write_json_atomic(path, {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}})
 
@@ -865,6 +858,12 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
     `started_path`: written (`{"flying": true}`) once every vehicle's HEARTBEAT has been heard,
     before the first state goes out: from then on a firmware that dies is one vehicle that stops
     answering (the simulator flies it on `sitl.on_timeout`), not a flight that never began."""
+    for path, what in ((ports_file, "--ports-file"), (started_path, "--started-file"),
+                       (summary_path, "--summary"), (truth_path, "--truth")):
+        if path is not None:
+            check_folder(Path(path).parent, f"{what} {path}")
+    if tlog_dir is not None:
+        check_folder(Path(tlog_dir), "--tlog-dir")
     rx_kernel.warm_up_once()  # the datagram scan loaded before the first answer arrives
     tx_kernel.warm_up_once()  # and the state's frames before the first state is sent
     backend = make_backend(scenario, backend_name)
@@ -876,8 +875,6 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
         raise UserError(f"duration {duration_s} s is shorter than one tick")
     truth = (TruthRecorder(backend.n, end_usec // backend.tick_us, truth_every)
              if truth_path is not None else None)
-    if tlog_dir is not None:
-        Path(tlog_dir).mkdir(parents=True, exist_ok=True)
     links, gcs = open_links(scenario, base_port=base, tlog_dir=tlog_dir, gcs_urls=gcs_urls)
     sim = Simulator(scenario, backend, links, pacing=pacing, gcs_links=gcs, end_usec=end_usec,
                     truth=truth)

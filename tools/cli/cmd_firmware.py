@@ -71,6 +71,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from firmware_py.base.errors import UserError
+    from firmware_py.base.output_files import check_folder
     from firmware_py.runtime.app import run_firmware
     from firmware_py.scenario import load_scenario, parse_override
     from tools.analysis.pixhawk_fit import fit_lines
@@ -90,7 +91,9 @@ def run(args) -> int:
         overrides["esn.reservoir"] = args.reservoir
     scenario = load_scenario(args.scenario, overrides)
     if args.tlog_dir is not None:
-        args.tlog_dir.mkdir(parents=True, exist_ok=True)
+        check_folder(args.tlog_dir, "--tlog-dir")
+    if args.report is not None:
+        check_folder(args.report.parent, f"--report {args.report}")
     return run_firmware(scenario, args.sysid, sim_url=args.sim,
                         sim_ports_file=args.sim_ports_file, gcs_urls=args.gcs,
                         pacing=args.pacing, gc_mode=args.gc_mode, tlog_dir=args.tlog_dir,

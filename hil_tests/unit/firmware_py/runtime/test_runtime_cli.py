@@ -52,3 +52,20 @@ def test_bad_ports_file_is_one_line(tmp_path):
 def test_sysid_syntax_is_checked_by_the_parser():
     r = run_formation(["firmware", "--sysid", "0", "--scenario", "jsbsim-a"], timeout_s=60)
     assert r.returncode == 2 and "system ids must be 1..250" in r.stderr
+
+
+@pytest.mark.parametrize("option, leaf, needle", [
+    ("--report", "r.json", "--report {target}: cannot create the folder {blocker}"),
+    ("--tlog-dir", "tlogs", "--tlog-dir: cannot create the folder {target}"),
+])
+def test_an_output_that_cannot_be_written_is_refused_before_the_flight(tmp_path, option, leaf,
+                                                                       needle):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # a file where the output's folder would be
+    target = blocker / leaf
+    r = run_formation(["firmware", "--sysid", "1", "--scenario", "jsbsim-a", "--sim",
+                       "udpout:127.0.0.1:9", option, str(target)], timeout_s=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    want = needle.format(target=target, blocker=blocker)
+    assert len(lines) == 1 and want in lines[0], r.stderr

@@ -231,10 +231,14 @@ def _bad_argvs(command: str, tmp: Path) -> list[tuple[str, list[str], Path | Non
     if command in ("fly", "sim", "firmware", "reproduce"):
         return cases  # a scenario is the only file they read
     if command == "timing":
+        blocker = tmp / "a-file"  # a file where --json's folder would be
+        blocker.write_text("")
         return cases + [
             ("zero_vehicles", ["timing", "--vehicles", "0", "--seconds", "1"], None),
             ("negative_seconds", ["timing", "--seconds", "-1"], None),
-            ("zero_reservoir", ["timing", "--reservoir", "0", "--seconds", "1"], None)]
+            ("zero_reservoir", ["timing", "--reservoir", "0", "--seconds", "1"], None),
+            ("unwritable_json", ["timing", "--seconds", "1", "--json",
+                                 str(blocker / "timing.json")], None)]
     if command == "replay":
         return cases + [(k, ["replay", str(p), "--no-progress"], None)
                         for k, p in _bad_logs(tmp).items()]

@@ -458,6 +458,7 @@ def verdict_line(fig: dict) -> str:
 
 
 def run(args) -> int:
+    from firmware_py.base.output_files import check_folder
     from firmware_py.scenario import load_scenario
     from tools.flight.runfolder import RunFolder, RunStatus
 
@@ -467,6 +468,8 @@ def run(args) -> int:
         raise UserError(f"--vehicles {args.vehicles}: expected 1..64")
     if args.keep is not None and args.run_dir is not None:
         raise UserError("--keep DIR is another name for --run-dir DIR: give one of them")
+    if args.json not in (None, "-"):  # refused now, not after the whole measurement
+        check_folder(Path(args.json).parent, f"--json {args.json}")
     ov = {}
     if args.reservoir is not None:
         ov["esn.reservoir"] = args.reservoir

@@ -264,23 +264,37 @@ def test_ctrl_c_stops_everything_and_keeps_an_incomplete_folder(procs, tmp_path)
     assert os.path.exists(run / "logs" / "sim.log")
 
 
-def test_crash_of_a_firmware_stops_the_flight_and_says_which(procs, tmp_path) -> None:
+def test_a_firmware_killed_mid_flight_is_named_and_the_others_fly_to_the_end(procs, tmp_path):
+    """`formation fly` (the default scenario, 20 s) with firmware 2 SIGKILLed once the flight is
+    under way: the command says so once on stderr, the simulator flies vehicle 2 on its timeout
+    action and the flight runs to its end; exit 1 (incomplete), the reason and status.json name
+    the firmware and its signal, the simulator kept its record, and nothing is left running.
+    Until 2026-12-24 the kill ended the whole flight (this test was "the crash of a firmware
+    stops the flight"); a firmware dead before the flight began still does
+    (test_fly_firmware_death.py)."""
     run = tmp_path / "crashed"
-    fly = _start_flight(procs, run, watch_sysid=2)
+    fly = _start_flight(procs, run, watch_sysid=2, duration_s=20.0)
 
     def firmware2(cmd) -> bool:
         return b"firmware" in cmd and b"--sysid" in cmd and cmd[cmd.index(b"--sysid") + 1] == b"2"
 
+    assert (run / "sim-started.json").exists()  # the flight is under way
     victim = wait_for(lambda: _pids_of(run, firmware2), 10, what="firmware 2's process")[0]
     os.kill(victim, signal.SIGKILL)
-    rc = fly.wait(90)
+    rc = fly.wait(120)
     assert rc == 1, fly.stderr()
-    assert "Traceback" not in fly.stderr()
+    err = fly.stderr()
+    assert "Traceback" not in err
+    assert err.count(f"firmware-2 (pid {victim}) was killed by SIGKILL (signal 9) during the "
+                     "flight") == 1, err
     _assert_nothing_left_running(run)
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "incomplete"
-    assert "firmware-2" in status["reason"] and "signal 9" in status["reason"]
-    assert (run / "truth.npz").exists()  # the simulator was stopped cleanly and kept its record
+    assert status["reason"].endswith("the flight went on to its end without it"), status
+    assert len(status["firmware_exits"]) == 1 and "firmware-2" in status["firmware_exits"][0]
+    summary = json.loads((run / "sim-summary.json").read_text())
+    assert summary["reason"] == "end of scenario" and summary["time_usec"] == 20_000_000
+    assert (run / "truth.npz").exists()  # the simulator ended cleanly and kept its record
 
 
 def test_a_simulator_stalled_past_the_firmwares_idle_exit_loses_no_vehicle(procs, tmp_path):

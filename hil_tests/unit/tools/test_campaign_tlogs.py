@@ -118,8 +118,13 @@ def test_a_bad_flag_is_one_line_and_makes_no_folder(tmp_path, capsys, value, sta
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_a_sitl_campaign_keeps_the_logs_of_the_run_that_is_not_ok_only(tmp_path):
-    # the 600 s flight meets its 4 s limit (a timeout row); the 0.5 s one is ok
-    spec = _spec(tmp_path, 'keep_tlogs = "failed"\nrun_timeout_s = 4.0')
+    # The 600 s flight meets the run limit (a timeout row); the 0.5 s one is ok. The limit has to
+    # hold the short flight's start-up: 4 s did until a CI run of 2026-12-24 14:10 UTC, on an hour
+    # when the whole suite ran 1.4x slower, timed the 0.5 s flight out too. `fly_scenario` of
+    # that flight took 4.9-5.7 s of wall in that hour (the simulator and three firmwares
+    # starting on two cores), the same for the code before that session's changes. The 600 s
+    # flight cannot end inside any limit short of a minute.
+    spec = _spec(tmp_path, 'keep_tlogs = "failed"\nrun_timeout_s = 15.0')
     out = tmp_path / "c"
     plan = campaign.load_plan(spec)
     res = campaign.run_campaign(plan, out, workers=1, progress=False)

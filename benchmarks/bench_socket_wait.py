@@ -17,11 +17,13 @@ import resource
 import select
 import socket
 import struct
+import sys
 import time
 
 STATE_BYTES = 338
 ANSWER_BYTES = 230
 RCVTIMEO_US = 1000  # the blocking read's timeout: wakes an idle firmware once a millisecond
+GIVE_UP_S = 5.0  # either side: no datagram for this long, the other side is gone
 
 
 def _answer(port: int, way: str, n: int, out_fd: int) -> None:
@@ -38,17 +40,21 @@ def _answer(port: int, way: str, n: int, out_fd: int) -> None:
         s.setblocking(True)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", 0, RCVTIMEO_US))
     r0 = resource.getrusage(resource.RUSAGE_SELF)
+    quiet_max = int(GIVE_UP_S * 1e6 / RCVTIMEO_US)
     for _ in range(n):
         if way == "epoll":
-            ep.poll(0.02)
+            if not ep.poll(GIVE_UP_S):
+                return  # the simulator side is gone
             s.recv_into(buf)
         else:
-            while True:
+            for _quiet in range(quiet_max):
                 try:
                     s.recv_into(buf)
                     break
                 except BlockingIOError:  # the timeout: a timer tick would run here
                     pass
+            else:
+                return  # the simulator side is gone
         s.send(answer)
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
@@ -69,20 +75,26 @@ def one_round(way: str, n: int) -> tuple[float, float]:
         finally:
             os._exit(0)
     os.close(w)
-    buf = bytearray(2048)
-    sim.settimeout(5.0)
-    _, peer = sim.recvfrom_into(buf)
-    sim.connect(peer)
-    state = bytes(STATE_BYTES)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        sim.send(state)
-        sim.recv_into(buf)
-    wall_s = time.perf_counter() - t0
-    os.waitpid(pid, 0)
-    cpu_s = float(os.read(r, 64).decode())
-    os.close(r)
-    sim.close()
+    try:
+        buf = bytearray(2048)
+        sim.settimeout(GIVE_UP_S)
+        _, peer = sim.recvfrom_into(buf)
+        sim.connect(peer)
+        state = bytes(STATE_BYTES)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            sim.send(state)
+            sim.recv_into(buf)
+        wall_s = time.perf_counter() - t0
+        _, status = os.waitpid(pid, 0)
+        pid = 0
+        cpu_s = float(os.read(r, 64).decode())
+    finally:
+        if pid:  # the exchange failed: the answering side is not left behind
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+        os.close(r)
+        sim.close()
     return cpu_s / n * 1e6, wall_s / n * 1e6
 
 
@@ -91,6 +103,9 @@ def main() -> None:
     ap.add_argument("--round-trips", type=int, default=20000)
     ap.add_argument("--rounds", type=int, default=2)
     a = ap.parse_args()
+    if a.round_trips < 1 or a.rounds < 1:
+        print("bench_socket_wait.py: --round-trips and --rounds must be ≥ 1", file=sys.stderr)
+        sys.exit(2)
     print(f"load {os.getloadavg()[0]:.2f}; {a.round_trips} round trips per figure")
     for k in range(1, a.rounds + 1):
         for way in ("epoll", "blocking read"):

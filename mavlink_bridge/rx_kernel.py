@@ -30,12 +30,10 @@ field's size, into a copy of the payload padded with the zeros MAVLink 2 trimmed
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from numba import njit
 
-from firmware_py.base.kernel_cache import guard_cache, own_kernels
+from firmware_py.base.kernel_cache import guard_module
 
 from .frames import HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
 from .tlog_scan import EXTRA, KNOWN, TLOG_STAMP_BYTES, _record, _x25
@@ -475,7 +473,5 @@ def warm_up_once() -> float:
     return warm_up()
 
 
-# Numba's cache knows only this file: these kernels also compile in what they import (kernels and
-# constants), so an edit of one of those files must recompile them (firmware_py/base/kernel_cache).
-guard_cache(__file__, own_kernels(globals()),
-            [Path(__file__).with_name(f) for f in ("frames.py", "tlog_scan.py", "rx_kernel.py")])
+# numba's cache watches this file only (firmware_py/base/kernel_cache.py)
+guard_module(globals(), "frames.py", "tlog_scan.py")  # the layout; _x25, _record, EXTRA

@@ -13,12 +13,10 @@ The CRC is MAVLink's X.25 (CRC-16/MCRF4XX) over the frame after its magic byte, 
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from numba import njit
 
-from firmware_py.base.kernel_cache import guard_cache, own_kernels
+from firmware_py.base.kernel_cache import guard_module
 
 from .frames import CRC_EXTRA, HDR_V1, HDR_V2, IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, SIG_LEN
 
@@ -129,7 +127,5 @@ def scan(data: bytes, msgid: int, sysid: int | None = None):
     return int(records), ts[:kept].view(np.uint64), off[:kept]
 
 
-# Numba's cache knows only this file: these kernels also compile in what they import (kernels and
-# constants), so an edit of one of those files must recompile them (firmware_py/base/kernel_cache).
-guard_cache(__file__, own_kernels(globals()),
-            [Path(__file__).with_name(f) for f in ("frames.py", "tlog_scan.py")])
+# numba's cache watches this file only (firmware_py/base/kernel_cache.py)
+guard_module(globals(), "frames.py")  # CRC_EXTRA and the header layout

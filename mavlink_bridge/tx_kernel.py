@@ -16,12 +16,11 @@ Unsigned links only (signing is hashlib's), and a time_usec within int64.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 from numba import njit
 
-from firmware_py.base.kernel_cache import guard_cache, own_kernels
+from firmware_py.base.kernel_cache import guard_module
 
 from .codec import MSG_HIL_STATE_QUATERNION, MSG_LOCAL_POSITION_NED_COV, STATE_LAYOUT_VERSION
 from .frames import CRC_EXTRA, HDR_V2, MAGIC_V2
@@ -186,8 +185,5 @@ def warm_up_once() -> None:
     state_frames(sc.values, 0, 1.0, 0, 1, 51, sc.pay, sc.out, sc.ends, sc.tlog, 0, True)
 
 
-# Numba's cache knows only this file: these kernels also compile in what they import (kernels and
-# constants), so an edit of one of those files must recompile them (firmware_py/base/kernel_cache).
-guard_cache(__file__, own_kernels(globals()),
-            [Path(__file__).with_name(f)
-             for f in ("codec.py", "frames.py", "tlog_scan.py", "tx_kernel.py")])
+# numba's cache watches this file only (firmware_py/base/kernel_cache.py)
+guard_module(globals(), "codec.py", "frames.py", "tlog_scan.py")  # ids, CRC_EXTRA, _x25

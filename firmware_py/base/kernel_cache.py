@@ -14,7 +14,7 @@ import hashlib
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["guard_cache", "own_kernels", "sources_fingerprint"]
+__all__ = ["guard_cache", "guard_module", "own_kernels", "sources_fingerprint"]
 
 
 def sources_fingerprint(sources: Iterable[Path | str]) -> str:
@@ -57,3 +57,12 @@ def own_kernels(namespace: dict) -> list:
     return [v for v in namespace.values()
             if hasattr(v, "_cache") and getattr(getattr(v, "py_func", None), "__module__",
                                                 None) == name]
+
+
+def guard_module(namespace: dict, *compiled_in: str) -> None:
+    """`guard_cache` for the module whose globals are `namespace` (call it at the module's end):
+    its own kernels, over its own file and the files beside it named in `compiled_in`, whose
+    kernels or constants its kernels compile in."""
+    here = Path(namespace["__file__"])
+    guard_cache(str(here), own_kernels(namespace),
+                [here, *(here.with_name(name) for name in compiled_in)])

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from firmware_py.base.errors import UserError
 
-__all__ = ["check_folder", "write_json_atomic"]
+__all__ = ["check_folder", "write_json_atomic", "write_text_atomic"]
 
 
 def check_folder(folder: Path | str, what: str) -> None:
@@ -25,14 +25,19 @@ def check_folder(folder: Path | str, what: str) -> None:
         raise UserError(f"{what}: the folder {folder} is not writable")
 
 
-def write_json_atomic(path: Path | str, doc: dict) -> None:
-    """`doc` as JSON at `path`, which a reader sees complete or not at all (written beside it,
-    then renamed); UserError (one line) when it cannot be written."""
+def write_text_atomic(path: Path | str, text: str) -> None:
+    """`text` (UTF-8) at `path`, which a reader, or a crash, sees complete or not at all (written
+    beside it, then renamed); UserError (one line) when it cannot be written. Its folder must
+    exist (`check_folder` makes it before the run)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(doc))
+        tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
     except OSError as exc:
         raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def write_json_atomic(path: Path | str, doc: dict) -> None:
+    """`doc` as one line of JSON at `path`, as `write_text_atomic` writes."""
+    write_text_atomic(path, json.dumps(doc))

@@ -12,13 +12,13 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-import os
 import re
 import time
 from pathlib import Path
 from typing import Any
 
 from firmware_py.base.errors import UserError
+from firmware_py.base.output_files import write_text_atomic
 
 DEFAULT_ROOT = Path("runs")
 STATUS_FILE = "status.json"
@@ -132,12 +132,7 @@ class RunFolder:
     def write_status(self, doc: dict) -> Path:
         """status.json, replaced atomically: a reader (or a crash) never sees half of it."""
         p = self.file(STATUS_FILE)
-        tmp = self.file(STATUS_FILE + ".tmp")
-        try:
-            tmp.write_text(json.dumps(_jsonable(doc), indent=2) + "\n", encoding="utf-8")
-            os.replace(tmp, p)
-        except OSError as exc:
-            raise UserError(f"cannot write {p}: {exc.strerror or exc}") from None
+        write_text_atomic(p, json.dumps(_jsonable(doc), indent=2) + "\n")
         return p
 
     def __str__(self) -> str:

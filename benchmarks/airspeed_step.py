@@ -12,7 +12,9 @@ airspeed at the step), its overshoot, the times to 5 % (the dead time), 63 % and
 step and the last time it is outside ±5 % of it, and the time constant of the first-order lag
 fitted to the response (least squares on 1 − exp(−t/τ) over the --seconds after the step).
 This identifies the airframe and its hold; it is not a figure of any formation controller.
-Asserts nothing.
+Also printed: the largest altitude change after the step (γ_c is held at the trim and nothing
+holds the altitude here: what the energy hold's pitch, `--set inner_loop.tecs_speed_1_s=K`,
+trades for speed). Asserts nothing.
 
 Three variants of the hold that the firmware does NOT have, applied here around its loop to test
 what would damp it (docs/controller.md, "What would damp the hold"); each is off at 0:
@@ -69,6 +71,8 @@ def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.
     ticks = ticks_settle + int(seconds * 1e6 / dt_us)
     dt_s = dt_us * 1e-6
     series = []
+    dz = []  # altitude after the step against the altitude at it (m): what pitch paid
+    z_at_step = math.nan
     v_at_step = math.nan
     ref_m_s = ref_f_m_s = v0.airspeed_m_s
     v_prev = None
@@ -79,6 +83,7 @@ def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.
         if k == ticks_settle:
             ref_m_s = v0.airspeed_m_s + step_m_s
             v_at_step = st.airspeed_m_s
+            z_at_step = float(backend.truth[0, 2])
         if ref_filter_s > 0.0:
             ref_f_m_s += (ref_m_s - ref_f_m_s) * (dt_s / (ref_filter_s + dt_s))
         else:
@@ -103,8 +108,9 @@ def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.
         if k >= ticks_settle:
             dv = backend.truth[0, 5] - v_at_step
             series.append(((k + 1 - ticks_settle) * dt_s, dv))
+            dz.append(float(backend.truth[0, 2]) - z_at_step)
             worst_lag_m_s = max(worst_lag_m_s, abs(dv - (ref_f_m_s - v0.airspeed_m_s)))
-    return series, worst_lag_m_s
+    return series, worst_lag_m_s, dz
 
 
 def fit_lag_s(series, step_m_s: float) -> float:
@@ -151,14 +157,15 @@ def main(argv=None) -> int:
     if scenario.scenario.backend != "jsbsim":
         raise SystemExit(f"airspeed_step: {args.scenario} flies the kinematic model, which holds "
                          "the airspeed without a loop; give a jsbsim scenario")
-    series, worst_lag_m_s = fly_step(scenario, args.step_m_s, args.seconds, args.ref_filter_s,
+    series, worst_lag_m_s, dz = fly_step(scenario, args.step_m_s, args.seconds, args.ref_filter_s,
                                      args.accel_gain, args.speed_ff)
     il = scenario.inner_loop
     variants = "".join(f", {flag} {v:g} (not in the firmware)" for flag, v in (
         ("--ref-filter-s", args.ref_filter_s), ("--accel-gain", args.accel_gain),
         ("--speed-ff", args.speed_ff)) if v > 0.0)
     print(f"{args.scenario}, {scenario.jsbsim.aircraft}, V0 {scenario.vehicles[0].airspeed_m_s:g} "
-          f"m/s, step +{args.step_m_s:g} m/s, speed kp {il.speed_kp:g} ki {il.speed_ki:g}"
+          f"m/s, step +{args.step_m_s:g} m/s, speed kp {il.speed_kp:g} ki {il.speed_ki:g}, "
+          f"energy hold {f'kv {il.tecs_speed_1_s:g} 1/s' if il.tecs_speed_1_s > 0 else 'off'}"
           + variants)
     every = max(1, len(series) // int(args.seconds))
     for t, dv in series[every - 1::every]:
@@ -173,6 +180,8 @@ def main(argv=None) -> int:
           f"fitted first-order lag τ = {fit_lag_s(series, args.step_m_s):.2f} s")
     print(f"largest |V − the reference the loop was given|: {worst_lag_m_s:.3f} m/s "
           f"({worst_lag_m_s / args.step_m_s:.0%} of the step)")
+    print(f"altitude after the step (γ_c held at the trim, no altitude loop): largest "
+          f"|Δz| {max(map(abs, dz)):.2f} m, Δz at the end {dz[-1]:+.2f} m")
     return 0
 
 

@@ -83,6 +83,7 @@ class InnerCase:
         class St:
             roll_rad = 0.1; pitch_rad = 0.05; gamma_rad = 0.02; rollspeed_rad_s = 0.01
             pitchspeed_rad_s = 0.0; yawspeed_rad_s = 0.02; airspeed_m_s = 30.0
+            vx_m_s = 30.0; vy_m_s = 0.0; vz_m_s = 0.6; yaw_rad = 0.0  # the energy hold's V̇
 
         self.st = St()
 

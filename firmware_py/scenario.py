@@ -258,6 +258,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                    "1/s"),
         "command_filter_s": _real(0.1, 0.0, 10.0, "low-pass time constant of the roll and "
                                   "flight-path commands", "s"),
+        "tecs_speed_1_s": _real(0.0, 0.0, 5.0, "energy hold (TECS split): speed error to "
+                                "acceleration demand, V̇_c = k eV; 0: the airspeed PI alone",
+                                "1/s"),
     },
     "sitl": {
         "base_port": Field("int", 4560, lo=0, hi=65535),

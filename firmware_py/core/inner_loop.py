@@ -13,6 +13,19 @@ held airspeed V. A 6-DoF aircraft needs four surfaces for that:
     rudder   = −k_r r_hp + k_ar · aileron                   yaw damper (washed-out yaw rate r_hp)
                                                             plus aileron-rudder interconnect
 
+The energy hold (`tecs_speed_1_s` = k_V > 0; 0, every scenario's default, is the PI above): the
+split of TECS (total energy control), in flight-path units. With V̇_c = k_V eV and V̇ the inertial
+acceleration along the flight path (the ground velocity differenced, low-passed at 0.1 s):
+
+    elevator: eγ above replaced by the balance   eγ − (V̇_c − V̇)/g
+    throttle: eV above replaced by the total     eV + (g eγ − V̇)/k_V   (= (g/k_V)(eγ + (V̇_c − V̇)/g))
+
+so a speed error is first flown off by pitch, which has no engine lag, while the throttle holds the
+total energy; with eγ = 0 and V̇ = 0 the throttle's law is the PI's, so its gains keep their
+meaning. On the J3Cub the PI overshoots a speed step by 60 %, this by 2–4 % at k_V 1–2; flown
+through the stack it trades the along-track error for altitude error, which is why it is off
+(docs/controller.md, "The energy hold, flown").
+
 Sign conventions (normalised outputs, what `ActuatorCommand` carries): aileron +1 rolls right,
 elevator +1 pitches the nose up, rudder +1 yaws the nose right, throttle in [0, 1]. The simulator
 maps these to its aircraft (JSBSim's `fcs/elevator-cmd-norm` is + nose down, so it negates).
@@ -96,26 +109,52 @@ def throttle_pwm_us(x: float) -> int:
 (IL_ROLL_KP, IL_ROLL_KI, IL_ROLL_KD, IL_PITCH_KP, IL_PITCH_KI, IL_PITCH_KD, IL_TURN_PITCH_FF,
  IL_THROTTLE_GAMMA_FF, IL_SPEED_KP, IL_SPEED_KI, IL_YAW_DAMPER_K, IL_YAW_WASHOUT_S,
  IL_AILERON_RUDDER, IL_INTEGRATOR_LIMIT, IL_THROTTLE_TRIM, IL_ELEVATOR_TRIM,
- IL_ALTITUDE_HOLD_1_S, IL_COMMAND_FILTER_S, IL_AIRSPEED_REF, IL_GAMMA_MAX,
- IL_GAMMA_TRIM) = range(21)
-IL_NP = 21
-S_ROLL_INT, S_PITCH_INT, S_SPEED_INT, S_YAW_LP, S_PHI_F, S_PHI_F_SET, S_GAMMA_F = range(7)
-IL_NS = 7
+ IL_ALTITUDE_HOLD_1_S, IL_COMMAND_FILTER_S, IL_TECS_SPEED_1_S, IL_AIRSPEED_REF, IL_GAMMA_MAX,
+ IL_GAMMA_TRIM) = range(22)
+IL_NP = 22
+(S_ROLL_INT, S_PITCH_INT, S_SPEED_INT, S_YAW_LP, S_PHI_F, S_PHI_F_SET, S_GAMMA_F, S_VX, S_VY,
+ S_VZ, S_V_SET, S_ACCEL_F) = range(12)
+IL_NS = 12
+G_M_S2 = 9.80665  # standard gravity: the energy rates' V̇/g
+ACCEL_FILTER_S = 0.1  # low-pass of the differenced ground velocity (the energy hold's V̇)
 (O_AIL, O_ELEV, O_THR, O_RUD, O_E_PHI, O_E_GAMMA, O_E_V, O_PWM0, O_PWM1, O_PWM2,
  O_PWM3) = range(11)
 IL_NO = 11
 
 
 @njit(cache=True)
-def inner_step(P, S, O, dt_us, phi_c_rad, gamma_c_rad, phi, gamma, p, q, r, v, integrate):
+def _track_accel(S, dt_s, gamma, yaw, vx, vy, vz) -> None:
+    """V̇ into S[S_ACCEL_F]: the inertial acceleration along the flight path, the ground velocity
+    differenced tick to tick and low-passed (as an autopilot takes it from its accelerometers: a
+    gust moves the airspeed, not this). Run in both holds, so that the energy hold starts warm."""
+    if S[S_V_SET] != 0.0 and dt_s > 0.0:
+        cg = math.cos(gamma)
+        a = ((vx - S[S_VX]) * cg * math.cos(yaw) + (vy - S[S_VY]) * cg * math.sin(yaw)
+             + (vz - S[S_VZ]) * math.sin(gamma)) / dt_s
+        S[S_ACCEL_F] += (a - S[S_ACCEL_F]) * (dt_s / (ACCEL_FILTER_S + dt_s))
+    S[S_VX] = vx
+    S[S_VY] = vy
+    S[S_VZ] = vz
+    S[S_V_SET] = 1.0
+
+
+@njit(cache=True)
+def inner_step(P, S, O, dt_us, phi_c_rad, gamma_c_rad, phi, gamma, p, q, r, v, vx, vy, vz, yaw,
+               integrate):
     """One step of the four holds (module docstring) into O; 1 (nothing changed) when an input
-    is not finite, else 0."""
+    is not finite, else 0. vx, vy, vz: the ground velocity (m/s, z up), yaw (rad): the energy
+    hold's V̇."""
     if not (math.isfinite(phi_c_rad) and math.isfinite(gamma_c_rad) and math.isfinite(phi)
             and math.isfinite(gamma) and math.isfinite(p) and math.isfinite(q)
-            and math.isfinite(r) and math.isfinite(v)):
+            and math.isfinite(r) and math.isfinite(v) and math.isfinite(vx)
+            and math.isfinite(vy) and math.isfinite(vz) and math.isfinite(yaw)):
         return 1
     dt_s = dt_us * 1e-6
     lim = P[IL_INTEGRATOR_LIMIT]
+
+    _track_accel(S, dt_s, gamma, yaw, vx, vy, vz)
+    kv = P[IL_TECS_SPEED_1_S]
+    e_v = P[IL_AIRSPEED_REF] - v
 
     # Command prefilter.
     if S[S_PHI_F_SET] == 0.0:
@@ -141,22 +180,27 @@ def inner_step(P, S, O, dt_us, phi_c_rad, gamma_c_rad, phi, gamma, p, q, r, v, i
         S[S_ROLL_INT] = _clamp(S[S_ROLL_INT] + P[IL_ROLL_KI] * e_phi * dt_s, -lim, lim)
 
     # Flight-path hold; the 1/cosφ − 1 term is the extra lift a banked turn needs.
+    # The energy hold (kv > 0, TECS's split): the elevator holds the balance of flight path and
+    # speed, eγ − (V̇_c − V̇)/g with V̇_c = kv eV, so that a speed error is first flown off by
+    # pitch, which has no engine lag; the throttle (below) holds the total energy rate.
     e_gamma = gamma_c_rad - gamma
+    e_pitch = e_gamma - (kv * e_v - S[S_ACCEL_F]) / G_M_S2 if kv > 0.0 else e_gamma
     c = math.cos(phi)
     turn = (1.0 / c - 1.0) if c > 0.2 else 4.0
-    e_raw = (P[IL_ELEVATOR_TRIM] + P[IL_PITCH_KP] * e_gamma + S[S_PITCH_INT]
+    e_raw = (P[IL_ELEVATOR_TRIM] + P[IL_PITCH_KP] * e_pitch + S[S_PITCH_INT]
              - P[IL_PITCH_KD] * q + P[IL_TURN_PITCH_FF] * turn)
     elev = _clamp(e_raw, -1.0, 1.0)
-    if integrate and not ((e_raw >= 1.0 and e_gamma > 0.0) or (e_raw <= -1.0 and e_gamma < 0.0)):
-        S[S_PITCH_INT] = _clamp(S[S_PITCH_INT] + P[IL_PITCH_KI] * e_gamma * dt_s, -lim, lim)
+    if integrate and not ((e_raw >= 1.0 and e_pitch > 0.0) or (e_raw <= -1.0 and e_pitch < 0.0)):
+        S[S_PITCH_INT] = _clamp(S[S_PITCH_INT] + P[IL_PITCH_KI] * e_pitch * dt_s, -lim, lim)
 
-    # Airspeed hold.
-    e_v = P[IL_AIRSPEED_REF] - v
+    # Airspeed hold; with the energy hold, on the total energy rate error (eγ + (V̇_c − V̇)/g)
+    # in m/s of speed, eV + (g eγ − V̇)/kv: the PI gains keep their meaning for a speed error.
+    e_t = e_v + (G_M_S2 * e_gamma - S[S_ACCEL_F]) / kv if kv > 0.0 else e_v
     t_raw = (P[IL_THROTTLE_TRIM] + P[IL_THROTTLE_GAMMA_FF] * (gamma_c_rad - P[IL_GAMMA_TRIM])
-             + P[IL_SPEED_KP] * e_v + S[S_SPEED_INT])
+             + P[IL_SPEED_KP] * e_t + S[S_SPEED_INT])
     thr = _clamp(t_raw, 0.0, 1.0)
-    if integrate and not ((t_raw >= 1.0 and e_v > 0.0) or (t_raw <= 0.0 and e_v < 0.0)):
-        S[S_SPEED_INT] = _clamp(S[S_SPEED_INT] + P[IL_SPEED_KI] * e_v * dt_s, -lim, lim)
+    if integrate and not ((t_raw >= 1.0 and e_t > 0.0) or (t_raw <= 0.0 and e_t < 0.0)):
+        S[S_SPEED_INT] = _clamp(S[S_SPEED_INT] + P[IL_SPEED_KI] * e_t * dt_s, -lim, lim)
 
     # Yaw damper: wash out the steady turn rate (a coordinated turn has r ≠ 0) and damp the
     # rest; the aileron-rudder interconnect counters adverse yaw.
@@ -214,7 +258,7 @@ class InnerLoop:
                    "turn_pitch_ff", "throttle_gamma_ff", "speed_kp", "speed_ki", "yaw_damper_k",
                    "yaw_washout_s",
                    "aileron_rudder", "integrator_limit", "throttle_trim", "elevator_trim",
-                   "altitude_hold_1_s", "command_filter_s")
+                   "altitude_hold_1_s", "command_filter_s", "tecs_speed_1_s")
 
     def __init__(self, inner_loop_section: Any, airspeed_ref_m_s: float,
                  passthrough: bool = False, gamma_max_rad: float = 0.5236,
@@ -245,6 +289,7 @@ class InnerLoop:
         self.yaw_lp_rad_s = 0.0  # low-passed yaw rate (the washout's memory)
         self.phi_f_rad = None  # prefiltered commands (None: start at the first command)
         self.gamma_f_rad = 0.0
+        self.S[S_VX:S_ACCEL_F + 1] = 0.0  # V̇'s last velocity and filter: set on the next step
 
     def set_gain(self, name: str, value: float) -> None:
         """Change one gain by its schema name (tests and tools; the firmware uses apply_params)."""
@@ -273,6 +318,7 @@ class InnerLoop:
         self.elevator_trim = float(p.IL_ELEV_TRIM)
         self.altitude_hold_1_s = float(p.IL_ALT_K)
         self.command_filter_s = float(p.IL_CMD_TAU)
+        self.tecs_speed_1_s = float(p.IL_TECS_KV)
         self.gamma_max_rad = float(p.LIM_GAMMA_MAX)
 
     def hold_altitude_gamma(self, z_hold_m: float, z_m: float) -> float:
@@ -286,7 +332,8 @@ class InnerLoop:
     def update(self, dt_us: int, phi_c_rad: float, gamma_c_rad: float, state: Any,
                out: InnerLoopOutput, integrate: bool = True) -> int:
         """One step. `state` has roll_rad, pitch_rad, gamma_rad, rollspeed_rad_s,
-        pitchspeed_rad_s, yawspeed_rad_s, airspeed_m_s (a `VehicleState`). Returns 0, or 1 when an
+        pitchspeed_rad_s, yawspeed_rad_s, airspeed_m_s, vx_m_s, vy_m_s, vz_m_s, yaw_rad (a
+        `VehicleState`). Returns 0, or 1 when an
         input was not finite (outputs then keep their last values; counted in `rejected_inputs`).
         `integrate=False` freezes the integrators (failsafe on a stale state)."""
         out.phi_c_rad = phi_c_rad
@@ -295,7 +342,8 @@ class InnerLoop:
             return 0
         rc = inner_step(self.P, self.S, self.O, dt_us, phi_c_rad, gamma_c_rad, state.roll_rad,
                         state.gamma_rad, state.rollspeed_rad_s, state.pitchspeed_rad_s,
-                        state.yawspeed_rad_s, state.airspeed_m_s, integrate)
+                        state.yawspeed_rad_s, state.airspeed_m_s, state.vx_m_s, state.vy_m_s,
+                        state.vz_m_s, state.yaw_rad, integrate)
         if rc:
             self.rejected_inputs += 1
             return 1
@@ -328,6 +376,7 @@ InnerLoop.yaw_lp_rad_s = _PSlot(S_YAW_LP, "S")
 InnerLoop.phi_f_rad = _PhiFSlot()
 InnerLoop.gamma_f_rad = _PSlot(S_GAMMA_F, "S")
 assert InnerLoop.GAIN_FIELDS[IL_COMMAND_FILTER_S] == "command_filter_s"
-assert InnerLoop.GAIN_FIELDS[IL_ROLL_KP] == "roll_kp" and len(InnerLoop.GAIN_FIELDS) == 18
+assert InnerLoop.GAIN_FIELDS[IL_TECS_SPEED_1_S] == "tecs_speed_1_s"
+assert InnerLoop.GAIN_FIELDS[IL_ROLL_KP] == "roll_kp" and len(InnerLoop.GAIN_FIELDS) == 19
 
-guard_cache(__file__, _clamp, surface_pwm_us, throttle_pwm_us, inner_step)
+guard_cache(__file__, _clamp, surface_pwm_us, throttle_pwm_us, _track_accel, inner_step)

@@ -71,6 +71,7 @@ _SERVED: tuple[tuple[str, str, bool], ...] = (
     ("IL_THR_GFF", "inner_loop.throttle_gamma_ff", False),
     ("IL_SPD_KP", "inner_loop.speed_kp", False),
     ("IL_SPD_KI", "inner_loop.speed_ki", False),
+    ("IL_TECS_KV", "inner_loop.tecs_speed_1_s", False),
     ("IL_YAW_K", "inner_loop.yaw_damper_k", False),
     ("IL_INT_LIM", "inner_loop.integrator_limit", False),
     ("IL_THR_TRIM", "inner_loop.throttle_trim", False),

@@ -58,6 +58,7 @@ def warm_up() -> float:
         roll_rad = pitch_rad = gamma_rad = 0.0
         rollspeed_rad_s = pitchspeed_rad_s = yawspeed_rad_s = 0.0
         airspeed_m_s = 30.0
+        vx_m_s, vy_m_s, vz_m_s, yaw_rad = 30.0, 0.0, 0.0, 0.0
 
     il.update(2000, 0.1, 0.0, _St(), iout)
     il.hold_altitude_gamma(1000.0, 990.0)

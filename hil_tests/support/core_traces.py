@@ -340,7 +340,12 @@ def inner_inputs(n: int, seed: int = 3) -> dict:
 
 class _State:
     __slots__ = ("roll_rad", "pitch_rad", "gamma_rad", "rollspeed_rad_s", "pitchspeed_rad_s",
-                 "yawspeed_rad_s", "airspeed_m_s")
+                 "yawspeed_rad_s", "airspeed_m_s", "vx_m_s", "vy_m_s", "vz_m_s", "yaw_rad")
+
+    def __init__(self) -> None:
+        # The recorded traces carry no ground velocity (the energy hold, added after them, is
+        # off in their scenario): a constant one, which no output of the PI hold reads.
+        self.vx_m_s, self.vy_m_s, self.vz_m_s, self.yaw_rad = 30.0, 0.0, 0.0, 0.0
 
 
 def run_inner(il, inp: dict, rows: np.ndarray) -> None:
@@ -349,7 +354,7 @@ def run_inner(il, inp: dict, rows: np.ndarray) -> None:
 
     out = InnerLoopOutput()
     s = _State()
-    names = _State.__slots__
+    names = _State.__slots__[:7]  # the recorded state's columns
     n = inp["in_dt_us"].shape[0]
     for k in range(n):
         for j, name in enumerate(names):

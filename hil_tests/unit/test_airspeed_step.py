@@ -39,9 +39,23 @@ def test_bad_input_is_one_line(args, words):
                 and not ln.startswith(" ")]) == 1, r.stderr
 
 
-def _fly(**variant):
+def _fly(overrides=None, **variant):
+    scenario = load_scenario("jsbsim-b", {"disturbance.model": "none", **(overrides or {})})
+    series, lag, _dz = airspeed_step.fly_step(scenario, 0.5, 1.0, **variant)
+    return series, lag
+
+
+def test_the_energy_hold_trades_height_for_speed_at_once():
+    # the firmware's own energy hold (inner_loop.tecs_speed_1_s), not a bench variant: one second
+    # after the step it has gained more speed than the PI, by pitching down (lower than the PI,
+    # which only adds throttle and, with the extra speed, climbs)
     scenario = load_scenario("jsbsim-b", {"disturbance.model": "none"})
-    return airspeed_step.fly_step(scenario, 0.5, 1.0, **variant)
+    plain, _, dz_plain = airspeed_step.fly_step(scenario, 0.5, 1.0)
+    scenario = load_scenario("jsbsim-b", {"disturbance.model": "none",
+                                          "inner_loop.tecs_speed_1_s": 1.5})
+    energy, _, dz_energy = airspeed_step.fly_step(scenario, 0.5, 1.0)
+    assert energy[-1][1] > plain[-1][1] + 0.05
+    assert dz_energy[-1] < dz_plain[-1]
 
 
 def test_the_variants_change_the_flight_they_are_given():

@@ -237,9 +237,9 @@ res["literal"] = body(100, "proposed", 200, mode="literal")
 # the inner loop's step (3 array arguments at its call boundary)
 from firmware_py.core.inner_loop import InnerLoop, inner_step
 il = InnerLoop(paper_b(100).inner_loop, 30.0)
-st = (0.1, 0.02, 0.01, 0.0, 0.02, 30.0)
+st = (0.1, 0.02, 0.01, 0.0, 0.02, 30.0, 30.0, 0.0, 0.0, 0.0)
 @njit
-def boundary3(P, S, O, dt, a, b, c, d, e, f, g, h, i):
+def boundary3(P, S, O, dt, a, b, c, d, e, f, g, h, i, j, k, l, m):
     return 0
 res["inner_loop"] = (count(lambda: inner_step(il.P, il.S, il.O, 2000, 0.2, 0.03, *st, True), 2000)
                      - count(lambda: boundary3(il.P, il.S, il.O, 2000, 0.2, 0.03, *st, True),

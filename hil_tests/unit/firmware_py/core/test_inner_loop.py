@@ -137,3 +137,71 @@ def test_update_allocates_nothing_over_thousands_of_ticks():
                 if "inner_loop" in str(s.traceback))
     # a per-update leak would be >= 5000 x 32 B; what may differ is which few floats are live
     assert grown <= 10 * 32
+
+
+def _moving(vx=30.0, vz=0.0, gamma=0.0, v=30.0):
+    """A state flying along x (yaw 0) with ground velocity (vx, 0, vz)."""
+    st = _st(gamma=gamma, v=v)
+    st.vx_m_s, st.vy_m_s, st.vz_m_s, st.yaw_rad = vx, 0.0, vz, 0.0
+    return st
+
+
+def test_energy_hold_off_is_the_airspeed_pi_to_the_bit():
+    # tecs_speed_1_s = 0 (every scenario's default): the accelerometer estimate is kept, but
+    # no output depends on it, whatever the velocities do
+    a, b = _loop(), _loop()
+    oa, ob = InnerLoopOutput(), InnerLoopOutput()
+    for k in range(300):
+        a.update(2000, 0.1, 0.02, _moving(vx=30.0 + 0.01 * k, v=29.0), oa)
+        b.update(2000, 0.1, 0.02, _moving(vx=30.0, v=29.0), ob)
+        assert (oa.aileron, oa.elevator, oa.throttle, oa.rudder, oa.pwm_us) == \
+            (ob.aileron, ob.elevator, ob.throttle, ob.rudder, ob.pwm_us)
+    assert (a.pitch_int, a.speed_int) == (b.pitch_int, b.speed_int)
+
+
+def test_energy_hold_flies_a_speed_error_off_by_pitch_first():
+    # too slow on the commanded flight path: the PI only adds throttle; the energy hold also
+    # lowers the nose (the balance eγ − kv eV / g), which has no engine lag
+    pi, eh = _loop(command_filter_s=0.0), _loop(command_filter_s=0.0, tecs_speed_1_s=1.5)
+    opi, oeh = InnerLoopOutput(), InnerLoopOutput()
+    pi.update(2000, 0.0, 0.0, _moving(v=29.9), opi)
+    eh.update(2000, 0.0, 0.0, _moving(v=29.9), oeh)
+    assert oeh.throttle == opi.throttle > pi.throttle_trim  # no V̇ yet: the same throttle
+    assert opi.elevator == 0.0
+    assert oeh.elevator == pytest.approx(-eh.pitch_kp * 1.5 * 0.1 / 9.80665)
+    assert oeh.e_gamma_rad == opi.e_gamma_rad == 0.0  # the reported error stays γ_c − γ
+
+
+def test_energy_hold_throttle_is_on_the_total_energy_rate():
+    # below the commanded flight path at the right speed: the climb the PI feeds forward only
+    # through ff_γ is, for the energy hold, an energy-rate error too: g eγ / kv of speed
+    pi, eh = _loop(command_filter_s=0.0), _loop(command_filter_s=0.0, tecs_speed_1_s=1.5)
+    opi, oeh = InnerLoopOutput(), InnerLoopOutput()
+    pi.update(2000, 0.0, 0.02, _moving(), opi)
+    eh.update(2000, 0.0, 0.02, _moving(), oeh)
+    assert oeh.throttle == pytest.approx(opi.throttle + eh.speed_kp * 9.80665 * 0.02 / 1.5)
+    # ... and an acceleration already under way takes its share off: V̇ from the ground velocity
+    # along the flight path (1 m/s² for 0.5 s, low-passed at 0.1 s), not from the airspeed
+    eh2, o2 = _loop(command_filter_s=0.0, tecs_speed_1_s=1.5, speed_ki=0.0), InnerLoopOutput()
+    eh3, o3 = _loop(command_filter_s=0.0, tecs_speed_1_s=1.5, speed_ki=0.0), InnerLoopOutput()
+    for k in range(251):
+        eh2.update(2000, 0.0, 0.0, _moving(vx=30.0 + 0.002 * k), o2)
+        eh3.update(2000, 0.0, 0.0, _moving(vx=30.0), o3)
+    assert eh3.throttle_trim == pytest.approx(o3.throttle)
+    assert o3.throttle - o2.throttle == pytest.approx(eh2.speed_kp * 1.0 / 1.5, rel=0.01)
+
+
+def test_energy_hold_velocity_guard_and_reset():
+    il, out = _loop(tecs_speed_1_s=1.5), InnerLoopOutput()
+    il.update(2000, 0.0, 0.0, _moving(), out)
+    st = _moving()
+    st.vz_m_s = math.nan
+    assert il.update(2000, 0.0, 0.0, st, out) == 1 and il.rejected_inputs == 1
+    for k in range(100):
+        il.update(2000, 0.0, 0.0, _moving(vx=30.0 + 0.01 * k), out)
+    il.reset()  # a reset forgets the last velocity: no acceleration from before it
+    il.update(2000, 0.0, 0.0, _moving(vx=10.0), out)
+    ref = _loop(tecs_speed_1_s=1.5)
+    oref = InnerLoopOutput()
+    ref.update(2000, 0.0, 0.0, _moving(vx=10.0), oref)
+    assert (out.elevator, out.throttle) == (oref.elevator, oref.throttle)

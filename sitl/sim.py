@@ -7,7 +7,10 @@
                then sends the state of t = 0.
     lockstep   state k goes to every vehicle; the backend steps only when every vehicle answered
                tick k with an ActuatorCommand whose `time_usec` is the state's (PX4's lockstep:
-               the firmware's clock is the simulator's `time_usec`); as fast as the machine allows.
+               the firmware's clock is the simulator's `time_usec`); as fast as the machine allows,
+               or at most `speed_factor` × real time when one is given (`--speed-factor`, PX4's
+               PX4_SIM_SPEED_FACTOR): the next states wait until the wall clock since the first
+               state reaches the flight's time over the factor.
     realtime   tick k starts at the absolute deadline t0 + k·tick on `time.monotonic_ns()`; the
                newest command of each vehicle is used; a tick that starts more than
                `late_threshold_us` (100 µs) after its deadline is counted late.
@@ -279,15 +282,28 @@ class SimResult:
         return (self.time_usec / 1e6) / self.wall_s if self.wall_s > 0 else 0.0
 
 
+def check_speed_factor(speed_factor: float, pacing: str) -> None:
+    """The lockstep speed cap's one-line refusals (run_sim, Simulator)."""
+    if not (isinstance(speed_factor, (int, float)) and math.isfinite(speed_factor)
+            and speed_factor >= 0.0):
+        raise UserError(f"--speed-factor {speed_factor}: expected a number > 0 "
+                        "(0: as fast as the machine allows)")
+    if speed_factor > 0.0 and pacing != "lockstep":
+        raise UserError(f"--speed-factor {speed_factor:g}: lockstep only (--realtime flies at 1x "
+                        "real time)")
+
+
 class Simulator:
     """Runs a backend against one link per vehicle. Build with `open_links`, then `run()`."""
 
     def __init__(self, scenario, backend: Backend, links: Sequence, *, pacing: str = "lockstep",
                  gcs_links: Sequence = (), end_usec: int | None = None,
                  truth: TruthRecorder | None = None, late_threshold_us: int = 100,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 speed_factor: float = 0.0) -> None:
         if pacing not in ("lockstep", "realtime"):
             raise UserError(f"unknown pacing {pacing!r}: expected lockstep or realtime")
+        check_speed_factor(speed_factor, pacing)
         if len(links) != backend.n:
             raise UserError(f"{len(links)} links for {backend.n} vehicles")
         self.scenario = scenario
@@ -303,6 +319,9 @@ class Simulator:
                             else scenario.n_ticks * scenario.scenario.tick_us)
         self.truth = truth
         self.clock_ns = clock_ns
+        # Lockstep at most this many times real time (0: as fast as the machine allows).
+        self.speed_factor = float(speed_factor)
+        self._pace_origin = None  # (wall ns, time_usec) of the first state sent, for the cap
         self.timeout_ms = int(scenario.sitl.vehicle_timeout_ms)
         # Lockstep: the state of a tick is re-sent to a vehicle that has not answered it after
         # `sitl.retransmit_ms` of wall time (a lost datagram costs this, not the vehicle timeout).
@@ -665,6 +684,8 @@ class Simulator:
         else:
             backend.step(self.tick_us, self.commands)
         if not last:
+            if self.speed_factor > 0.0:
+                self._cap_speed(backend.time_usec)
             send_state = self._send_state
             for i in range(self.n):
                 send_state(i)
@@ -678,6 +699,20 @@ class Simulator:
         if self.stop_signal is not None:
             return self._stop_status()
         return None
+
+    def _cap_speed(self, time_usec: int) -> None:
+        """`speed_factor`: hold the next states until the wall clock since the first state has
+        reached (time_usec − its time) / speed_factor. A tick that is already late is not
+        waited for, and the lateness is not made up by flying faster afterwards than the cap."""
+        now = self.clock_ns()
+        if self._pace_origin is None:
+            self._pace_origin = (now, time_usec - self.tick_us)
+        wall0_ns, t0_usec = self._pace_origin
+        wait_ns = wall0_ns + (time_usec - t0_usec) * 1000.0 / self.speed_factor - now
+        if wait_ns > 0:
+            time.sleep(wait_ns / 1e9)
+        else:  # late (a slow tick, a stall, SIGSTOP): the cap counts from here
+            self._pace_origin = (now, time_usec)
 
     def _overdue(self) -> tuple | None:
         """Some vehicle is past the vehicle timeout. Drain the sockets before blaming anyone:
@@ -852,12 +887,14 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
             gcs_urls: Sequence[str] = (), truth_path: Path | None = None, truth_every: int = 1,
             tlog_dir: Path | None = None, duration_s: float | None = None,
             connect_timeout_s: float = 0.0, summary_path: Path | None = None,
-            started_path: Path | None = None) -> SimResult:
+            started_path: Path | None = None, speed_factor: float = 0.0) -> SimResult:
     """The whole process: backend, links, heartbeats, loop, files. Returns the result.
 
+    `speed_factor`: lockstep at most that many times real time (0: as fast as it can).
     `started_path`: written (`{"flying": true}`) once every vehicle's HEARTBEAT has been heard,
     before the first state goes out: from then on a firmware that dies is one vehicle that stops
     answering (the simulator flies it on `sitl.on_timeout`), not a flight that never began."""
+    check_speed_factor(speed_factor, pacing)  # before anything is opened
     for path, what in ((ports_file, "--ports-file"), (started_path, "--started-file"),
                        (summary_path, "--summary"), (truth_path, "--truth")):
         if path is not None:
@@ -877,7 +914,7 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
              if truth_path is not None else None)
     links, gcs = open_links(scenario, base_port=base, tlog_dir=tlog_dir, gcs_urls=gcs_urls)
     sim = Simulator(scenario, backend, links, pacing=pacing, gcs_links=gcs, end_usec=end_usec,
-                    truth=truth)
+                    truth=truth, speed_factor=speed_factor)
 
     def on_signal(signum, frame):
         sim.stop_signal = signum

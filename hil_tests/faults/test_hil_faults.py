@@ -347,6 +347,13 @@ REJOIN_FLY_S = 45.0  # past the rejoin bound of faults/test_hil_rejoin_slot.py (
 # swung 13-23 m for 15 s (2026-12-17, at load 4, backstepping alike)
 PLACEMENT_TOL_M = 0.5  # |e| of its first tick back vs the true distance to the nearest path point
 REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max |e| over the same 2 s
+# The outage is the flight between the kill and the simulator's SIGSTOP, which the test times by
+# polling the NBR log: uncapped (~6x real time) it was 1.7–2.1 s of flight on an idle machine and
+# 5.5–6.7 s when the machine was loaded (a CI run of 2026-12-24 failed so: from 35–40 m off its
+# path the restarted vehicle orbits its target, docs/controller.md "Rejoin"). Capped at 2x real
+# time the polling lag costs half the flight it did at 4x, and the outage is checked below.
+REJOIN_SPEED_FACTOR = "2"
+REJOIN_OUTAGE_MAX_S = 4.0  # of flight, kill to return: the short outage this test is about
 
 
 def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: float) -> float:
@@ -369,7 +376,8 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     sc = load_scenario(REJOIN_SCENARIO, {"scenario.duration_s": 90.0,
                                          "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     ticks_per_s = 1_000_000 // sc.scenario.tick_us
-    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True,
+                          sim_args=("--speed-factor", REJOIN_SPEED_FACTOR)).start()
     victim = flight.sysids[-1]
     others = flight.sysids[:-1]
     sim_stopped = False
@@ -436,6 +444,10 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     rec = load_record(flight.folder)
     i = rec.sysids.index(victim)
     t_back_us = int(end.t_us[victim][len(mid.t_us[victim])])
+    outage_s = (t_back_us - t_kill_us) / 1e6
+    assert outage_s <= REJOIN_OUTAGE_MAX_S, (
+        f"the outage was {outage_s:.1f} s of flight, longer than the {REJOIN_OUTAGE_MAX_S:g} s "
+        "this test is for (the machine's load lengthened the kill-to-stop polling)")
     k = int(np.searchsorted(rec.time_usec, t_back_us))
     assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
     f = rec.fields

@@ -290,6 +290,39 @@ def test_realtime_flight_holds_wall_time_and_counts_late_ticks(procs, tmp_path):
     assert all(v["answers"] > 400 for v in s["counters"]["vehicles"].values())
 
 
+def test_lockstep_speed_factor_caps_the_pace_and_changes_nothing_else(procs, tmp_path):
+    # `--speed-factor 4`: 1 s of flight takes at least 0.25 s of wall (a loaded machine can only
+    # make it slower, so the bound cannot fail for load), and it is the same flight as uncapped
+    flights = {}
+    for factor in ("0", "4"):
+        folder = tmp_path / f"f{factor}"
+        folder.mkdir()
+        truth = folder / "truth.npz"
+        sim, ports, summary = _sim(procs, folder, "--backend", "kinematic", "--duration-s", "1",
+                                   "--truth", str(truth), "--speed-factor", factor,
+                                   scenario="paper-b")
+        _responder(procs, ports)
+        assert _finish(sim) == 0, sim.describe()
+        flights[factor] = (json.loads(summary.read_text()), np.load(truth))
+    capped, _ = flights["4"]
+    assert capped["ticks"] == 500
+    assert capped["wall_s"] >= 0.25 and capped["real_time_factor"] <= 4.0 * 1.01, capped
+    for name in ("time_usec", "state"):
+        assert np.array_equal(flights["0"][1][name], flights["4"][1][name]), name
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--speed-factor", "-1"], "--speed-factor -1.0: expected a number > 0"),
+    (["--speed-factor", "inf"], "--speed-factor inf: expected a number > 0"),
+    (["--speed-factor", "2", "--realtime"], "--speed-factor 2: lockstep only"),
+])
+def test_a_bad_speed_factor_is_one_line(args, words):
+    r = run_formation(["sim", "--scenario", "paper-b", "--backend", "kinematic", "--base-port",
+                       "0", *args], timeout_s=60)
+    assert r.returncode == 2
+    assert words in _one_line_error(r.stderr)
+
+
 def test_sigterm_while_waiting_for_heartbeats_is_a_clean_exit(procs, tmp_path):
     sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", scenario="paper-b")
     wait_for(ports.exists, 30, what="ports file")

@@ -2,7 +2,7 @@
 
     formation fly [SCENARIO] [--realtime] [--controller proposed|backstepping|dob] [--gcs URL]
                   [--duration S] [--set SECTION.FIELD=VALUE …] [--out DIR] [--timeout S]
-                  [--no-progress]
+                  [--no-progress] [--speed-factor F] [--firmware-processes K]
 
 With no argument it flies `jsbsim-b`: the paper's coordinated-turn formation (Scenario B) on three
 JSBSim aircraft, in lockstep. The simulator and one firmware per UAV run as processes; every one of
@@ -28,6 +28,10 @@ def add_parser(sub) -> None:
                    help="scenario name or TOML file (default: jsbsim-b, the coordinated turn)")
     p.add_argument("--realtime", action="store_true",
                    help="pace by the clock (2 ms deadlines) instead of lockstep")
+    p.add_argument("--speed-factor", type=float, default=0.0, metavar="F",
+                   help="lockstep at most F times real time, e.g. 1 to watch it in a ground "
+                        "station as it would fly (PX4's PX4_SIM_SPEED_FACTOR; default: as fast "
+                        "as the machine allows)")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="formation controller (default: the scenario's controller.kind)")
     p.add_argument("--gcs", action="append", default=[], metavar="URL",
@@ -88,7 +92,8 @@ def run(args) -> int:
     res = fly_scenario(args.scenario, args.controller, args.run_dir, lockstep=not args.realtime,
                        gcs=args.gcs, progress=not args.no_progress, overrides=overrides,
                        runs_root=args.out, timeout_s=timeout_s,
-                       firmware_processes=args.firmware_processes)
+                       firmware_processes=args.firmware_processes,
+                       speed_factor=args.speed_factor)
     print(f"formation fly: {res.scenario_name} · {res.controller}: {res.status}"
           + (f" ({res.reason})" if res.reason else ""))
     if res.learning_law:

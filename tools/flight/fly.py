@@ -167,11 +167,14 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
                  runs_root: str | Path = "runs", ready_timeout_s: float = 60.0,
                  stop_deadline_s: float = 5.0, analyse: bool = True,
                  timeout_s: float | None = None,
-                 firmware_processes: int | None = None) -> FlyResult:
+                 firmware_processes: int | None = None, speed_factor: float = 0.0) -> FlyResult:
     """Fly `scenario` over real processes; see the module docstring. Never leaves a process.
 
     `firmware_processes`: how many firmware processes host the vehicles (None: one per vehicle,
     as one Pixhawk per aircraft; K: K processes of consecutive vehicles, `firmware_groups`).
+
+    `speed_factor` (lockstep): fly at most that many times real time (`formation sim
+    --speed-factor`; 0, the default: as fast as the machine allows).
 
     `timeout_s` bounds the wall time from the start of the simulator to the end of the flight:
     past it every process is stopped (as on any failure) and the result is "incomplete",
@@ -180,6 +183,9 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
 
     if timeout_s is not None and not is_timeout_s(timeout_s):
         raise UserError(f"--timeout: expected a positive number of seconds, got {timeout_s!r}")
+    from sitl.sim import check_speed_factor  # the simulator's own refusal, before it starts
+
+    check_speed_factor(speed_factor, "lockstep" if lockstep else "realtime")
     sc = load_for_flight(scenario, controller, overrides)
     groups = firmware_groups([v.sysid for v in sc.vehicles], firmware_processes)
     kind = sc.controller.kind
@@ -210,7 +216,7 @@ def fly_scenario(scenario, controller: str | None = "proposed", run_dir=None, *,
     neighbour_table.warm_up_once()
     flight = _Flight(sc, folder, scen_path, pacing, gcs_urls, groups, progress=progress,
                      ready_timeout_s=ready_timeout_s, stop_deadline_s=stop_deadline_s,
-                     timeout_s=timeout_s)
+                     timeout_s=timeout_s, speed_factor=speed_factor)
     flight.run()
     wall = time.perf_counter() - wall0
 
@@ -318,8 +324,10 @@ class _Flight:
 
     def __init__(self, sc, folder: Path, scen_path: Path, pacing: str, gcs_urls: list[str],
                  groups: list[tuple[int, ...]], *, progress: bool, ready_timeout_s: float,
-                 stop_deadline_s: float, timeout_s: float | None) -> None:
+                 stop_deadline_s: float, timeout_s: float | None,
+                 speed_factor: float = 0.0) -> None:
         self.sc, self.folder, self.scen_path, self.pacing = sc, folder, scen_path, pacing
+        self.speed_factor = speed_factor
         self.gcs_urls = gcs_urls
         self.groups = groups
         self.progress = progress
@@ -392,6 +400,8 @@ class _Flight:
                     "--connect-timeout-s", f"{self.ready_timeout_s:g}"]
         for url in self.gcs_urls + ([self.watcher.url] if self.watcher else []):
             sim_argv += ["--gcs", url]
+        if self.speed_factor > 0.0:
+            sim_argv += ["--speed-factor", repr(float(self.speed_factor))]
         ready_s = (self.ready_timeout_s if self.timeout_s is None
                    else min(self.ready_timeout_s, self.timeout_s))
         return self.sup.start("sim", sim_argv,

@@ -18,6 +18,9 @@ from tools.cli import main
      "--firmware-processes: expected a whole number from 1 to the 3 vehicles, got 0"),
     (["--firmware-processes", "4"],
      "--firmware-processes: expected a whole number from 1 to the 3 vehicles, got 4"),
+    (["--speed-factor", "-2"], "--speed-factor -2.0: expected a number > 0"),
+    (["--speed-factor", "nan"], "--speed-factor nan: expected a number > 0"),
+    (["--speed-factor", "1", "--realtime"], "--speed-factor 1: lockstep only"),
 ])
 def test_bad_arguments_are_one_line_and_start_nothing(capsys, tmp_path, args, expect):
     rc = main(["fly", "--out", str(tmp_path / "runs"), "--no-progress", *args])

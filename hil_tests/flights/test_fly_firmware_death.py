@@ -112,3 +112,48 @@ def test_a_firmware_dead_before_the_flight_began_ends_it_at_once(tmp_path, procs
     assert "bad start" in res.reason
     assert res.firmware_exits == []
     assert wall_s < 30.0, f"the flight waited {wall_s:.1f} s for a firmware that had died"
+
+
+@pytest.mark.timeout(300)
+def test_a_firmware_that_ends_on_its_own_mid_flight_is_a_death_too(tmp_path, procs, monkeypatch):
+    # Vehicle 2's firmware is given a duration of its own (--duration-s 4) and exits with status
+    # 0 after it, as a firmware may end for reasons of its own: the simulator still flies, so its
+    # vehicle stopped answering. Before, status 0 went unreported and the flight said complete.
+    real_argv = fly_mod.firmware_argv
+
+    def argv(sysids, *rest, **kw):
+        cmd = real_argv(sysids, *rest, **kw)
+        return cmd + ["--duration-s", "4"] if tuple(sysids) == (2,) else cmd
+
+    monkeypatch.setattr(fly_mod, "firmware_argv", argv)
+    folder = tmp_path / "run"
+    res = fly_mod.fly_scenario("paper-b", "backstepping", folder, progress=False,
+                               overrides={"scenario.duration_s": 10.0})
+    assert res.status == "incomplete"
+    assert res.reason.startswith("firmware-2 (pid") and "exited with status 0 during the flight" \
+        in res.reason, res.reason
+    assert res.reason.endswith("the flight went on to its end without it"), res.reason
+    summary = json.loads((folder / "sim-summary.json").read_text())
+    assert (summary["status"], summary["reason"]) == (0, "end of scenario"), summary["reason"]
+    assert summary["counters"]["vehicles"]["2"]["timeouts"] == 1
+    assert len(res.firmware_exits) == 1
+
+
+@pytest.mark.timeout(120)
+def test_a_firmware_that_exits_0_before_the_flight_ends_it_at_once(tmp_path, procs, monkeypatch):
+    real_argv = fly_mod.firmware_argv
+
+    def argv(sysids, *rest, **kw):
+        if tuple(sysids) == (2,):
+            return [sys.executable, "-c", "print('nothing to fly')"]
+        return real_argv(sysids, *rest, **kw)
+
+    monkeypatch.setattr(fly_mod, "firmware_argv", argv)
+    t0 = time.monotonic()
+    res = fly_mod.fly_scenario("paper-b", "backstepping", tmp_path / "run", progress=False,
+                               overrides={"scenario.duration_s": 5.0}, ready_timeout_s=60.0)
+    wall_s = time.monotonic() - t0
+    assert res.status == "incomplete"
+    assert "firmware-2 (pid" in res.reason and "exited with status 0" in res.reason, res.reason
+    assert "nothing to fly" in res.reason
+    assert wall_s < 30.0, f"the flight waited {wall_s:.1f} s for a firmware that had ended"

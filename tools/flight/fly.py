@@ -458,12 +458,23 @@ class _Flight:
         and the others fly on, as the rest of a real formation would. Each such death is said
         once on stderr and kept for the reason (the flight is then "incomplete"). Before the
         flight began (the simulator still waiting for every HEARTBEAT), or when no firmware is
-        left, the supervisor's crash check ends the flight at once, as it did for any death."""
-        if not self.started_path.exists():
-            return
+        left, the flight ends at once: through the supervisor's crash check for a non-zero
+        status, raised here for a status 0, which that check passes over."""
+        # Any exit counts, status 0 too: a firmware of this flight has no end of its own (no
+        # --duration-s, --idle-exit-s 0), so one that exits while the simulator flies stopped
+        # answering, whatever it says. The supervisor's crash check passes a 0 over.
         gone = [fw for fw in self.firmwares
-                if fw.returncode not in (None, 0) and not fw.expected_exit]
-        if not gone or all(fw.returncode is not None for fw in self.firmwares):
+                if fw.returncode is not None and not fw.expected_exit]
+        if not gone:
+            return
+        if (not self.started_path.exists()
+                or all(fw.returncode is not None for fw in self.firmwares)):
+            clean = [fw for fw in gone if fw.returncode == 0]
+            if clean:  # a non-zero one is the crash check's to name
+                fw = clean[0]
+                fw.expected_exit = True
+                raise ChildFailed(f"{fw.name} (pid {fw.pid}) {exit_words(0)}; its last output: "
+                                  f"{fw.last_line() or 'none'}")
             return
         for fw in gone:
             fw.expected_exit = True  # the crash check leaves it alone from now on

@@ -169,7 +169,7 @@ def test_the_command_prints_each_uav_own_rows_after_the_note(monkeypatch, capsys
     monkeypatch.setattr(fly, "fly_scenario", lambda *a, **k: res)
     args = SimpleNamespace(timeout=None, gcs=[], set=[], duration=None, scenario="jsbsim-b",
                            controller=None, run_dir=None, realtime=False, no_progress=True,
-                           out="runs", firmware_processes=None)
+                           out="runs", firmware_processes=None, speed_factor=0.0)
     assert cmd_fly.run(args) == 0
     out = capsys.readouterr().out.splitlines()
     k = out.index("  Table III covers t <= 40.2 s of 120 s: …; each UAV over …:")

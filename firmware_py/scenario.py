@@ -156,6 +156,10 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "path_sync_lag_s": Field("float", 0.0, lo=0.0, hi=100.0,
                                  doc="lag τ_c (s) of the target's path-speed correction "
                                      "(0: none)"),
+        "rejoin_ramp_s": Field("float", 0.0, lo=0.0, hi=600.0,
+                               doc="a vehicle back in the formation flies from where it is to "
+                                   "its slot along a C2 ramp of this many seconds (0: the law "
+                                   "takes the whole error at once)"),
     },
     "esn": {
         "reservoir": Field("int", 100, lo=1, hi=5000,

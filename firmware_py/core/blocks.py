@@ -54,6 +54,9 @@ _F, F_FIXED = _layout([
     # the damping τ_d, the target's lag τ_c and their state (5 floats: coordination.py,
     # path_sync_s)
     ("SYNC_GAIN", 1), ("SYNC_FRAC", 1), ("SYNC_DAMP_S", 1), ("SYNC_LAG_S", 1), ("SYNC_STATE", 5),
+    # the rejoin ramp (formation.py, rejoin_ramp_s): its duration T, its start and the error it
+    # starts from
+    ("RJ_RAMP_S", 1), ("RJ_T0_S", 1), ("RJ_E0", 3),
 ])
 BS_K1 = _F["BS_K1"]
 BS_K2 = _F["BS_K2"]
@@ -90,6 +93,9 @@ SYNC_FRAC = _F["SYNC_FRAC"]
 SYNC_DAMP_S = _F["SYNC_DAMP_S"]
 SYNC_LAG_S = _F["SYNC_LAG_S"]
 SYNC_STATE = _F["SYNC_STATE"]
+RJ_RAMP_S = _F["RJ_RAMP_S"]
+RJ_T0_S = _F["RJ_T0_S"]
+RJ_E0 = _F["RJ_E0"]
 
 # ---------------------------------------------------------------- I (int64)
 _I, I_SIZE = _layout([
@@ -106,6 +112,8 @@ _I, I_SIZE = _layout([
     # coordination on (controller.path_sync = consensus), on this tick (neighbour θ given),
     # neighbour θ_j rejected (non-finite), and a rejoin requested for the next tick
     ("I_SYNC_ON", 1), ("I_SYNC_ACTIVE", 1), ("I_SYNC_REJ", 1), ("I_REJOIN_PENDING", 1),
+    # a rejoin ramp under way
+    ("I_RJ_ACTIVE", 1),
 ])
 I_INDEX = _I["I_INDEX"]
 I_N = _I["I_N"]
@@ -136,6 +144,7 @@ I_SYNC_ON = _I["I_SYNC_ON"]
 I_SYNC_ACTIVE = _I["I_SYNC_ACTIVE"]
 I_SYNC_REJ = _I["I_SYNC_REJ"]
 I_REJOIN_PENDING = _I["I_REJOIN_PENDING"]
+I_RJ_ACTIVE = _I["I_RJ_ACTIVE"]
 
 # ---------------------------------------------------------------- O (float64): ControlOutput
 _O, O_SIZE = _layout([

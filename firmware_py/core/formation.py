@@ -296,6 +296,39 @@ def rejoin(F, I, time_usec, x, y, zp, psi, gam, V, start):
     tdm = F[B.TH_THETA_DOT_MAX]
     F[B.TH_PHI] = _clip(phi, -tdm, tdm)
     I[I_REJOINED_AT] = time_usec
+    if F[B.RJ_RAMP_S] > 0.0:
+        # the ramp starts from the error the law would see now, e = p − Δp − p0(θ)
+        F[B.RJ_T0_S] = t_s
+        F[B.RJ_E0] = r0 - v[0]
+        F[B.RJ_E0 + 1] = r1 - v[1]
+        F[B.RJ_E0 + 2] = r2 - v[2]
+        I[B.I_RJ_ACTIVE] = 1
+
+
+@njit(cache=True)
+def _with_rejoin_ramp(F, I, d, t_s):
+    """(Δp + r, Δṗ + ṙ, Δp̈ + r̈) of a rejoin ramp under way (`controller.rejoin_ramp_s` = T):
+    r(t) = e0·(1 − s(τ)), τ = (t − t0)/T, s the quintic smoothstep 10τ³ − 15τ⁴ + 6τ⁵ that the
+    offsets' reconfiguration ramps use (offsets.py). A rejoin becomes a reconfiguration of the
+    vehicle's own offset, from where it is (the law sees e = 0 at the rejoin, not e0) to its
+    slot, C2 at both ends; the law tracks it with r's derivatives as feed-forward, so its demand
+    is the ramp's (≤ 5.8 e0/T² of acceleration) instead of k1·e0 at once. The velocity error of
+    the rejoin is the law's from the start. Done (I_RJ_ACTIVE = 0) at τ ≥ 1."""
+    T = F[B.RJ_RAMP_S]
+    tau = (t_s - F[B.RJ_T0_S]) / T if T > 0.0 else 1.0
+    if tau >= 1.0:
+        I[B.I_RJ_ACTIVE] = 0
+        return d
+    if tau < 0.0:
+        tau = 0.0
+    t2 = tau * tau; t3 = t2 * tau; t4 = t3 * tau; t5 = t4 * tau
+    h = 1.0 - 10.0 * t3 + 15.0 * t4 - 6.0 * t5       # 1 − s(τ)
+    hd = (-30.0 * t2 + 60.0 * t3 - 30.0 * t4) / T     # its time derivatives
+    hdd = (-60.0 * tau + 180.0 * t2 - 120.0 * t3) / (T * T)
+    e0 = F[B.RJ_E0]; e1 = F[B.RJ_E0 + 1]; e2 = F[B.RJ_E0 + 2]
+    return (d[0] + e0 * h, d[1] + e1 * h, d[2] + e2 * h,
+            d[3] + e0 * hd, d[4] + e1 * hd, d[5] + e2 * hd,
+            d[6] + e0 * hdd, d[7] + e1 * hdd, d[8] + e2 * hdd)
 
 
 @njit(cache=True)
@@ -380,6 +413,8 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
                      F[I[I_OFF_CHT]:I[I_OFF_CHT] + nch],
                      F[I[I_OFF_DELTA]:I[I_OFF_DELTA] + 3 * n * nch],
                      n, F[FM_RAMP_S], time_usec * 1e-6, me)          # Δp, Δṗ, Δp̈
+    if I[B.I_RJ_ACTIVE] != 0:  # a rejoin ramp under way: its r, ṙ, r̈ on the offset
+        d = _with_rejoin_ramp(F, I, d, time_usec * 1e-6)
     # path-parameter coordination (coordination.py): c_i from the neighbours' θ_j over the same
     # weights as the consensus (a); θ̇ = ϕ + c until the next tick (TH_DOT_CORR), and the law's
     # kinematics use the same ϕ + c. Off (path_sync = none, or no θ given): c = 0, the paper's law.
@@ -540,6 +575,7 @@ class FormationController:
     rejected_neighbour_thetas = ISlot(I_SYNC_REJ, "IB")  # non-finite θ_j left out of the sync
     ticks = ISlot(I_TICKS, "IB")
     rejoined_at_usec = ISlot(I_REJOINED_AT, "IB")  # a first tick after t = 0: θ placed by rejoin
+    rejoin_ramp_active = ISlot(B.I_RJ_ACTIVE, "IB")  # a rejoin ramp under way (rejoin_ramp_s)
     _diverged = BSlot(I_DIVERGED, "IB")
     _div_at = ISlot(I_DIV_AT, "IB")
     _ff_started = BSlot(I_FF_STARTED, "IB")
@@ -593,6 +629,7 @@ class FormationController:
         F[B.SYNC_FRAC] = self.sync.frac
         F[B.SYNC_DAMP_S] = self.sync.damping_s
         F[B.SYNC_LAG_S] = self.sync.lag_s
+        F[B.RJ_RAMP_S] = float(ctl.rejoin_ramp_s)  # 0: no ramp, the rejoin as before
         self._no_theta = np.zeros(n)  # the neighbour-θ argument of a tick given none
         F[FM_THETA_SCALE] = self.theta_scale
         F[FM_FILTER_W] = self.filter_w
@@ -652,6 +689,7 @@ class FormationController:
         IB[I_LAST_T] = 0
         IB[I_REJOINED_AT] = -1
         IB[I_REJOIN_PENDING] = 0
+        IB[B.I_RJ_ACTIVE] = 0
         IB[I_SYNC_REJ] = 0
         IB[I_REJ_INPUTS] = 0
         IB[I_REJ_NBRS] = 0
@@ -690,4 +728,5 @@ class FormationController:
                           nbr_valid, adjacency_row, nbr_theta)
 
 
-guard_cache(__file__, _finite3, _clip, _hold_safe, _dist2, rejoin, formation_step)
+guard_cache(__file__, _finite3, _clip, _hold_safe, _dist2, rejoin, _with_rejoin_ramp,
+            formation_step)

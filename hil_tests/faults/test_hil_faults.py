@@ -356,8 +356,9 @@ REJOIN_SPEED_FACTOR = "2"
 REJOIN_OUTAGE_MAX_S = 4.0  # of flight, kill to return: the short outage this test is about
 
 
-def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: float) -> float:
-    """min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near theta_guess."""
+def _nearest_path_point(sc, index: int, t_s: float, pos_m, theta_guess: float):
+    """(θ, distance): min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near
+    theta_guess, and the path point p0 of a θ (a function)."""
     from firmware_py.core.offsets import FormationOffsets
     from firmware_py.core.paths import make_path
 
@@ -366,7 +367,8 @@ def _nearest_path_distance_m(sc, index: int, t_s: float, pos_m, theta_guess: flo
     dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
     offs.eval_into(t_s, index, dp, dpd, dpdd)
     r = np.asarray(pos_m, dtype=float) - dp
-    return nearest_on_path(path, r, theta_guess, 0.2, 40_001)[1]  # 1e-5 rad: ≤ 3 cm
+    th, dist = nearest_on_path(path, r, theta_guess, 0.2, 40_001)  # 1e-5 rad: ≤ 3 cm
+    return th, dist, lambda theta: path.derivatives(theta)[0]
 
 
 @pytest.mark.timeout(300)
@@ -452,8 +454,12 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
     f = rec.fields
     pos = [rec.truth[k, i, f.index(n)] for n in ("x_m", "y_m", "z_m")]
-    nearest = _nearest_path_distance_m(sc, i, t_back_us * 1e-6, pos, rec.theta_rad[k, i])
+    th_near, nearest, p0 = _nearest_path_point(sc, i, t_back_us * 1e-6, pos, rec.theta_rad[k, i])
     placed = float(np.linalg.norm(rec.e_fw_m[k, i]))
+    # its θ is the nearest point's (the target placed where it is), and the law's first error is
+    # that distance, or 0 with a rejoin ramp (controller.rejoin_ramp_s), which starts the target
+    # where the vehicle is
+    off_m = float(np.linalg.norm(p0(rec.theta_rad[k, i]) - p0(th_near)))
     e_new = np.abs(end.e_m[victim][len(mid.t_us[victim]):]).max(axis=1)
     per_s = [e_new[j:j + ticks_per_s].max() for j in range(0, len(e_new), ticks_per_s)]
     last_2s = e_new[-2 * ticks_per_s:].max()
@@ -463,12 +469,15 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
                     for s in others)
     print(f"UAV {victim} killed at t = {t_kill_us / 1e6:.2f} s, back at t = "
           f"{t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
-          f"tick, nearest point of its path {nearest:.2f} m; max |e| per second "
+          f"tick, nearest point of its path {nearest:.2f} m (its θ {off_m:.2f} m from that "
+          f"point's); max |e| per second "
           + ", ".join(f"{x:.3g}" for x in per_s) + f" m; over the last 2 s {last_2s:.3g} m, the "
           f"others {others_2s:.3g} m")
-    assert abs(placed - nearest) <= PLACEMENT_TOL_M, (
-        f"the restarted firmware's first error {placed:.1f} m is not its distance to the path "
-        f"{nearest:.1f} m: its virtual target was not placed where it is")
+    assert off_m <= PLACEMENT_TOL_M, (
+        f"the restarted firmware's θ is {off_m:.1f} m along its path from the point nearest to "
+        "it: its virtual target was not placed where it is")
+    expected_first = 0.0 if sc.controller.rejoin_ramp_s > 0 else nearest
+    assert abs(placed - expected_first) <= PLACEMENT_TOL_M, (placed, expected_first, nearest)
     assert last_2s <= REJOIN_LIMIT * others_2s, (
         f"the restarted vehicle is {last_2s:.3g} m off over its last 2 s, more than "
         f"{REJOIN_LIMIT:g} × the others' {others_2s:.3g} m")

@@ -25,7 +25,9 @@ def _vehicle_near_path(sc, c, index, t_s, theta_true, off_m):
 @pytest.mark.parametrize("name,t_s,lag", [("jsbsim-b", 50.0, 0.93), ("paper-b", 30.0, 1.1),
                                           ("jsbsim-a", 60.0, 0.95), ("paper-a", 8.0, 0.9)])
 def test_first_tick_in_flight_places_the_target_at_the_nearest_point(name, t_s, lag):
-    sc = load_scenario(name)
+    # the placement itself, without a rejoin ramp (with one the law's first e is 0:
+    # test_rejoin_ramp_starts_with_no_error_…)
+    sc = load_scenario(name, {"controller.rejoin_ramp_s": 0.0})
     index = 1
     c = FormationController(sc, index)
     lead = sc.leader
@@ -63,3 +65,83 @@ def test_first_tick_at_zero_keeps_the_papers_initial_condition(name):
     assert c.rejoined_at_usec == -1
     assert c.theta.theta == sc.leader.theta0_rad
     assert out.theta_rad == sc.leader.theta0_rad
+
+
+def _far_off_start(ramp_s, t_s=50.0, across_m=0.0, heading_off_rad=0.0):
+    """jsbsim-b's UAV 2, first tick at t_s (a restarted firmware), `across_m` metres across the
+    path from its target point and its heading `heading_off_rad` off the path's."""
+    sc = load_scenario("jsbsim-b", {"controller.rejoin_ramp_s": ramp_s})
+    index = 1
+    c = FormationController(sc, index)
+    lead = sc.leader
+    theta_true = lead.theta0_rad + lead.theta_dot0_rad_s * t_s
+    _, d1, _ = c.path.derivatives(theta_true)
+    across = np.cross(d1, [0.0, 0.0, 1.0])
+    own = _vehicle_near_path(sc, c, index, t_s, theta_true,
+                             across_m * across / np.linalg.norm(across))
+    own[3] += heading_off_rad
+    return sc, c, own
+
+
+def test_rejoin_ramp_starts_with_no_error_and_hands_over_the_whole_error_at_its_end():
+    # 30 m across the path and 25° off its heading: without the ramp the law sees e ≈ 30 m at
+    # once (and saturates); with it the law sees e = 0, and the vehicle's own target reaches its
+    # slot along the ramp, the ramp off at T. The velocity error is the law's from the start.
+    T = 20.0
+    sc, c, own = _far_off_start(T, across_m=30.0, heading_off_rad=math.radians(25.0))
+    _, c0, own0 = _far_off_start(0.0, across_m=30.0, heading_off_rad=math.radians(25.0))
+    n = sc.n_vehicles
+    out, out0 = ControlOutput(), ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    t0_us = 50_000_000
+    assert c0.update(t0_us, own0, *args, out0) == 0
+    assert float(np.linalg.norm(out0.e_m)) == pytest.approx(30.0, abs=1.0)
+    assert c0.rejoin_ramp_active == 0
+    assert c.update(t0_us, own, *args, out) == 0
+    assert c.rejoin_ramp_active == 1
+    assert float(np.linalg.norm(out.e_m)) < 1e-9
+    row, row0 = np.zeros((4, 3)), np.zeros((4, 3))
+    c.publish_into(row)  # e, f̃, ė, f̃̇
+    c0.publish_into(row0)
+    assert np.allclose(row[2], row0[2])  # the ramp starts at rest: ė is the rejoin's own
+    # the same vehicle held where it is: half the error at mid-ramp, all of it at the end
+    c.update(t0_us + int(T / 2 * 1e6), own, *args, out)
+    assert c.rejoin_ramp_active == 1
+    t_end_us = t0_us + int(T * 1e6)
+    c.update(t_end_us - 2000, own, *args, out)
+    assert c.rejoin_ramp_active == 1
+    c.update(t_end_us, own, *args, out)
+    assert c.rejoin_ramp_active == 0
+
+
+def test_rejoin_ramp_is_the_offsets_smoothstep_with_its_derivatives():
+    from firmware_py.core import blocks as B
+    from firmware_py.core.formation import _with_rejoin_ramp
+
+    F = np.zeros(B.F_FIXED)
+    I = np.zeros(B.I_SIZE, dtype=np.int64)
+    T = 10.0
+    F[B.RJ_RAMP_S] = T
+    F[B.RJ_T0_S] = 3.0
+    e0 = np.array([12.0, -5.0, 2.0])
+    F[B.RJ_E0:B.RJ_E0 + 3] = e0
+    I[B.I_RJ_ACTIVE] = 1
+    zero = (0.0,) * 9
+    at = lambda t: np.array(_with_rejoin_ramp(F, I, zero, t))  # noqa: E731
+    assert np.allclose(at(3.0), np.r_[e0, 0, 0, 0, 0, 0, 0])  # the error, at rest
+    assert np.allclose(at(8.0)[:3], e0 / 2)  # the smoothstep's midpoint
+    h = 1e-4
+    for t in (3.5, 6.0, 9.0, 12.9):
+        r = at(t)
+        assert np.allclose((at(t + h)[:3] - at(t - h)[:3]) / (2 * h), r[3:6], atol=1e-6)
+        assert np.allclose((at(t + h)[3:6] - at(t - h)[3:6]) / (2 * h), r[6:], atol=1e-5)
+    assert np.abs(np.array([at(3.0 + T * k / 200)[6:] for k in range(200)])).max() <= \
+        5.78 * np.abs(e0).max() / T ** 2  # the demand the docstring promises
+    assert np.allclose(at(13.0 - 1e-9), 0.0, atol=1e-6)  # C2 into the slot
+    assert I[B.I_RJ_ACTIVE] == 1
+    assert np.array_equal(at(13.0), np.zeros(9)) and I[B.I_RJ_ACTIVE] == 0
+
+
+def test_rejoin_ramp_is_off_in_every_scenario():
+    for name in ("paper-a", "paper-b", "jsbsim-a", "jsbsim-b"):
+        assert load_scenario(name).controller.rejoin_ramp_s == 0.0

@@ -22,9 +22,10 @@ what would damp it (docs/controller.md, "What would damp the hold"); each is off
                      prefilter, as the firmware's command_filter_s does for φ_c and γ_c); also
                      prints the largest |V − filtered reference|, the error a target that moved
                      with the filtered reference would see
-  --accel-gain K     throttle − K·a, a the inertial acceleration along the air-velocity direction
-                     (the ground velocity differenced tick to tick, low-passed at 0.1 s): rate
-                     feedback, as TECS takes V̇ from the accelerometers
+  --accel-gain K     throttle − K·a, a the inertial acceleration along the flight path as the
+                     firmware's inner loop estimates it for its energy hold (`InnerLoop.
+                     accel_m_s2`: the ground velocity differenced tick to tick, low-passed at
+                     0.1 s): rate feedback, as TECS takes V̇ from the accelerometers
   --speed-ff K       throttle + K·(V_ref − V0): the steady throttle per m/s fed forward, so that
                      the integral does no work for a change of the reference
 """
@@ -47,7 +48,6 @@ from sitl.jsbsim_backend import JSBSimBackend  # noqa: E402
 SETTLE_S = 40.0
 
 
-ACCEL_FILTER_S = 0.1  # --accel-gain: the low-pass on the differenced ground velocity
 
 
 def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.0,
@@ -75,8 +75,6 @@ def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.
     z_at_step = math.nan
     v_at_step = math.nan
     ref_m_s = ref_f_m_s = v0.airspeed_m_s
-    v_prev = None
-    accel_f = 0.0
     worst_lag_m_s = 0.0
     for k in range(ticks):
         backend.write_state(0, st)
@@ -91,14 +89,8 @@ def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.
         inner.airspeed_ref_m_s = ref_f_m_s
         if inner.update(dt_us, 0.0, v0.gamma_rad, st, out) != 0:
             raise SystemExit(f"airspeed_step: the inner loop rejected the state at tick {k}")
-        v_now = (st.vx_m_s, st.vy_m_s, st.vz_m_s)
-        if v_prev is not None:
-            cg = math.cos(st.gamma_rad)
-            along = (cg * math.cos(st.yaw_rad), cg * math.sin(st.yaw_rad), math.sin(st.gamma_rad))
-            a = sum((v_now[i] - v_prev[i]) / dt_s * along[i] for i in range(3))
-            accel_f += (a - accel_f) * (dt_s / (ACCEL_FILTER_S + dt_s))
-        v_prev = v_now
-        throttle = out.throttle - accel_gain * accel_f + speed_ff * (ref_m_s - v0.airspeed_m_s)
+        throttle = (out.throttle - accel_gain * inner.accel_m_s2
+                    + speed_ff * (ref_m_s - v0.airspeed_m_s))
         c = cmds[0]
         c.aileron, c.elevator, c.throttle, c.rudder = (out.aileron, out.elevator,
                                                        min(1.0, max(0.0, throttle)), out.rudder)

@@ -375,6 +375,7 @@ InnerLoop.speed_int = _PSlot(S_SPEED_INT, "S")
 InnerLoop.yaw_lp_rad_s = _PSlot(S_YAW_LP, "S")
 InnerLoop.phi_f_rad = _PhiFSlot()
 InnerLoop.gamma_f_rad = _PSlot(S_GAMMA_F, "S")
+InnerLoop.accel_m_s2 = _PSlot(S_ACCEL_F, "S")  # V̇ along the flight path (_track_accel)
 assert InnerLoop.GAIN_FIELDS[IL_COMMAND_FILTER_S] == "command_filter_s"
 assert InnerLoop.GAIN_FIELDS[IL_TECS_SPEED_1_S] == "tecs_speed_1_s"
 assert InnerLoop.GAIN_FIELDS[IL_ROLL_KP] == "roll_kp" and len(InnerLoop.GAIN_FIELDS) == 19

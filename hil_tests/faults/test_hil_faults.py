@@ -345,7 +345,8 @@ REJOIN_FLY_S = 45.0  # past the rejoin bound of faults/test_hil_rejoin_slot.py (
 # shorter than a rejoin takes (22-38 s measured there), and held only while the others were as far
 # off as the paper's law keeps them (13-17 m); under the variant (1.7 m) a restart late in the turn
 # swung 13-23 m for 15 s (2026-12-17, at load 4, backstepping alike)
-PLACEMENT_TOL_M = 0.5  # |e| of its first tick back vs the true distance to the nearest path point
+PLACEMENT_TOL_M = 0.5  # its θ's point vs the nearest path point, and |e| of its first tick back vs
+# the true distance to it
 REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max |e| over the same 2 s
 # The outage is the flight between the kill and the simulator's SIGSTOP, which the test times by
 # polling the NBR log: uncapped (~6x real time) it was 1.7–2.1 s of flight on an idle machine and
@@ -356,9 +357,9 @@ REJOIN_SPEED_FACTOR = "2"
 REJOIN_OUTAGE_MAX_S = 4.0  # of flight, kill to return: the short outage this test is about
 
 
-def _nearest_path_point(sc, index: int, t_s: float, pos_m, theta_guess: float):
-    """(θ, distance): min over θ of |pos − Δp_index(t) − p0(θ)|, by a dense search near
-    theta_guess, and the path point p0 of a θ (a function)."""
+def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tuple[float, float]:
+    """(distance, along): the distance min over θ of |pos − Δp_index(t) − p0(θ)| (a dense search
+    near theta_placed), and how far p0(theta_placed) is from that nearest point."""
     from firmware_py.core.offsets import FormationOffsets
     from firmware_py.core.paths import make_path
 
@@ -367,8 +368,9 @@ def _nearest_path_point(sc, index: int, t_s: float, pos_m, theta_guess: float):
     dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
     offs.eval_into(t_s, index, dp, dpd, dpdd)
     r = np.asarray(pos_m, dtype=float) - dp
-    th, dist = nearest_on_path(path, r, theta_guess, 0.2, 40_001)  # 1e-5 rad: ≤ 3 cm
-    return th, dist, lambda theta: path.derivatives(theta)[0]
+    th, dist = nearest_on_path(path, r, theta_placed, 0.2, 40_001)  # 1e-5 rad: ≤ 3 cm
+    along = float(np.linalg.norm(path.derivatives(theta_placed)[0] - path.derivatives(th)[0]))
+    return dist, along
 
 
 @pytest.mark.timeout(300)
@@ -454,12 +456,11 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
     f = rec.fields
     pos = [rec.truth[k, i, f.index(n)] for n in ("x_m", "y_m", "z_m")]
-    th_near, nearest, p0 = _nearest_path_point(sc, i, t_back_us * 1e-6, pos, rec.theta_rad[k, i])
-    placed = float(np.linalg.norm(rec.e_fw_m[k, i]))
     # its θ is the nearest point's (the target placed where it is), and the law's first error is
     # that distance, or 0 with a rejoin ramp (controller.rejoin_ramp_s), which starts the target
     # where the vehicle is
-    off_m = float(np.linalg.norm(p0(rec.theta_rad[k, i]) - p0(th_near)))
+    nearest, off_m = _placement_m(sc, i, t_back_us * 1e-6, pos, rec.theta_rad[k, i])
+    placed = float(np.linalg.norm(rec.e_fw_m[k, i]))
     e_new = np.abs(end.e_m[victim][len(mid.t_us[victim]):]).max(axis=1)
     per_s = [e_new[j:j + ticks_per_s].max() for j in range(0, len(e_new), ticks_per_s)]
     last_2s = e_new[-2 * ticks_per_s:].max()

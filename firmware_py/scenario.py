@@ -134,6 +134,11 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "k3": _real(REQUIRED, 1e-6, 1e6, "velocity-error gain k3 of (13)", "1/s"),
         "kappa_1_s": _pos(1.0, hi=1e3, doc="pitch-loop constant κ of model (1)"),
         "ftilde_guard_m_s": _pos(0.05, doc="f̃/‖f̃‖² of (13) is replaced by f̃/max(‖f̃‖², guard²)"),
+        # (13)'s cross-coupling term k2 f̃/‖f̃‖² · eᵀΣ a_ij(f̃_i − f̃_j) acts on f̃ as a gain of
+        # k2 eᵀΣ(…)/‖f̃‖²; capped at this many k3 (backstepping.py, docs/controller.md)
+        "cross_gain_max_k3": Field("float", 10.0, lo=0.0, hi=1e6,
+                                   doc="the gain (13)'s cross-coupling term puts on f̃ is at most "
+                                       "this many k3 (0: uncapped, the paper's literal term)"),
         "g_min_singular": _pos(1e-3, doc="smallest singular value of G_i used in its inverse"),
         "fid_filter_hz": _pos(20.0, doc="bandwidth of the derivative filter on f_id* (ḟ_id)"),
         # Path-parameter coordination (an addition to the paper, core/coordination.py): none = the

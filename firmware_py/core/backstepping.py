@@ -12,7 +12,7 @@ Feedback (13):
                  + k2 f̃_i/‖f̃_i‖²_g · e_iᵀ Σ_j a_ij (f̃_i − f̃_j)
                  + F + k3 f̃ + e − ḟ_id }
 
-Guards (the paper is silent on all three):
+Guards (the paper is silent on all four):
 * f̃/‖f̃‖²: the denominator is max(‖f̃‖², g²) with g = controller.ftilde_guard_m_s. Below g the
   term becomes k2 f̃/g² · (…), which goes to zero with f̃ instead of blowing up; its magnitude is
   bounded by k2 |eᵀ Σ a (f̃_i − f̃_j)| / g everywhere.
@@ -21,6 +21,16 @@ Guards (the paper is silent on all three):
   neighbours' ė_j from their one-tick-old NeighbourState. The feed-forward part of f_id (f_id* of
   the ESN, or −d̂ of the DOB) has no analytic derivative: the caller differentiates it with a
   first-order filter of bandwidth controller.fid_filter_hz (see formation.py).
+* The cross-coupling term's gain. The term is c·f̃ with c = k2 eᵀΣ a_ij(f̃_i − f̃_j)/max(‖f̃‖², g²),
+  a gain on f̃ beside k3. It is large where the vehicle's own f̃ is small and its e and its
+  neighbours' f̃ are not, as after a rejoin: measured 4500/s on jsbsim-b (k3 = 0.6). Above 2/dt
+  (1000/s at the 2 ms tick) the discrete loop flips sign every tick: φ_c, γ_c and µ chatter
+  between their limits. Below that, a c ≫ k3 still holds f̃ at 0, which takes the unit e-term's
+  stiffness out of the e/f̃ loop: e then settles near d/(k1 + Σa k2), 14 m on jsbsim-b's wind, a
+  second equilibrium that keeps c large (docs/controller.md "Rejoin"). So |c| ≤ cross_k3·k3
+  (controller.cross_gain_max_k3, default 10; 0 leaves the paper's term uncapped). Where the cap
+  binds, the term cancels part of the k2 eᵀΣ(f̃_i − f̃_j) of the Lyapunov derivative instead of
+  all of it. Counted in I_CROSS_CAPPED.
 * G⁻¹: G is singular when the UAV flies perpendicular to the path tangent (det G ∝ V² cγ v̂·p0')
   or when V cγ → 0. The inverse is the Tikhonov-damped one, G⁺ = (GᵀG + ε² I)⁻¹ Gᵀ with
   ε = controller.g_min_singular: each singular value s is inverted as s/(s² + ε²), equal to 1/s
@@ -114,19 +124,26 @@ def virtual_control_s(k1, k2, e, dp_dot, s_e):
 
 
 @njit(cache=True)
-def feedback_s(k2, k3, guard2, eps, G, F, e, ft, s_e, s_ft, fdot_id):
-    """u^a of (13) with the guarded f̃/‖f̃‖²; returns (u (3), 1 if the guard was active)."""
+def feedback_s(k2, k3, guard2, eps, cross_k3, G, F, e, ft, s_e, s_ft, fdot_id):
+    """u^a of (13) with the guarded f̃/‖f̃‖², the cross-coupling gain capped at cross_k3·k3
+    (cross_k3 = 0: uncapped); returns (u (3), 1 if the ‖f̃‖ guard was active, 1 if the cap was)."""
     n2 = ft[0] * ft[0] + ft[1] * ft[1] + ft[2] * ft[2]
     hit = 0
     if n2 < guard2:
         hit = 1
         n2 = guard2
+    # the cross-coupling term is `cross`·f̃: a gain on f̃ beside k3 (the module docstring's cap)
     cross = k2 * (e[0] * s_ft[0] + e[1] * s_ft[1] + e[2] * s_ft[2]) / n2
+    capped = 0
+    cross_max = cross_k3 * k3
+    if cross_max > 0.0 and abs(cross) > cross_max:
+        cross = math.copysign(cross_max, cross)
+        capped = 1
     v0 = k2 * (s_e[0] + s_ft[0]) + cross * ft[0] + F[0] + k3 * ft[0] + e[0] - fdot_id[0]
     v1 = k2 * (s_e[1] + s_ft[1]) + cross * ft[1] + F[1] + k3 * ft[1] + e[1] - fdot_id[1]
     v2 = k2 * (s_e[2] + s_ft[2]) + cross * ft[2] + F[2] + k3 * ft[2] + e[2] - fdot_id[2]
     x = damped_solve(G, v0, v1, v2, eps)
-    return (-x[0], -x[1], -x[2]), hit
+    return (-x[0], -x[1], -x[2]), hit, capped
 
 
 def _t3(x):
@@ -141,6 +158,8 @@ class Backstepping:
     k3 = FSlot(B.BS_K3)
     guard2 = FSlot(B.BS_GUARD2)
     eps = FSlot(B.BS_EPS)
+    cross_k3 = FSlot(B.BS_CROSS_K3)
+    cross_capped = ISlot(B.I_CROSS_CAPPED)  # ticks where the cross-coupling gain was capped
     guard_active = ISlot(B.I_GUARD_ACTIVE)  # ticks where ‖f̃‖ < guard (for telemetry)
 
     def __init__(self, controller_section, blocks=None):
@@ -151,10 +170,13 @@ class Backstepping:
         self.k3 = float(c.k3)
         self.guard2 = float(c.ftilde_guard_m_s) ** 2
         self.eps = float(c.g_min_singular)
+        self.cross_k3 = float(c.cross_gain_max_k3)
         self.guard_active = 0
+        self.cross_capped = 0
 
     def reset(self) -> None:
         self.guard_active = 0
+        self.cross_capped = 0
 
     def consensus(self, x, nbr, k: int, a_row, index: int):
         """Σ_j a_ij (x_i − x_j) with x_j = nbr[j, k, :] (one tick old)."""
@@ -170,10 +192,11 @@ class Backstepping:
 
     def feedback(self, G, F, e, ft, s_e, s_ft, fdot_id):
         """u^a of (13). s_e, s_ft: consensus sums of e and f̃; fdot_id: ḟ_id (3)."""
-        u, hit = feedback_s(self.k2, self.k3, self.guard2, self.eps,
+        u, hit, capped = feedback_s(self.k2, self.k3, self.guard2, self.eps, self.cross_k3,
                             tuple(float(g) for g in G), _t3(F), _t3(e), _t3(ft), _t3(s_e),
                             _t3(s_ft), _t3(fdot_id))
         self.I[B.I_GUARD_ACTIVE] += hit
+        self.I[B.I_CROSS_CAPPED] += capped
         return u
 
 

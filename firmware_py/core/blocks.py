@@ -57,6 +57,8 @@ _F, F_FIXED = _layout([
     # the rejoin ramp (formation.py, rejoin_ramp_s): its duration T, its start and the error it
     # starts from
     ("RJ_RAMP_S", 1), ("RJ_T0_S", 1), ("RJ_E0", 3),
+    # (13)'s cross-coupling term: the most gain it may put on f̃, in k3 (backstepping.py)
+    ("BS_CROSS_K3", 1),
 ])
 BS_K1 = _F["BS_K1"]
 BS_K2 = _F["BS_K2"]
@@ -96,6 +98,7 @@ SYNC_STATE = _F["SYNC_STATE"]
 RJ_RAMP_S = _F["RJ_RAMP_S"]
 RJ_T0_S = _F["RJ_T0_S"]
 RJ_E0 = _F["RJ_E0"]
+BS_CROSS_K3 = _F["BS_CROSS_K3"]
 
 # ---------------------------------------------------------------- I (int64)
 _I, I_SIZE = _layout([
@@ -114,6 +117,8 @@ _I, I_SIZE = _layout([
     ("I_SYNC_ON", 1), ("I_SYNC_ACTIVE", 1), ("I_SYNC_REJ", 1), ("I_REJOIN_PENDING", 1),
     # a rejoin ramp under way
     ("I_RJ_ACTIVE", 1),
+    # ticks where (13)'s cross-coupling gain was capped (backstepping.py)
+    ("I_CROSS_CAPPED", 1),
 ])
 I_INDEX = _I["I_INDEX"]
 I_N = _I["I_N"]
@@ -145,6 +150,7 @@ I_SYNC_ACTIVE = _I["I_SYNC_ACTIVE"]
 I_SYNC_REJ = _I["I_SYNC_REJ"]
 I_REJOIN_PENDING = _I["I_REJOIN_PENDING"]
 I_RJ_ACTIVE = _I["I_RJ_ACTIVE"]
+I_CROSS_CAPPED = _I["I_CROSS_CAPPED"]
 
 # ---------------------------------------------------------------- O (float64): ControlOutput
 _O, O_SIZE = _layout([

@@ -468,9 +468,10 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
     fid_a_dot = virtual_control_s(k1, k2, edot, (d[6], d[7], d[8]), s_ed)
     fdot_id = (fid_a_dot[0] + ff_dot[0], fid_a_dot[1] + ff_dot[1], fid_a_dot[2] + ff_dot[2])
     s_ft = consensus(ft[0], ft[1], ft[2], nbr, 1, a, me)
-    u_fb, hit = feedback_s(k2, F[B.BS_K3], F[B.BS_GUARD2], F[B.BS_EPS], G, Fv, e, ft, s_e,
-                           s_ft, fdot_id)                            # (13)
+    u_fb, hit, capped = feedback_s(k2, F[B.BS_K3], F[B.BS_GUARD2], F[B.BS_EPS],
+                                   F[B.BS_CROSS_K3], G, Fv, e, ft, s_e, s_ft, fdot_id)  # (13)
     I[I_GUARD_ACTIVE] += hit
+    I[B.I_CROSS_CAPPED] += capped
 
     u_ff0 = u_ff1 = u_ff2 = 0.0
     if kind == KIND_PROPOSED:
@@ -576,6 +577,7 @@ class FormationController:
     ticks = ISlot(I_TICKS, "IB")
     rejoined_at_usec = ISlot(I_REJOINED_AT, "IB")  # a first tick after t = 0: θ placed by rejoin
     rejoin_ramp_active = ISlot(B.I_RJ_ACTIVE, "IB")  # a rejoin ramp under way (rejoin_ramp_s)
+    cross_gain_capped = ISlot(B.I_CROSS_CAPPED, "IB")  # ticks where (13)'s cross gain was capped
     _diverged = BSlot(I_DIVERGED, "IB")
     _div_at = ISlot(I_DIV_AT, "IB")
     _ff_started = BSlot(I_FF_STARTED, "IB")

@@ -354,7 +354,14 @@ REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max 
 # path the restarted vehicle orbits its target, docs/controller.md "Rejoin"). Capped at 2x real
 # time the polling lag costs half the flight it did at 4x, and the outage is checked below.
 REJOIN_SPEED_FACTOR = "2"
-REJOIN_OUTAGE_MAX_S = 4.0  # of flight, kill to return: the short outage this test is about
+REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is left on trim
+# How long the others fly on without it before the simulator is stopped for the restart, and
+# with which law. 1 s: the short outage, back ~9 m off its path. 7 s: the long one, 35-63 m off,
+# from where the backstepping law orbited its target at up to 126 m, never back, and the proposed
+# variant swung 4-66 m, until (13)'s cross-coupling gain was capped (docs/controller.md "Rejoin").
+REJOIN_CASES = [pytest.param(1.0, None, id="1s-on-trim"),
+                pytest.param(7.0, None, id="7s-on-trim"),
+                pytest.param(7.0, "backstepping", id="7s-on-trim-backstepping")]
 
 
 def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tuple[float, float]:
@@ -375,10 +382,14 @@ def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tupl
 
 @pytest.mark.timeout(300)
 @pytest.mark.slow
-def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, tmp_path):  # noqa: PLR0915 -- one kill/restart scenario; not split yet
+@pytest.mark.parametrize(("on_trim_s", "kind"), REJOIN_CASES)
+def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_s, kind, procs,  # noqa: PLR0915 -- one kill/restart scenario; not split yet
+                                                                        tmp_path):
     from firmware_py.scenario import load_scenario
-    sc = load_scenario(REJOIN_SCENARIO, {"scenario.duration_s": 90.0,
-                                         "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
+    over = {"scenario.duration_s": 90.0, "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"}
+    if kind is not None:
+        over["controller.kind"] = kind
+    sc = load_scenario(REJOIN_SCENARIO, over)
     ticks_per_s = 1_000_000 // sc.scenario.tick_us
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True,
                           sim_args=("--speed-factor", REJOIN_SPEED_FACTOR)).start()
@@ -393,8 +404,9 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
         # The simulator reports the silent vehicle by system id, and flies on for the others.
         wait_for(lambda: f"vehicle {victim}" in flight.sim.stderr(), 20,
                  what="the simulator reporting the killed vehicle")
-        wait_for(lambda: all(flight.nbr().t_us[s][-1] > t_kill_us + 1_000_000 for s in others),
-                 60, what="the others flying 1 s on without it")
+        on_trim_us = int(on_trim_s * 1e6)
+        wait_for(lambda: all(flight.nbr().t_us[s][-1] > t_kill_us + on_trim_us for s in others),
+                 60, what=f"the others flying {on_trim_s:g} s on without it")
         # The simulator is stopped while the firmware restarts: in lockstep the others would fly
         # on for as long as the process takes to start, which under load was 7 s of flight on
         # trim instead of 3 (and 37 m off its path instead of 9, from where the proposed law
@@ -449,9 +461,10 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     i = rec.sysids.index(victim)
     t_back_us = int(end.t_us[victim][len(mid.t_us[victim])])
     outage_s = (t_back_us - t_kill_us) / 1e6
-    assert outage_s <= REJOIN_OUTAGE_MAX_S, (
-        f"the outage was {outage_s:.1f} s of flight, longer than the {REJOIN_OUTAGE_MAX_S:g} s "
-        "this test is for (the machine's load lengthened the kill-to-stop polling)")
+    outage_max_s = on_trim_s + REJOIN_OUTAGE_SLACK_S
+    assert outage_s <= outage_max_s, (
+        f"the outage was {outage_s:.1f} s of flight, longer than the {outage_max_s:g} s "
+        "this case is for (the machine's load lengthened the kill-to-stop polling)")
     k = int(np.searchsorted(rec.time_usec, t_back_us))
     assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
     f = rec.fields
@@ -482,6 +495,11 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(procs, t
     assert last_2s <= REJOIN_LIMIT * others_2s, (
         f"the restarted vehicle is {last_2s:.3g} m off over its last 2 s, more than "
         f"{REJOIN_LIMIT:g} × the others' {others_2s:.3g} m")
+    # and it did not take the others with it: at the end they are within the growth limit of
+    # their error before the kill, as while it was gone
+    for s in others:
+        late = np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000) & (end.t_us[s] <= t_end)]).max()
+        assert late <= LOSS_GROWTH_LIMIT * before_kill[s] + 1.0, (s, before_kill[s], late)
     for s, (_rc, how) in stopped.items():
         assert how in ("exited", "sigint"), f"firmware {s} needed {how}"
 

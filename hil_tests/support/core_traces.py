@@ -394,7 +394,12 @@ def replay(case: dict):
     """Feed a stored case's inputs to today's core; return (out rows, nonfinite codes, W3, b)."""
     from firmware_py.core.formation import ControlOutput, FormationController
 
-    sc = build(json.loads(str(case["doc"])))
+    doc = json.loads(str(case["doc"]))
+    # The reference core (REFERENCE_COMMIT) has (13)'s cross-coupling term uncapped; a fixture's
+    # document predates controller.cross_gain_max_k3, whose schema default would cap it (and
+    # does, in jsbsim_b_switching): replayed like with like.
+    doc.setdefault("controller", {}).setdefault("cross_gain_max_k3", 0.0)
+    sc = build(doc)
     kinds = case["kind"]
     c = FormationController(sc, int(case["index"]), KIND_CODES[int(kinds[0])])
     out = ControlOutput()
@@ -424,12 +429,13 @@ TABLE3_RUNS = (
     ("paper-a", "paper-a", {}, False, False),
     ("paper-b-6s", "paper-b", {"scenario.duration_s": 6.0, "scenario.transient_s": 3.0}, False,
      False),
-    # jsbsim-b's numbers under the paper's law (its path_sync and its bounded-policy learning are
-    # this project's additions, which the reference core of a4faddf does not have: compared like
-    # with like)
+    # jsbsim-b's numbers under the paper's law (its path_sync, its bounded-policy learning and the
+    # cap on (13)'s cross-coupling gain are this project's additions, which the reference core of
+    # a4faddf does not have: compared like with like)
     ("jsbsim-b-10s-f32", "jsbsim-b", {"scenario.duration_s": 10.0, "scenario.transient_s": 5.0,
                                       "controller.path_sync": "none", "esn.policy": "quadratic",
-                                      "esn.drift": "none"}, True, False),
+                                      "esn.drift": "none", "controller.cross_gain_max_k3": 0.0},
+     True, False),
     ("paper-b", "paper-b", {}, False, True),
 )
 TABLE3_FILE = FIXTURE_DIR / "table3.json"

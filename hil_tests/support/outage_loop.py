@@ -13,7 +13,8 @@ one vehicle (`victim`, an index) between `out_s` and `back_s`:
 
 `fly(...)` returns (t_s, slot_error_m[T]) of the victim, where the slot error is the distance of
 its formation origin p − Δp from the mean origin of the others: 0 when it is in its slot of the
-others' formation.
+others' formation; with `with_error=True` also every vehicle's |e_i| (the law's own error, m,
+[T, n]; a vehicle out of the formation keeps its last).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from sitl.kinematic import KinematicFleet
 
 def fly(sc, kind: str, victim: int, out_s: float, back_s: float, end_s: float, *,  # noqa: PLR0915 -- one scripted flight, read top to bottom
         fault: str = "restart", airspeed_tau_s: float = 3.0, disarm_airspeed_m_s: float = 24.0,
-        record_every: int = 50):
+        record_every: int = 50, with_error: bool = False):
     n = sc.n_vehicles
     tick = int(sc.scenario.tick_us)
     dt = tick * 1e-6
@@ -50,7 +51,7 @@ def fly(sc, kind: str, victim: int, out_s: float, back_s: float, end_s: float, *
     v_gain = 1.0 - math.exp(-dt / airspeed_tau_s)
     dp = np.zeros(3); dpd = np.zeros(3); dpdd = np.zeros(3)
     origin = np.zeros((n, 3))
-    ts, slot = [], []
+    ts, slot, err = [], [], []
     k_out, k_back = int(round(out_s / dt)), int(round(back_s / dt))
     for k in range(int(round(end_s / dt))):
         t_us = k * tick
@@ -89,6 +90,7 @@ def fly(sc, kind: str, victim: int, out_s: float, back_s: float, end_s: float, *
             others = [j for j in range(n) if j != victim]
             ts.append(t_us * 1e-6)
             slot.append(float(np.linalg.norm(origin[victim] - origin[others].mean(axis=0))))
+            err.append([float(np.linalg.norm(o.e_m)) for o in outs])
         wind_model.eval_into(t_us, wind)
         fleet.step(tick, phi_c, gamma_c, wind)
         for i in range(n):
@@ -96,6 +98,8 @@ def fly(sc, kind: str, victim: int, out_s: float, back_s: float, end_s: float, *
         nbr_prev, nbr_next = nbr_next, nbr_prev
         th_prev, th_next = th_next, th_prev
         valid_prev, valid_next = valid_next, valid_prev
+    if with_error:
+        return np.array(ts), np.array(slot), np.array(err)
     return np.array(ts), np.array(slot)
 
 

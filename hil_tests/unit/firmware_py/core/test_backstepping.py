@@ -40,9 +40,10 @@ def test_G_and_F_match_finite_differences_along_a_trajectory(name):
                                    atol=1e-4 * (1 + abs(fdot_fd).max()))
 
 
-def _bs(guard=0.05, eps=1e-3):
-    return Backstepping(Section("controller", {"k1": 100.0, "k2": 0.1, "k3": 100.0,
-                                               "ftilde_guard_m_s": guard, "g_min_singular": eps}))
+def _bs(guard=0.05, eps=1e-3, k3=100.0, cross_k3=10.0):
+    return Backstepping(Section("controller", {"k1": 100.0, "k2": 0.1, "k3": k3,
+                                               "ftilde_guard_m_s": guard, "g_min_singular": eps,
+                                               "cross_gain_max_k3": cross_k3}))
 
 
 def test_damped_inverse_equals_inverse_when_well_conditioned():
@@ -100,3 +101,57 @@ def test_ftilde_guard_as_norm_goes_to_zero():
     # G = 30 I: the damped inverse differs from 1/30 by the factor 1/(1 + ε²/900)
     np.testing.assert_allclose(u, -np.linalg.solve(np.array(G).reshape(3, 3), v), rtol=1e-8)
     assert bs.guard_active == 4  # the four calls below the guard (0.1 is above)
+
+
+def _v_of(bs, cross, e, ft, s_ft):
+    """v of (13) for G = 30 I and zero F, s_e, ḟ_id, with the cross-coupling gain `cross`."""
+    return (bs.k2 * np.array(s_ft) + cross * np.array(ft) + bs.k3 * np.array(ft) + np.array(e))
+
+
+def test_cross_coupling_gain_is_capped_at_cross_gain_max_k3_times_k3():
+    """A rejoin's case (docs/controller.md "Rejoin"): the own f̃ small, e and the neighbours' f̃
+    not, jsbsim-b's k2 = 0.1, k3 = 0.6. The term's gain k2 eᵀΣ(f̃_i − f̃_j)/g² is 4520/s, 9 per
+    2 ms tick; capped, it is 10·k3 = 6/s with its sign, and the cap is counted."""
+    G = tuple((np.eye(3) * 30).ravel())
+    A = np.eye(3) * 30
+    e = (7.8, 7.4, -5.65)
+    ft = (-0.002, 0.004, 0.005)           # own f̃ under the 0.05 m/s guard
+    s_ft = (6.05, 4.64, -5.58)            # Σ a (f̃_i − f̃_j): the neighbours' f̃ of ~4.6 m/s
+    raw = 0.1 * np.dot(e, s_ft) / 0.05 ** 2
+    assert 4000 < raw < 5000
+    capped = _bs(k3=0.6, cross_k3=10.0)
+    u = np.array(capped.feedback(G, (0, 0, 0), e, ft, (0, 0, 0), s_ft, (0, 0, 0)))
+    np.testing.assert_allclose(u, -np.linalg.solve(A, _v_of(capped, 6.0, e, ft, s_ft)),
+                               rtol=1e-8)
+    assert capped.cross_capped == 1
+    # the opposite sign keeps its sign
+    neg = tuple(-x for x in s_ft)
+    u = np.array(capped.feedback(G, (0, 0, 0), e, ft, (0, 0, 0), neg, (0, 0, 0)))
+    np.testing.assert_allclose(u, -np.linalg.solve(A, _v_of(capped, -6.0, e, ft, neg)),
+                               rtol=1e-8)
+    assert capped.cross_capped == 2
+    # 0: the paper's term, uncapped
+    literal = _bs(k3=0.6, cross_k3=0.0)
+    u = np.array(literal.feedback(G, (0, 0, 0), e, ft, (0, 0, 0), s_ft, (0, 0, 0)))
+    np.testing.assert_allclose(u, -np.linalg.solve(A, _v_of(literal, raw, e, ft, s_ft)),
+                               rtol=1e-8)
+    assert literal.cross_capped == 0
+    # under the cap the term is the paper's, bit for bit
+    small, ft_big = (0.5, 0.2, -0.1), (1.0, 1.0, 1.0)
+    assert abs(0.1 * np.dot(e, small) / 3.0) < 0.6 * 10  # ‖f̃‖² = 3: the gain is 0.2/s
+    a = literal.feedback(G, (0, 0, 0), e, ft_big, (0, 0, 0), small, (0, 0, 0))
+    b = capped.feedback(G, (0, 0, 0), e, ft_big, (0, 0, 0), small, (0, 0, 0))
+    assert a == b and capped.cross_capped == 2
+    capped.reset()
+    assert capped.cross_capped == 0
+
+
+def test_cross_coupling_cap_follows_k3():
+    """The cap is a multiple of k3, so a k3 tuned in flight (FORM_K3) moves it."""
+    G = tuple((np.eye(3) * 30).ravel())
+    e, ft, s_ft = (7.8, 7.4, -5.65), (-0.002, 0.004, 0.005), (6.05, 4.64, -5.58)
+    bs = _bs(k3=0.6, cross_k3=10.0)
+    bs.k3 = 2.0
+    u = np.array(bs.feedback(G, (0, 0, 0), e, ft, (0, 0, 0), s_ft, (0, 0, 0)))
+    np.testing.assert_allclose(u, -np.linalg.solve(np.eye(3) * 30, _v_of(bs, 20.0, e, ft, s_ft)),
+                               rtol=1e-8)

@@ -142,6 +142,10 @@ def test_rejoin_ramp_is_the_offsets_smoothstep_with_its_derivatives():
     assert np.array_equal(at(13.0), np.zeros(9)) and I[B.I_RJ_ACTIVE] == 0
 
 
-def test_rejoin_ramp_is_off_in_every_scenario():
-    for name in ("paper-a", "paper-b", "jsbsim-a", "jsbsim-b"):
+def test_rejoin_ramp_is_on_for_the_airframes_and_off_for_the_paper():
+    """The paper's scenarios keep the paper's rejoin (none: θ placed, the whole error at once);
+    the JSBSim ones fly back along the 20 s ramp (docs/controller.md "Rejoin")."""
+    for name in ("paper-a", "paper-b"):
         assert load_scenario(name).controller.rejoin_ramp_s == 0.0
+    for name in ("jsbsim-a", "jsbsim-b"):
+        assert load_scenario(name).controller.rejoin_ramp_s == 20.0

@@ -1,13 +1,15 @@
 """Issue 12, rejoin: a vehicle that comes back to the formation (re-armed, or its firmware
 restarted after a 10 s outage) is back within 2 m of its slot in the others' formation within a
-measured bound — with the path-parameter coordination (jsbsim-b's default), in the in-process
-kinematic loop with an airspeed hold (τ = 3 s, the stand-in for the aircraft's airspeed loop;
-model (1) itself holds V and can move no vehicle along the path). Without the coordination (the
-paper's law) a restarted vehicle never gets back: the control case that shows the test can fail.
+measured bound — with the path-parameter coordination and the 20 s rejoin ramp (jsbsim-b's
+defaults), in the in-process kinematic loop with an airspeed hold (τ = 3 s, the stand-in for the
+aircraft's airspeed loop; model (1) itself holds V and can move no vehicle along the path).
+Two control cases show the tests can fail: without the coordination (the paper's law) a
+restarted vehicle never gets back; with (13)'s cross-coupling gain uncapped, the ramp's restart
+is held 10-14 m off by that term (docs/controller.md "Rejoin").
 
-Measured (backstepping, jsbsim-b gains and path, outage 40–50 s of UAV 2, 2026-12-16):
-restart 30.4 s, re-arm 27.6 s back within 2 m (peak slot error 56 m); path_sync = none: 50 m
-out of its slot 60 s after the restart, still there.
+Measured (backstepping, jsbsim-b gains and path, outage 40–50 s of UAV 2, 2026-12-24): restart
+33.9 s, re-arm 26.8 s back within 2 m (peak slot error 68 m and 52 m); without the ramp 30.4 s
+and 27.6 s; path_sync = none: 50 m out of its slot 60 s after the restart, still there.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import pytest
 from firmware_py.scenario import load_scenario
 from hil_tests.support.outage_loop import fly, time_back_s
 
-BACK_WITHIN_S = 40.0  # the bound: measured 30.4 s (restart) and 27.6 s (re-arm), plus ~30 %
+BACK_WITHIN_S = 40.0  # the bound: measured 33.9 s (restart) and 26.8 s (re-arm), plus 18-50 %
 VICTIM = 1  # UAV 2
 OUT_S, BACK_S, END_S = 40.0, 50.0, 100.0
 
@@ -27,7 +29,7 @@ OUT_S, BACK_S, END_S = 40.0, 50.0, 100.0
 @pytest.mark.parametrize("fault", ["restart", "disarm"])
 def test_rejoin_is_back_within_2_m_of_its_slot_within_the_bound(fault):
     sc = load_scenario("jsbsim-b")
-    assert sc.controller.path_sync == "consensus"
+    assert sc.controller.path_sync == "consensus" and sc.controller.rejoin_ramp_s > 0
     ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault=fault)
     assert slot[(ts > OUT_S) & (ts <= BACK_S + 5.0)].max() > 20.0  # the outage did throw it out
     back = time_back_s(ts, slot, BACK_S)
@@ -43,3 +45,21 @@ def test_rejoin_without_coordination_stays_out_of_its_slot():
     ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault="restart")
     assert math.isnan(time_back_s(ts, slot, BACK_S))
     assert slot[ts >= END_S - 10.0].min() > 20.0
+
+
+@pytest.mark.slow
+def test_ramped_rejoin_with_the_cross_coupling_gain_uncapped_is_held_off():
+    """The restart of the first test with controller.cross_gain_max_k3 = 0: the ramp ends with
+    the vehicle's own f̃ small and its e not, (13)'s cross-coupling gain k2 eᵀΣ(f̃_i − f̃_j)/g²
+    reaches thousands per second, holds f̃ at 0, and the vehicle's |e| settles near wind/(k1 +
+    2 k2), 10–14 m, where the others' is 4–5 m (measured: slot error 2–12 m to t = 150 s)."""
+    sc = load_scenario("jsbsim-b", {"controller.cross_gain_max_k3": 0.0})
+    ts, slot, err = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault="restart",
+                        with_error=True)
+    last = ts >= END_S - 10.0
+    others = [j for j in range(sc.n_vehicles) if j != VICTIM]
+    mine, theirs = err[last, VICTIM].max(), err[last][:, others].max()
+    print(f"\nuncapped: |e| over the last 10 s {mine:.1f} m, the others {theirs:.1f} m; "
+          f"slot error up to {slot[last].max():.1f} m")
+    assert mine > 2.0 * theirs
+    assert slot[last].max() > 2.0

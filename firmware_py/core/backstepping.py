@@ -26,8 +26,8 @@ Guards (the paper is silent on all four):
   neighbours' f̃ are not, as after a rejoin: measured 4500/s on jsbsim-b (k3 = 0.6). Above 2/dt
   (1000/s at the 2 ms tick) the discrete loop flips sign every tick: φ_c, γ_c and µ chatter
   between their limits. Below that, a c ≫ k3 still holds f̃ at 0, which takes the unit e-term's
-  stiffness out of the e/f̃ loop: e then settles near d/(k1 + Σa k2), 14 m on jsbsim-b's wind, a
-  second equilibrium that keeps c large (docs/controller.md "Rejoin"). So |c| ≤ cross_k3·k3
+  stiffness out of the e/f̃ loop: e then settles near d/(k1 + Σa k2), 10–14 m in jsbsim-b's
+  wind, a second equilibrium that keeps c large (docs/controller.md "Rejoin"). So |c| ≤ cross_k3·k3
   (controller.cross_gain_max_k3, default 10; 0 leaves the paper's term uncapped). Where the cap
   binds, the term cancels part of the k2 eᵀΣ(f̃_i − f̃_j) of the Lyapunov derivative instead of
   all of it. Counted in I_CROSS_CAPPED.
@@ -193,8 +193,8 @@ class Backstepping:
     def feedback(self, G, F, e, ft, s_e, s_ft, fdot_id):
         """u^a of (13). s_e, s_ft: consensus sums of e and f̃; fdot_id: ḟ_id (3)."""
         u, hit, capped = feedback_s(self.k2, self.k3, self.guard2, self.eps, self.cross_k3,
-                            tuple(float(g) for g in G), _t3(F), _t3(e), _t3(ft), _t3(s_e),
-                            _t3(s_ft), _t3(fdot_id))
+                                    tuple(float(g) for g in G), _t3(F), _t3(e), _t3(ft),
+                                    _t3(s_e), _t3(s_ft), _t3(fdot_id))
         self.I[B.I_GUARD_ACTIVE] += hit
         self.I[B.I_CROSS_CAPPED] += capped
         return u

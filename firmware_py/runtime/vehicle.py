@@ -219,6 +219,10 @@ class VehicleLoop:
         reg.register("gc_collections", lambda: self.gc.collections, "garbage collections run")
         reg.register("inner_rejected", lambda: self.inner.rejected_inputs,
                      "inner-loop inputs rejected (non-finite)")
+        # the law's own guard counts (a test's stand-in controller that keeps none adds 0)
+        reg.register("law_cross_capped",
+                     lambda: getattr(self.controller, "cross_gain_capped", 0),
+                     "ticks where (13)'s cross-coupling gain was capped (core/backstepping.py)")
         # MavPort's own counts (a port that keeps none, as the tests' fakes, adds 0)
         ports = self.ports
         reg.register("foreign_states", lambda: sum(getattr(p, "foreign_states", 0) for p in ports),

@@ -12,9 +12,11 @@
 - One firmware is stopped for 1 s (SIGSTOP), under the simulator's vehicle timeout: the fleet waits
   for it, and the simulator's keepalive keeps the other two out of their failsafe.
 - One firmware is killed mid-flight (jsbsim-b, 10 s in; its command goes to trim while it is
-  dead): the simulator reports it (by system id) and flies on, the others drop it from the graph
-  (counted) and keep formation; restarted, it answers again ("answers again"), reports its rejoin,
-  places its virtual target at the nearest point of its path and comes back to the others' error.
+  dead, for 1 s or 7 s of the others' flight, the latter also under backstepping): the simulator
+  reports it (by system id) and flies on, the others drop it from the graph (counted) and keep
+  formation; restarted, it answers again ("answers again"), reports its rejoin, places its
+  virtual target at the nearest point of its path, comes back to the others' error and leaves
+  the others at theirs.
 - The simulator is killed: every firmware enters failsafe and exits cleanly when told to (SIGINT,
   within a deadline, status 130, no traceback); nothing hangs.
 """

@@ -8,7 +8,8 @@ Flown with backstepping, as test_hil_formation_integrity.py is and for the same 
 proposed law's closed loop on jsbsim-b is chaotic (docs/controller.md "Leaving the formation"),
 and its own formation is up to 2 m out of shape without any fault, so "within 2 m of its slot"
 is not a state it holds. The in-process counterpart is core/test_rejoin_slot.py (model (1), an
-airspeed hold in place of the aircraft: restart 30.4 s, re-arm 27.6 s).
+airspeed hold in place of the aircraft: restart 33.9 s, re-arm 26.8 s with the ramp and the cap
+below).
 
 Measured here (2026-12-17, load 3–5; lockstep, so the figures move only with the wall-clock tick
 the fault and the return land on):
@@ -33,6 +34,10 @@ the fault and the return land on):
   swing later, at ~38–40 s. So 40 s was not a bound of the measured figures. It is now 55 s:
   their maximum, 40.07 s, plus ~35 % (the margin the re-arm bound keeps, 75 s over 55.3 s). A
   figure above 55 s would be a third swing, which no run has shown.
+* With the rejoin along jsbsim-b's 20 s ramp and (13)'s cross-coupling gain capped at 10·k3
+  (2026-12-24 evening, one run each, idle): restart back within 2 m 31.8 s after it is valid
+  again (peak 28.5 m), re-arm 34.6 s (peak 42.2 m; the glide's along-track gap no longer swings
+  for 20 s). Both inside the bounds, which are kept until more runs of this code are measured.
 """
 from __future__ import annotations
 

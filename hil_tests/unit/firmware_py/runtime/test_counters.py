@@ -5,7 +5,7 @@ import pytest
 
 from firmware_py.runtime.app import perf_dict
 from firmware_py.runtime.counters import LOOP_COUNTERS, CounterRegistry, LoopCounters
-from hil_tests.support.runtime_fakes import feed_tick, make_loop, state
+from hil_tests.support.runtime_fakes import feed_tick, make_loop, scenario, state
 
 
 def test_a_counter_is_registered_once():
@@ -44,3 +44,19 @@ def test_sys_status_error_count_is_the_registry_total_of_refused_inputs():
     assert sent[-1][2] == 1
     nvf = dict(gcs.of("named_value_float"))
     assert nvf["T_MISS"] == loop.counters.value("misses")
+
+
+def test_the_laws_cross_coupling_cap_count_is_in_the_report():
+    """The law's count of ticks whose (13) cross-coupling gain was capped (core/backstepping.py)
+    reaches the firmware's report; a stand-in law that keeps none reports 0."""
+    from firmware_py.runtime.clock import FakeClock
+    from firmware_py.runtime.vehicle import VehicleLoop
+    from hil_tests.support.runtime_fakes import FakePort
+
+    loop = VehicleLoop(scenario(), 1, FakeClock(), sim_port=FakePort(), gc_mode="never",
+                       log=lambda text: None)
+    loop.controller.bs.cross_capped = 7
+    assert loop.counters.value("law_cross_capped") == 7
+    assert perf_dict(loop)["law_cross_capped"] == 7
+    stand_in, *_ = make_loop()
+    assert stand_in.counters.value("law_cross_capped") == 0

@@ -35,9 +35,10 @@ the fault and the return land on):
   their maximum, 40.07 s, plus ~35 % (the margin the re-arm bound keeps, 75 s over 55.3 s). A
   figure above 55 s would be a third swing, which no run has shown.
 * With the rejoin along jsbsim-b's 20 s ramp and (13)'s cross-coupling gain capped at 10·k3
-  (2026-12-24 evening, one run each, idle): restart back within 2 m 31.8 s after it is valid
-  again (peak 28.5 m), re-arm 34.6 s (peak 42.2 m; the glide's along-track gap no longer swings
-  for 20 s). Both inside the bounds, which are kept until more runs of this code are measured.
+  (2026-12-24 evening, three runs each, idle): restart back within 2 m 31.8, 33.4 and 32.6 s
+  after it is valid again (peak 28.5–34.5 m), re-arm 34.6, 34.1 and 55.7 s (peak 40.8–44.6 m):
+  bimodal, as the restart was, when a late swing puts "for good" 20 s later. All inside the
+  bounds, which are kept.
 """
 from __future__ import annotations
 

@@ -358,9 +358,10 @@ REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max 
 REJOIN_SPEED_FACTOR = "2"
 REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is left on trim
 # How long the others fly on without it before the simulator is stopped for the restart, and
-# with which law. 1 s: the short outage, back ~9 m off its path. 7 s: the long one, 35-63 m off,
-# from where the backstepping law orbited its target at up to 126 m, never back, and the proposed
-# variant swung 4-66 m, until (13)'s cross-coupling gain was capped (docs/controller.md "Rejoin").
+# with which law. 1 s: the short outage, back 5-9 m off its path. 7 s: the long one, 17-54 m off,
+# from where the backstepping law orbited its target at up to 107 m, never back, and the proposed
+# variant swung 8-48 m, until (13)'s cross-coupling gain was capped and the rejoin flown along
+# jsbsim-b's 20 s ramp (docs/controller.md "Rejoin": either alone does not bring it back).
 REJOIN_CASES = [pytest.param(1.0, None, id="1s-on-trim"),
                 pytest.param(7.0, None, id="7s-on-trim"),
                 pytest.param(7.0, "backstepping", id="7s-on-trim-backstepping")]

@@ -672,6 +672,7 @@ class FormationController:
         self.bs.k1 = float(p.FORM_K1)
         self.bs.k2 = float(p.FORM_K2)
         self.bs.k3 = float(p.FORM_K3)
+        self.bs.cross_k3 = float(p.FORM_XCAP_K3)
         self.esn.lam = float(p.ESN_LAMBDA)
         self.esn.sigma = float(p.ESN_SIGMA)
         self.esn.alpha = float(p.ESN_ALPHA)

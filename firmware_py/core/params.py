@@ -50,6 +50,7 @@ _SERVED: tuple[tuple[str, str, bool], ...] = (
     ("FORM_K1", "controller.k1", False),
     ("FORM_K2", "controller.k2", False),
     ("FORM_K3", "controller.k3", False),
+    ("FORM_XCAP_K3", "controller.cross_gain_max_k3", False),
     ("FORM_KIND", "controller.kind", False),
     ("ESN_LAMBDA", "esn.lambda_", False),
     ("ESN_SIGMA", "esn.sigma", False),

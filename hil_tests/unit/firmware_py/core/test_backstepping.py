@@ -155,3 +155,19 @@ def test_cross_coupling_cap_follows_k3():
     u = np.array(bs.feedback(G, (0, 0, 0), e, ft, (0, 0, 0), s_ft, (0, 0, 0)))
     np.testing.assert_allclose(u, -np.linalg.solve(np.eye(3) * 30, _v_of(bs, 20.0, e, ft, s_ft)),
                                rtol=1e-8)
+
+
+def test_the_cap_is_the_mavlink_parameter_form_xcap_k3():
+    """A GCS sets the cap as FORM_XCAP_K3; the law takes it between ticks (apply_params)."""
+    from firmware_py.core import blocks as B
+    from firmware_py.core.formation import FormationController
+    from firmware_py.core.params import param_defaults
+    from firmware_py.scenario import load_scenario
+
+    sc = load_scenario("jsbsim-b")
+    c = FormationController(sc, 0)
+    p = param_defaults(sc, 1)
+    assert p.FORM_XCAP_K3 == 10.0 == c.bs.cross_k3
+    p.FORM_XCAP_K3 = 2.5
+    c.apply_params(p)
+    assert c.bs.cross_k3 == 2.5 == c.F[B.BS_CROSS_K3]

@@ -48,8 +48,6 @@ from sitl.jsbsim_backend import JSBSimBackend  # noqa: E402
 SETTLE_S = 40.0
 
 
-
-
 def fly_step(scenario, step_m_s: float, seconds: float, ref_filter_s: float = 0.0,
              accel_gain: float = 0.0, speed_ff: float = 0.0):
     """(t after the step in s, airspeed − the airspeed at the step in m/s) every tick, and the

@@ -489,9 +489,11 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
     per_s = [e_new[j:j + ticks_per_s].max() for j in range(0, len(e_new), ticks_per_s)]
     last_2s = e_new[-2 * ticks_per_s:].max()
     t_end = end.t_us[victim][-1]
-    others_2s = max(np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000)
-                                      & (end.t_us[s] <= t_end)]).max()
-                    for s in others)
+    # each other vehicle's max |e| over the same last 2 s
+    others_late = {s: np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000)
+                                        & (end.t_us[s] <= t_end)]).max()
+                   for s in others}
+    others_2s = max(others_late.values())
     print(f"UAV {victim} killed at t = {t_kill_us / 1e6:.2f} s, back at t = "
           f"{t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
           f"tick, nearest point of its path {nearest:.2f} m (its θ {off_m:.2f} m from that "
@@ -508,8 +510,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         f"{REJOIN_LIMIT:g} × the others' {others_2s:.3g} m")
     # and it did not take the others with it: at the end they are within the growth limit of
     # their error before the kill, as while it was gone
-    for s in others:
-        late = np.abs(end.e_m[s][(end.t_us[s] > t_end - 2_000_000) & (end.t_us[s] <= t_end)]).max()
+    for s, late in others_late.items():
         assert late <= LOSS_GROWTH_LIMIT * before_kill[s] + 1.0, (s, before_kill[s], late)
     for s, (_rc, how) in stopped.items():
         assert how in ("exited", "sigint"), f"firmware {s} needed {how}"

@@ -165,6 +165,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                doc="a vehicle back in the formation flies from where it is to "
                                    "its slot along a C2 ramp of this many seconds (0: the law "
                                    "takes the whole error at once)"),
+        "rejoin_ramp_speed_m_s": Field("float", 0.0, lo=0.0, hi=100.0,
+                                       doc="the rejoin ramp is stretched beyond rejoin_ramp_s "
+                                           "so that it asks for at most this speed towards "
+                                           "the slot (0: rejoin_ramp_s whatever the error)"),
+        "rejoin_gate_m": Field("float", 0.0, lo=0.0, hi=1e4,
+                               doc="a vehicle back in the formation is out of its neighbours' "
+                                   "consensus and coordination (its neighbour state invalid) "
+                                   "until its ramp is flown and it is within this many metres "
+                                   "of its slot (0: in from the rejoin on)"),
     },
     "esn": {
         "reservoir": Field("int", 100, lo=1, hi=5000,

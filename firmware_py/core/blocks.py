@@ -59,6 +59,9 @@ _F, F_FIXED = _layout([
     ("RJ_RAMP_S", 1), ("RJ_T0_S", 1), ("RJ_E0", 3),
     # (13)'s cross-coupling term: the most gain it may put on f̃, in k3 (backstepping.py)
     ("BS_CROSS_K3", 1),
+    # the rejoin's gate and the ramp's top speed (formation.py, rejoin_gate_m and
+    # rejoin_ramp_speed_m_s), and this rejoin's ramp duration (RJ_RAMP_S or longer)
+    ("RJ_GATE_M", 1), ("RJ_SPEED_M_S", 1), ("RJ_T_S", 1),
 ])
 BS_K1 = _F["BS_K1"]
 BS_K2 = _F["BS_K2"]
@@ -99,6 +102,9 @@ RJ_RAMP_S = _F["RJ_RAMP_S"]
 RJ_T0_S = _F["RJ_T0_S"]
 RJ_E0 = _F["RJ_E0"]
 BS_CROSS_K3 = _F["BS_CROSS_K3"]
+RJ_GATE_M = _F["RJ_GATE_M"]
+RJ_SPEED_M_S = _F["RJ_SPEED_M_S"]
+RJ_T_S = _F["RJ_T_S"]
 
 # ---------------------------------------------------------------- I (int64)
 _I, I_SIZE = _layout([
@@ -119,6 +125,8 @@ _I, I_SIZE = _layout([
     ("I_RJ_ACTIVE", 1),
     # ticks where (13)'s cross-coupling gain was capped (backstepping.py)
     ("I_CROSS_CAPPED", 1),
+    # back from a rejoin but not yet in its slot: its neighbour state is not the formation's
+    ("I_RJ_JOINING", 1),
 ])
 I_INDEX = _I["I_INDEX"]
 I_N = _I["I_N"]
@@ -151,6 +159,7 @@ I_SYNC_REJ = _I["I_SYNC_REJ"]
 I_REJOIN_PENDING = _I["I_REJOIN_PENDING"]
 I_RJ_ACTIVE = _I["I_RJ_ACTIVE"]
 I_CROSS_CAPPED = _I["I_CROSS_CAPPED"]
+I_RJ_JOINING = _I["I_RJ_JOINING"]
 
 # ---------------------------------------------------------------- O (float64): ControlOutput
 _O, O_SIZE = _layout([

@@ -151,6 +151,7 @@ __all__ = ["E_RUNAWAY_M", "KINDS", "ControlOutput", "FormationController", "Stab
 
 E_RUNAWAY_M = 1e6
 REJOIN_ITERATIONS = 30
+RAMP_PEAK_RATE = 1.875  # the smoothstep's steepest slope, ds/dτ at τ = 1/2 (30/16)
 REJOIN_MAX_STEP_M = 200.0  # a Newton step moves the target at most this far along the path
 
 
@@ -298,11 +299,25 @@ def rejoin(F, I, time_usec, x, y, zp, psi, gam, V, start):
     I[I_REJOINED_AT] = time_usec
     if F[B.RJ_RAMP_S] > 0.0:
         # the ramp starts from the error the law would see now, e = p − Δp − p0(θ)
-        F[B.RJ_T0_S] = t_s
-        F[B.RJ_E0] = r0 - v[0]
-        F[B.RJ_E0 + 1] = r1 - v[1]
-        F[B.RJ_E0 + 2] = r2 - v[2]
-        I[B.I_RJ_ACTIVE] = 1
+        _start_rejoin_ramp(F, I, t_s, r0 - v[0], r1 - v[1], r2 - v[2])
+    if F[B.RJ_GATE_M] > 0.0:
+        I[B.I_RJ_JOINING] = 1  # out of its neighbours' formation until it is in its slot
+
+
+@njit(cache=True)
+def _start_rejoin_ramp(F, I, t_s, e0, e1, e2):
+    """The ramp from e0 at t_s; its duration T = rejoin_ramp_s, or longer where that would ask
+    for more than rejoin_ramp_speed_m_s (the smoothstep's peak rate is RAMP_PEAK_RATE·e0/T)."""
+    F[B.RJ_T0_S] = t_s
+    F[B.RJ_E0] = e0
+    F[B.RJ_E0 + 1] = e1
+    F[B.RJ_E0 + 2] = e2
+    T = F[B.RJ_RAMP_S]
+    v_top = F[B.RJ_SPEED_M_S]
+    if v_top > 0.0:
+        T = max(T, RAMP_PEAK_RATE * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) / v_top)
+    F[B.RJ_T_S] = T
+    I[B.I_RJ_ACTIVE] = 1
 
 
 @njit(cache=True)
@@ -312,9 +327,11 @@ def _with_rejoin_ramp(F, I, d, t_s):
     offsets' reconfiguration ramps use (offsets.py). A rejoin becomes a reconfiguration of the
     vehicle's own offset, from where it is (the law sees e = 0 at the rejoin, not e0) to its
     slot, C2 at both ends; the law tracks it with r's derivatives as feed-forward, so its demand
-    is the ramp's (≤ 5.8 e0/T² of acceleration) instead of k1·e0 at once. The velocity error of
-    the rejoin is the law's from the start. Done (I_RJ_ACTIVE = 0) at τ ≥ 1."""
-    T = F[B.RJ_RAMP_S]
+    is the ramp's (≤ 1.875 e0/T of speed, ≤ 5.8 e0/T² of acceleration) instead of k1·e0 at
+    once. T is this rejoin's (RJ_T_S: rejoin_ramp_s, stretched by `rejoin` so that the speed
+    stays within rejoin_ramp_speed_m_s). The velocity error of the rejoin is the law's from the
+    start. Done (I_RJ_ACTIVE = 0) at τ ≥ 1."""
+    T = F[B.RJ_T_S]
     tau = (t_s - F[B.RJ_T0_S]) / T if T > 0.0 else 1.0
     if tau >= 1.0:
         I[B.I_RJ_ACTIVE] = 0
@@ -420,9 +437,11 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
     # kinematics use the same ϕ + c. Off (path_sync = none, or no θ given): c = 0, the paper's law.
     c_sync = 0.0
     dv_sync = 0.0
+    disagreement = 0.0  # mean θ_i − θ_j over the neighbours used (rad)
+    speed = 0.0
     if I[I_SYNC_ACTIVE] != 0:
         speed = math.sqrt(p[3] * p[3] + p[4] * p[4] + p[5] * p[5])
-        c_sync, dv_sync, _, _, rej = path_sync_s(th, ph, speed, nbr_theta, a, n, me,
+        c_sync, dv_sync, disagreement, _, rej = path_sync_s(th, ph, speed, nbr_theta, a, n, me,
                                                  F[B.SYNC_GAIN], F[B.SYNC_FRAC],
                                                  F[B.TH_THETA_DOT_MAX], F[B.SYNC_DAMP_S],
                                                  F[B.SYNC_LAG_S], dt,
@@ -435,6 +454,15 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
     ph_k = ph + c_sync if c_sync != 0.0 else ph
     f, Fv, G = kinematics_s(V, psi, gam, p[3], p[4], p[5], p[6], p[7], p[8], ph_k)
     e = (x - d[0] - p[0], y - d[1] - p[1], zp - d[2] - p[2])       # (2)
+    if I[B.I_RJ_JOINING] != 0 and I[B.I_RJ_ACTIVE] == 0:
+        # the rejoin's gate (rejoin_gate_m): back in its neighbours' formation once its ramp is
+        # flown and it is within the gate of its slot: across the path (its e, now that the
+        # ramp no longer moves its offset) and along it (its θ's disagreement with theirs, in
+        # metres of path); latched until the next rejoin
+        gate = F[B.RJ_GATE_M]
+        if (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] <= gate * gate
+                and abs(disagreement) * speed <= gate):
+            I[B.I_RJ_JOINING] = 0
     dp_dot = (d[3], d[4], d[5])
     k1 = F[B.BS_K1]; k2 = F[B.BS_K2]
     s_e = consensus(e[0], e[1], e[2], nbr, 0, a, me)
@@ -577,6 +605,17 @@ class FormationController:
     ticks = ISlot(I_TICKS, "IB")
     rejoined_at_usec = ISlot(I_REJOINED_AT, "IB")  # a first tick after t = 0: θ placed by rejoin
     rejoin_ramp_active = ISlot(B.I_RJ_ACTIVE, "IB")  # a rejoin ramp under way (rejoin_ramp_s)
+    # back from a rejoin, not yet within rejoin_gate_m of its slot: its neighbour state is not
+    # the formation's (the firmware publishes it invalid)
+    joining = BSlot(B.I_RJ_JOINING, "IB")
+
+    @property
+    def rejoin_error_m(self) -> float:
+        """How far off its target point the vehicle was at its last rejoin: the ramp's e0, or
+        (no ramp) |e| as published."""
+        F = self.F
+        v = F[B.RJ_E0:B.RJ_E0 + 3] if F[B.RJ_RAMP_S] > 0.0 else self.pub[0]
+        return float(math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
     cross_gain_capped = ISlot(B.I_CROSS_CAPPED, "IB")  # ticks where (13)'s cross gain was capped
     _diverged = BSlot(I_DIVERGED, "IB")
     _div_at = ISlot(I_DIV_AT, "IB")
@@ -632,6 +671,8 @@ class FormationController:
         F[B.SYNC_DAMP_S] = self.sync.damping_s
         F[B.SYNC_LAG_S] = self.sync.lag_s
         F[B.RJ_RAMP_S] = float(ctl.rejoin_ramp_s)  # 0: no ramp, the rejoin as before
+        F[B.RJ_SPEED_M_S] = float(ctl.rejoin_ramp_speed_m_s)  # 0: the ramp takes T whatever e0
+        F[B.RJ_GATE_M] = float(ctl.rejoin_gate_m)  # 0: in the formation from the rejoin on
         self._no_theta = np.zeros(n)  # the neighbour-θ argument of a tick given none
         F[FM_THETA_SCALE] = self.theta_scale
         F[FM_FILTER_W] = self.filter_w
@@ -693,6 +734,7 @@ class FormationController:
         IB[I_REJOINED_AT] = -1
         IB[I_REJOIN_PENDING] = 0
         IB[B.I_RJ_ACTIVE] = 0
+        IB[B.I_RJ_JOINING] = 0
         IB[I_SYNC_REJ] = 0
         IB[I_REJ_INPUTS] = 0
         IB[I_REJ_NBRS] = 0
@@ -713,6 +755,10 @@ class FormationController:
         and the airspeed correction brings the vehicle into its slot (issue 12; a jump of θ to
         the neighbours' mean was measured worse: docs/controller.md "Rejoin")."""
         self.IB[I_REJOIN_PENDING] = 1
+        if self.F[B.RJ_GATE_M] > 0.0:
+            # out of the formation from now, not from the next tick: the NBR row of this tick
+            # already says so (the compiled `rejoin` sets it again)
+            self.IB[B.I_RJ_JOINING] = 1
 
     def update(self, time_usec: int, own: np.ndarray, nbr: np.ndarray, nbr_valid: np.ndarray,
                adjacency_row: np.ndarray, out: ControlOutput,
@@ -731,5 +777,5 @@ class FormationController:
                           nbr_valid, adjacency_row, nbr_theta)
 
 
-guard_cache(__file__, _finite3, _clip, _hold_safe, _dist2, rejoin, _with_rejoin_ramp,
-            formation_step)
+guard_cache(__file__, _finite3, _clip, _hold_safe, _dist2, rejoin, _start_rejoin_ramp,
+            _with_rejoin_ramp, formation_step)

@@ -28,6 +28,8 @@ LOOP_COUNTERS: tuple[tuple[str, str], ...] = (
     ("law_rejections", "ticks the law rejected an input (its return code was not 0)"),
     ("compute_misses", "ticks whose compute took longer than the tick"),
     ("errors", "exceptions caught in the law (answered with the failsafe command)"),
+    ("slot_joins", "rejoins that reached their slot and were taken back into the formation "
+                   "(controller.rejoin_gate_m)"),
 )
 
 

@@ -150,12 +150,13 @@ class VehicleLoop:
         # the vehicle is. The neighbours' θ_j go to a law whose coordination is on.
         self._sync_on = bool(getattr(getattr(self.controller, "sync", None), "enabled", False))
         self._law_ok = True
-        self._published_valid = True  # the last NBR valid flag sent
+        self._published_valid = True  # flies_formation() at the last NBR sent
         self.formation_groups = 1  # connected groups of the formation as this vehicle sees it
         # what the last split count was computed from (_report_split recounts only on a change)
         self._split_dropouts = self._split_returns = self._split_topology = -1
         self._split_own_in = False
-        self._sim_restart_told = False
+        # told once: a restarted simulator; this vehicle joining (_report_joining)
+        self._sim_restart_told = self._joining_told = False
         self.gcs_protocol = GcsProtocol(self)  # modes, rates, home, requests: gcs_protocol.py
         self.counters = self._register_counters()
 
@@ -558,15 +559,18 @@ class VehicleLoop:
             return
         ns = self.nstate
         ns.time_usec = sim_time
-        ns.valid = valid = self.flies_formation(fs)
-        if valid and not self._published_valid:
+        flies = self.flies_formation(fs)
+        if flies and not self._published_valid:
             # back in the formation (re-armed, failsafe cleared, told to rejoin): the law places
             # its θ where the vehicle is at its next tick; the coordination does the rest
             rejoin = getattr(self.controller, "request_rejoin", None)
             if (rejoin is not None and self._rejoin_asked_usec != sim_time
                     and getattr(self.controller, "rejoined_at_usec", -1) != sim_time):
                 rejoin()
-        self._published_valid = valid
+        self._published_valid = flies
+        # a vehicle back but not yet in its slot (controller.rejoin_gate_m) flies the law and
+        # hears its neighbours, but they do not count it until it is there (core: `joining`)
+        ns.valid = flies and not getattr(self.controller, "joining", False)
         ns.topology = self.graph.index
         sp.send_neighbour(ns)
         if new_state or time_usec is None or fs:
@@ -662,6 +666,7 @@ class VehicleLoop:
             # vehicle is (core)
             self._statustext(P.MAV_SEVERITY_NOTICE, f"rejoined at t={time_usec / 1e6:.1f}s "
                                                     f"theta={self.cout.theta_rad:.4g}")
+        self._report_joining(time_usec)
         if rc != 0:
             self.count.law_rejections += 1
             if getattr(self.cout, "diverged", False) and not self._divergence_reported:
@@ -697,6 +702,23 @@ class VehicleLoop:
         self.count.gap_substeps += steps - 1
         for j in range(1, steps):
             self._law_update(last + gap * j // steps)
+
+    def _report_joining(self, time_usec: int) -> None:
+        """The GCS is told when a vehicle back is held out of the formation until it is in its
+        slot (controller.rejoin_gate_m), and when it is in again."""
+        joining = bool(getattr(self.controller, "joining", False))
+        if joining == self._joining_told:
+            return
+        self._joining_told = joining
+        if joining:
+            gate_m = float(self.scenario.controller.rejoin_gate_m)
+            off_m = float(getattr(self.controller, "rejoin_error_m", math.nan))
+            self._statustext(P.MAV_SEVERITY_NOTICE,
+                             f"joining {off_m:.0f} m off: out until within {gate_m:g} m")
+        else:
+            self.count.slot_joins += 1
+            self._statustext(P.MAV_SEVERITY_NOTICE, f"in its slot at t={time_usec / 1e6:.1f}s: "
+                                                    "in formation")
 
     def _report_split(self) -> None:
         """A formation that falls apart keeps flying, group by group: the GCS is told once per

@@ -363,16 +363,27 @@ REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is 
 # from where the backstepping law orbited its target at up to 107 m, never back, and the proposed
 # variant swung 8-48 m, until (13)'s cross-coupling gain was capped and the rejoin flown along
 # jsbsim-b's 20 s ramp (docs/controller.md "Rejoin": either alone does not bring it back).
-# The 7 s cases run only when FORMATION_LONG_REJOIN=1: where the vehicle is after 7 s on trim
-# depends on the wall-clock instant of the kill (t = 10.2-10.8 s, in the transient), and from
-# 31-37 m both came back (2026-12-24), but in a CI run the proposed variant was 65 m off and
-# swung 10-47 m to the end, never back. A rejoin from that far is not handled yet
-# (docs/controller.md "Rejoin"), so these are measurements, not CI tests.
+# Where the vehicle is after 7 s on trim depends on the wall-clock instant of the kill (t =
+# 10.2-10.8 s, in the transient): 22-65 m off. From 65 m a CI run of the proposed variant swung
+# 10-47 m to the end, never back, and these cases were taken out of CI; jsbsim-b's rejoin now
+# stretches its ramp to keep within 2.5 m/s and holds the vehicle out of the others' formation
+# until it is within 10 m of its slot (rejoin_ramp_speed_m_s, rejoin_gate_m; docs/controller.md
+# "Rejoin"). 14 s on trim is the far case, 80-153 m off: the vehicle came back from 80 m (in its
+# slot 66 s after its return) and 127 m (95 s), not from 153 m within 110 s (swinging 60-216 m
+# off its ramp's target), so that case checks only what the gate guarantees: it is held out, and
+# the others fly on as they did without it. The backstepping 7 s case runs with
+# FORMATION_LONG_REJOIN=1 (CI time; it is the same mechanism).
 _LONG = pytest.mark.skipif(os.environ.get("FORMATION_LONG_REJOIN") != "1",
                            reason="FORMATION_LONG_REJOIN=1 runs the long outage's measurements")
-REJOIN_CASES = [pytest.param(1.0, None, id="1s-on-trim"),
-                pytest.param(7.0, None, id="7s-on-trim", marks=_LONG),
-                pytest.param(7.0, "backstepping", id="7s-on-trim-backstepping", marks=_LONG)]
+# (time on trim, law, seconds flown after the return, whether it must be back by then)
+REJOIN_CASES = [pytest.param(1.0, None, REJOIN_FLY_S, True, id="1s-on-trim"),
+                pytest.param(7.0, None, REJOIN_FLY_S, True, id="7s-on-trim"),
+                pytest.param(7.0, "backstepping", REJOIN_FLY_S, True,
+                             id="7s-on-trim-backstepping", marks=_LONG),
+                pytest.param(14.0, None, 60.0, False, id="14s-on-trim-held-out")]
+NOT_DRAGGED = (1.1, 0.5)  # the others' max |e| after its return ≤ 1.1 × theirs while it was out
+# (from 2 s after the kill to its return) + 0.5 m: the issue's "within 10 %" of their flight
+# without it. Without the gate, from 125 m off, it dragged them from 2-3 m to 13-14 m.
 
 
 def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tuple[float, float]:
@@ -393,11 +404,13 @@ def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tupl
 
 @pytest.mark.timeout(300)
 @pytest.mark.slow
-@pytest.mark.parametrize(("on_trim_s", "kind"), REJOIN_CASES)
-def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_s, kind, procs,  # noqa: PLR0915 -- one kill/restart scenario; not split yet
-                                                                        tmp_path):
+@pytest.mark.parametrize(("on_trim_s", "kind", "fly_s", "back"), REJOIN_CASES)
+def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_s, kind, fly_s,  # noqa: PLR0915, C901 -- one kill/restart scenario; not split yet
+                                                                        back, procs, tmp_path):
     from firmware_py.scenario import load_scenario
-    over = {"scenario.duration_s": 90.0, "sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"}
+    duration_s = KILL_AFTER_S + on_trim_s + REJOIN_OUTAGE_SLACK_S + fly_s + 5.0
+    over = {"scenario.duration_s": duration_s, "sitl.vehicle_timeout_ms": 300,
+            "sitl.on_timeout": "trim"}
     if kind is not None:
         over["controller.kind"] = kind
     sc = load_scenario(REJOIN_SCENARIO, over)
@@ -434,11 +447,13 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
                  60, what="the restarted firmware's first heartbeat")
         flight.sim.signal(signal.SIGCONT)
         sim_stopped = False
-        n_back = int(REJOIN_FLY_S * ticks_per_s)
-        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + n_back, 120,
-                 what=f"the restarted firmware flying {REJOIN_FLY_S:g} s again")
+        n_back = int(fly_s * ticks_per_s)
+        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + n_back,
+                 60 + fly_s, what=f"the restarted firmware flying {fly_s:g} s again")
         end = flight.nbr()
         rejoin_text = _first_text(flight.fw_gcs[victim], "rejoined")
+        joining_text = _first_text(flight.fw_gcs[victim], "joining ")
+        in_slot_text = _first_text(flight.fw_gcs[victim], "in its slot")
     finally:
         if sim_stopped:
             flight.sim.signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
@@ -464,7 +479,27 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
     # The restarted one says it rejoined, is valid again, starts where it is and comes back.
     assert rejoin_text is not None, "the restarted firmware did not report its rejoin"
     v = end.valid[victim][len(mid.t_us[victim]):]
-    assert v[-100:].all(), "the restarted firmware does not publish valid neighbour states"
+    t_new = end.t_us[victim][len(mid.t_us[victim]):]
+    # held out of the others' formation until it is in its slot (controller.rejoin_gate_m), at
+    # least for its ramp, and the GCS told
+    assert sc.controller.rejoin_gate_m > 0 and joining_text is not None
+    n_ramp = int(sc.controller.rejoin_ramp_s * ticks_per_s)
+    assert not v[:n_ramp].any(), "valid before its ramp was flown"
+    if back:
+        assert v[-100:].all(), "the restarted firmware does not publish valid neighbour states"
+        assert in_slot_text is not None
+        t_in_us = int(t_new[np.flatnonzero(v)[0]])
+        assert not v[t_new < t_in_us].any()
+        print(f"UAV {victim}: in the formation again {(t_in_us - t_new[0]) / 1e6:.1f} s "
+              "after its return")
+    # the others flew on after its return as they did while it was out (NOT_DRAGGED)
+    for s in others:
+        t, e = end.t_us[s], np.abs(end.e_m[s])
+        out_max = e[(t > t_kill_us + 2_000_000) & (t < t_new[0])].max()
+        after_max = e[t >= t_new[0]].max()
+        print(f"UAV {s}: max |e| {out_max:.3g} m while UAV {victim} was out, {after_max:.3g} m "
+              "after its return")
+        assert after_max <= NOT_DRAGGED[0] * out_max + NOT_DRAGGED[1], (s, out_max, after_max)
     assert np.isfinite(end.e_m[victim]).all()
     from tools.flight.fly import load_record
 
@@ -505,7 +540,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         "it: its virtual target was not placed where it is")
     expected_first = 0.0 if sc.controller.rejoin_ramp_s > 0 else nearest
     assert abs(placed - expected_first) <= PLACEMENT_TOL_M, (placed, expected_first, nearest)
-    assert last_2s <= REJOIN_LIMIT * others_2s, (
+    assert not back or last_2s <= REJOIN_LIMIT * others_2s, (
         f"the restarted vehicle is {last_2s:.3g} m off over its last 2 s, more than "
         f"{REJOIN_LIMIT:g} × the others' {others_2s:.3g} m")
     # and it did not take the others with it: at the end they are within the growth limit of

@@ -42,6 +42,7 @@ the fault and the return land on):
 """
 from __future__ import annotations
 
+import math
 import signal
 import time
 
@@ -123,14 +124,24 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
     nbr = flight.nbr()
     t_v, valid_v = np.asarray(nbr.t_us[VICTIM]) * 1e-6, np.asarray(nbr.valid[VICTIM])
     t_off = t_v[~valid_v][0] if fault == "rearm" else t_v[t_v < BACK_S][-1]
-    t_on = t_v[(t_v > t_off) & valid_v][0]  # its first valid NBR back
+    # back: re-armed once it was at BACK_S (its rows went on, invalid), or the restarted
+    # firmware's first row
+    t_on = BACK_S if fault == "rearm" else t_v[t_v > t_off][0]
+    # in the formation again: its first valid row, once the gate has it within
+    # controller.rejoin_gate_m of its slot (across the path and along it)
+    t_valid = t_v[(t_v > t_off) & valid_v][0]
     ts, slot = _slot_error_m(sc, flight.truth())
     peak = slot[ts > OUT_S].max()
     back = time_back_s(ts, slot, t_on)
-    print(f"\n{fault}: out at t = {t_off:.3f} s, valid again at t = {t_on:.3f} s; slot error "
-          f"peak {peak:.1f} m, back within 2 m {back:.1f} s after that; " + " ".join(
+    slot_at_valid = slot[np.argmin(abs(ts - t_valid))]
+    print(f"\n{fault}: out at t = {t_off:.3f} s, back at t = {t_on:.3f} s, valid again at "
+          f"t = {t_valid:.3f} s ({slot_at_valid:.1f} m from its slot); slot error peak "
+          f"{peak:.1f} m, back within 2 m {back:.1f} s after its return; " + " ".join(
               f"{x:g}:{slot[np.argmin(abs(ts - x))]:.1f}" for x in range(30, int(END_S) + 1, 5)))
     assert OUT_S <= t_off < OUT_S + 2.0 and BACK_S <= t_on < BACK_S + 3.0
     assert slot[(ts > t_off) & (ts <= t_on + 5.0)].max() > 20.0  # the outage did throw it out
+    gate_m = sc.controller.rejoin_gate_m
+    assert t_valid > t_on + 5.0  # held out while it was far
+    assert slot_at_valid <= math.sqrt(2.0) * gate_m  # across and along, each within the gate
     assert back <= BACK_WITHIN_S[fault]
     assert slot[ts >= END_S - 10.0].max() < 2.0  # and it stays there

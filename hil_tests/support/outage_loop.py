@@ -78,7 +78,9 @@ def fly(sc, kind: str, victim: int, out_s: float, back_s: float, end_s: float, *
             assert not o.diverged, (i, t_us, o.first_nonfinite)
             ctrls[i].publish_into(nbr_next[i])
             th_next[i] = o.theta_rad
-            valid_next[i] = not out_now  # disarmed: the law runs, the row says invalid
+            # disarmed: the law runs, the row says invalid; back but not yet in its slot
+            # (controller.rejoin_gate_m): the same, as vehicle.py publishes it
+            valid_next[i] = not out_now and not ctrls[i].joining
             phi_c[i] = o.phi_c_rad
             gamma_c[i] = o.gamma_c_rad
             v_cmd[i] = (disarm_airspeed_m_s if out_now else v_ref[i]) + (

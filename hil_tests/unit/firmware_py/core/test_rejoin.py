@@ -67,10 +67,14 @@ def test_first_tick_at_zero_keeps_the_papers_initial_condition(name):
     assert out.theta_rad == sc.leader.theta0_rad
 
 
-def _far_off_start(ramp_s, t_s=50.0, across_m=0.0, heading_off_rad=0.0):
+def _far_off_start(ramp_s, t_s=50.0, across_m=0.0, heading_off_rad=0.0, over=None):
     """jsbsim-b's UAV 2, first tick at t_s (a restarted firmware), `across_m` metres across the
-    path from its target point and its heading `heading_off_rad` off the path's."""
-    sc = load_scenario("jsbsim-b", {"controller.rejoin_ramp_s": ramp_s})
+    path from its target point and its heading `heading_off_rad` off the path's. The ramp is
+    `ramp_s` long whatever the error, and no gate (unless `over` says otherwise)."""
+    fields = {"controller.rejoin_ramp_s": ramp_s, "controller.rejoin_ramp_speed_m_s": 0.0,
+              "controller.rejoin_gate_m": 0.0}
+    fields.update(over or {})
+    sc = load_scenario("jsbsim-b", fields)
     index = 1
     c = FormationController(sc, index)
     lead = sc.leader
@@ -121,7 +125,7 @@ def test_rejoin_ramp_is_the_offsets_smoothstep_with_its_derivatives():
     F = np.zeros(B.F_FIXED)
     I = np.zeros(B.I_SIZE, dtype=np.int64)
     T = 10.0
-    F[B.RJ_RAMP_S] = T
+    F[B.RJ_T_S] = T  # this rejoin's duration (rejoin sets it from RJ_RAMP_S and the top speed)
     F[B.RJ_T0_S] = 3.0
     e0 = np.array([12.0, -5.0, 2.0])
     F[B.RJ_E0:B.RJ_E0 + 3] = e0
@@ -149,3 +153,129 @@ def test_rejoin_ramp_is_on_for_the_airframes_and_off_for_the_paper():
         assert load_scenario(name).controller.rejoin_ramp_s == 0.0
     for name in ("jsbsim-a", "jsbsim-b"):
         assert load_scenario(name).controller.rejoin_ramp_s == 20.0
+
+
+def _ramp_speed_max_m_s(c, t0_s):
+    """The most speed the rejoin ramp under way asks for (|ṙ| over its duration)."""
+    from firmware_py.core import blocks as B
+    from firmware_py.core.formation import _with_rejoin_ramp
+
+    F, I = c.F.copy(), c.IB.copy()
+    T = F[B.RJ_T_S]
+    return max(float(np.linalg.norm(_with_rejoin_ramp(F, I, (0.0,) * 9, t0_s + T * k / 400)[3:6]))
+               for k in range(400))
+
+
+@pytest.mark.parametrize("across_m,expect_T_s", [(20.0, 20.0), (60.0, 1.875 * 60.0 / 2.5)])
+def test_rejoin_ramp_is_stretched_to_keep_within_its_top_speed(across_m, expect_T_s):
+    """rejoin_ramp_speed_m_s = 2.5: from 20 m the 20 s ramp asks for 1.9 m/s and is kept; from
+    60 m it would ask for 5.6 m/s and is stretched to 45 s, which asks for 2.5 m/s."""
+    from firmware_py.core import blocks as B
+
+    sc, c, own = _far_off_start(20.0, across_m=across_m,
+                                over={"controller.rejoin_ramp_speed_m_s": 2.5})
+    n = sc.n_vehicles
+    out = ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    t0_us = 50_000_000
+    assert c.update(t0_us, own, *args, out) == 0
+    assert c.F[B.RJ_T_S] == pytest.approx(expect_T_s, rel=1e-3)
+    assert c.rejoin_error_m == pytest.approx(across_m, abs=0.5)  # what the GCS is told
+    assert _ramp_speed_max_m_s(c, 50.0) <= max(2.5, 1.875 * across_m / 20.0) * 1.001
+    t_end_us = t0_us + int(round(expect_T_s * 1e6))
+    c.update(t_end_us - 2000, own, *args, out)
+    assert c.rejoin_ramp_active == 1
+    c.update(t_end_us + 2000, own, *args, out)
+    assert c.rejoin_ramp_active == 0
+    # speed 0: the ramp takes rejoin_ramp_s whatever the error
+    _, c0, own0 = _far_off_start(20.0, across_m=across_m)
+    c0.update(t0_us, own0, *args, out)
+    assert c0.F[B.RJ_T_S] == 20.0
+    # no ramp: the rejoin's error is the law's first |e|
+    _, cn, ownn = _far_off_start(0.0, across_m=across_m)
+    cn.update(t0_us, ownn, *args, out)
+    assert cn.rejoin_error_m == pytest.approx(float(np.linalg.norm(out.e_m)))
+
+
+def _gated(over=None):
+    fields = {"controller.rejoin_gate_m": 10.0}
+    fields.update(over or {})
+    return _far_off_start(20.0, across_m=30.0, over=fields)
+
+
+def test_rejoin_gate_holds_a_vehicle_out_until_its_ramp_is_flown_and_it_is_in_its_slot():
+    """rejoin_gate_m = 10: out of the formation (`joining`) from its first tick; still out at
+    the ramp's end while 30 m off; in once within 10 m; latched."""
+    sc, c, own = _gated()
+    n = sc.n_vehicles
+    out = ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    t0_us = 50_000_000
+    assert c.update(t0_us, own, *args, out) == 0
+    assert c.joining and c.rejoin_ramp_active == 1
+    assert float(np.linalg.norm(out.e_m)) < 1e-9  # in the ramp's own slot: e = 0, still out
+    c.update(t0_us + 21_000_000, own, *args, out)  # the ramp done, held where it was: 30 m off
+    assert c.rejoin_ramp_active == 0 and c.joining
+    assert float(np.linalg.norm(out.e_m)) > 10.0
+    # one tick later in its slot: its own state 4 m across the path from its target point
+    t_in_s = 71.002
+    theta = float(c.theta.theta)
+    _, d1, _ = c.path.derivatives(theta)
+    across = np.cross(d1, [0.0, 0.0, 1.0])
+    own_in = _vehicle_near_path(sc, c, 1, t_in_s, theta, 4.0 * across / np.linalg.norm(across))
+    c.update(int(t_in_s * 1e6), own_in, *args, out)
+    assert float(np.linalg.norm(out.e_m)) < 10.0
+    assert not c.joining
+    c.update(int(t_in_s * 1e6) + 2000, own, *args, out)  # far again: in stays in
+    assert not c.joining
+
+
+def test_rejoin_gate_counts_the_distance_along_the_path_to_the_neighbours_theta():
+    """In its slot across the path (e = 0 after the ramp) but 30 m behind its neighbours along
+    it (their θ): still out; level with them: in."""
+    sc, c, own = _gated({"controller.rejoin_ramp_s": 0.0})  # no ramp: the gate at once
+    n = sc.n_vehicles
+    out = ControlOutput()
+    valid = np.zeros(n, bool)
+    valid[0] = True
+    adj = np.zeros(n)
+    adj[0] = 1.0
+    t_us = 50_000_000
+    own_on = own.copy()
+    lead = sc.leader
+    theta_true = lead.theta0_rad + lead.theta_dot0_rad_s * 50.0
+    own_on[:] = _vehicle_near_path(sc, c, 1, 50.0, theta_true, np.zeros(3))
+    speed = float(np.linalg.norm(c.path.derivatives(theta_true)[1]))
+    theta_nbr = np.zeros(n)
+    theta_nbr[0] = theta_true + 30.0 / speed  # 30 m ahead along the path
+    c.update(t_us, own_on, np.zeros((n, 4, 3)), valid, adj, out, nbr_theta=theta_nbr)
+    assert float(np.linalg.norm(out.e_m)) < 1.0 and c.joining
+    theta_nbr[0] = float(c.theta.theta) + 2.0 / speed  # 2 m ahead
+    c.update(t_us + 2000, own_on, np.zeros((n, 4, 3)), valid, adj, out, nbr_theta=theta_nbr)
+    assert not c.joining
+
+
+def test_no_gate_no_joining_and_a_running_law_is_out_from_its_rejoin_request():
+    sc, c, own = _far_off_start(20.0, across_m=30.0)  # gate 0
+    n = sc.n_vehicles
+    out = ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    c.update(50_000_000, own, *args, out)
+    assert not c.joining
+    _, g, own_g = _gated()
+    assert not g.joining
+    g.request_rejoin()  # re-armed: out at once, so that the NBR row of this tick says so
+    assert g.joining
+    g.update(50_000_000, own_g, *args, out)
+    assert g.joining
+    g.reset()
+    assert not g.joining
+
+
+def test_rejoin_gate_and_top_speed_are_on_for_the_airframes_and_off_for_the_paper():
+    for name in ("paper-a", "paper-b"):
+        ctl = load_scenario(name).controller
+        assert ctl.rejoin_gate_m == 0.0 and ctl.rejoin_ramp_speed_m_s == 0.0
+    for name in ("jsbsim-a", "jsbsim-b"):
+        ctl = load_scenario(name).controller
+        assert ctl.rejoin_gate_m == 10.0 and ctl.rejoin_ramp_speed_m_s == 2.5

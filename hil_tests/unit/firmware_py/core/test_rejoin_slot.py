@@ -9,7 +9,11 @@ is held 10-14 m off by that term (docs/controller.md "Rejoin").
 
 Measured (backstepping, jsbsim-b gains and path, outage 40–50 s of UAV 2, 2026-12-24): restart
 33.9 s, re-arm 26.8 s back within 2 m (peak slot error 68 m and 52 m); without the ramp 30.4 s
-and 27.6 s; path_sync = none: 50 m out of its slot 60 s after the restart, still there.
+and 27.6 s; path_sync = none: 50 m out of its slot 60 s after the restart, still there. With the
+ramp's top speed (2.5 m/s) and the gate (held out of the others' formation until within 10 m of
+its slot; jsbsim-b's defaults since that night): restart 58.8 s (peak 72.7 m), re-arm 46.3 s
+(peak 54.5 m), slower because the others no longer slow down to meet it (38.8 s with the gate
+off); the uncapped control case 12.1 m against the others' 4.0 m.
 """
 from __future__ import annotations
 
@@ -20,9 +24,10 @@ import pytest
 from firmware_py.scenario import load_scenario
 from hil_tests.support.outage_loop import fly, time_back_s
 
-BACK_WITHIN_S = 40.0  # the bound: measured 33.9 s (restart) and 26.8 s (re-arm), plus 18-50 %
+BACK_WITHIN_S = 70.0  # the bound: measured 58.8 s (restart) and 46.3 s (re-arm), plus 19-51 %
 VICTIM = 1  # UAV 2
-OUT_S, BACK_S, END_S = 40.0, 50.0, 100.0
+OUT_S, BACK_S, END_S = 40.0, 50.0, 130.0
+CONTROL_END_S = 100.0  # the control cases: 50 s after the return shows what they show
 
 
 @pytest.mark.slow
@@ -30,6 +35,7 @@ OUT_S, BACK_S, END_S = 40.0, 50.0, 100.0
 def test_rejoin_is_back_within_2_m_of_its_slot_within_the_bound(fault):
     sc = load_scenario("jsbsim-b")
     assert sc.controller.path_sync == "consensus" and sc.controller.rejoin_ramp_s > 0
+    assert sc.controller.rejoin_gate_m > 0 and sc.controller.rejoin_ramp_speed_m_s > 0
     ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault=fault)
     assert slot[(ts > OUT_S) & (ts <= BACK_S + 5.0)].max() > 20.0  # the outage did throw it out
     back = time_back_s(ts, slot, BACK_S)
@@ -42,9 +48,9 @@ def test_rejoin_is_back_within_2_m_of_its_slot_within_the_bound(fault):
 @pytest.mark.slow
 def test_rejoin_without_coordination_stays_out_of_its_slot():
     sc = load_scenario("jsbsim-b", {"controller.path_sync": "none"})
-    ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault="restart")
+    ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart")
     assert math.isnan(time_back_s(ts, slot, BACK_S))
-    assert slot[ts >= END_S - 10.0].min() > 20.0
+    assert slot[ts >= CONTROL_END_S - 10.0].min() > 20.0
 
 
 @pytest.mark.slow
@@ -52,11 +58,12 @@ def test_ramped_rejoin_with_the_cross_coupling_gain_uncapped_is_held_off():
     """The restart of the first test with controller.cross_gain_max_k3 = 0: the ramp ends with
     the vehicle's own f̃ small and its e not, (13)'s cross-coupling gain k2 eᵀΣ(f̃_i − f̃_j)/g²
     reaches thousands per second, holds f̃ at 0, and the vehicle's |e| settles near wind/(k1 +
-    2 k2), 10–14 m, where the others' is 4–5 m (measured: slot error 2–12 m to t = 150 s)."""
+    2 k2), 10–14 m, where the others' is 4–5 m (measured: slot error 2–12 m to t = 150 s; with
+    the gate, |e| 12.1 m against 4.0 m over t = 90–100 s)."""
     sc = load_scenario("jsbsim-b", {"controller.cross_gain_max_k3": 0.0})
-    ts, slot, err = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault="restart",
+    ts, slot, err = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart",
                         with_error=True)
-    last = ts >= END_S - 10.0
+    last = ts >= CONTROL_END_S - 10.0
     others = [j for j in range(sc.n_vehicles) if j != VICTIM]
     mine, theirs = err[last, VICTIM].max(), err[last][:, others].max()
     print(f"\nuncapped: |e| over the last 10 s {mine:.1f} m, the others {theirs:.1f} m; "

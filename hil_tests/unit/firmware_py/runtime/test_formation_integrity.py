@@ -40,6 +40,41 @@ def test_disarmed_vehicle_publishes_invalid_and_valid_again_when_armed():
     assert _last_valid(sim) is True
 
 
+def test_a_rejoining_vehicle_publishes_invalid_until_its_law_has_it_in_its_slot():
+    """controller.rejoin_gate_m: re-armed, the law is asked once to rejoin and says `joining`
+    (as the core does); the NBR rows say invalid from that tick until it is not, the GCS is told
+    both, once each, slot_joins counts the join, and the gate's opening is no second rejoin."""
+    loop, clock, sim, law, _ = make_loop(gcs=True)
+    law.joining = False
+    plain_rejoin = law.request_rejoin
+
+    def rejoin_with_gate():
+        plain_rejoin()
+        law.joining = True
+
+    law.request_rejoin = rejoin_with_gate
+    _fly(loop, sim, clock, 0, 3)
+    loop.on_command_long(sim, P.MAV_CMD_COMPONENT_ARM_DISARM, [0.0] + [0.0] * 6)
+    _fly(loop, sim, clock, 3, 5)
+    loop.on_command_long(sim, P.MAV_CMD_COMPONENT_ARM_DISARM, [1.0] + [0.0] * 6)
+    _fly(loop, sim, clock, 5, 6)
+    assert law.rejoin_requests == 1 and law.joining
+    assert _last_valid(sim) is False  # armed, flying the law, but not yet in its slot
+    _fly(loop, sim, clock, 6, 10)
+    assert _last_valid(sim) is False
+    texts = [t for _, t in sim.of("statustext")]
+    assert sum(t.startswith("joining ") and "m off: out until within 10 m" in t
+               for t in texts) == 1
+    assert loop.count.slot_joins == 0
+    law.joining = False  # the law has it in its slot
+    _fly(loop, sim, clock, 10, 13)
+    assert _last_valid(sim) is True
+    assert law.rejoin_requests == 1
+    texts = [t for _, t in sim.of("statustext")]
+    assert sum(t.startswith("in its slot at t=") for t in texts) == 1
+    assert loop.count.slot_joins == 1
+
+
 def test_failsafe_vehicle_publishes_invalid():
     loop, clock, sim, law, _ = make_loop(pacing="realtime")
     for k in range(3):

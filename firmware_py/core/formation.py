@@ -608,14 +608,6 @@ class FormationController:
     # back from a rejoin, not yet within rejoin_gate_m of its slot: its neighbour state is not
     # the formation's (the firmware publishes it invalid)
     joining = BSlot(B.I_RJ_JOINING, "IB")
-
-    @property
-    def rejoin_error_m(self) -> float:
-        """How far off its target point the vehicle was at its last rejoin: the ramp's e0, or
-        (no ramp) |e| as published."""
-        F = self.F
-        v = F[B.RJ_E0:B.RJ_E0 + 3] if F[B.RJ_RAMP_S] > 0.0 else self.pub[0]
-        return float(math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
     cross_gain_capped = ISlot(B.I_CROSS_CAPPED, "IB")  # ticks where (13)'s cross gain was capped
     _diverged = BSlot(I_DIVERGED, "IB")
     _div_at = ISlot(I_DIV_AT, "IB")
@@ -746,6 +738,14 @@ class FormationController:
     def publish_into(self, nbr_row: np.ndarray) -> None:
         """This vehicle's NeighbourState row: e, f̃, ė, f̃̇ (float64[4, 3])."""
         nbr_row[...] = self.pub
+
+    @property
+    def rejoin_error_m(self) -> float:
+        """How far off its target point the vehicle was at its last rejoin: the ramp's e0, or
+        (no ramp) |e| as published."""
+        F = self.F
+        v = F[B.RJ_E0:B.RJ_E0 + 3] if F[B.RJ_RAMP_S] > 0.0 else self.pub[0]
+        return float(math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
 
     def request_rejoin(self) -> None:
         """The vehicle comes back to the formation (re-armed, failsafe cleared after a gap, told

@@ -384,6 +384,7 @@ REJOIN_CASES = [pytest.param(1.0, None, REJOIN_FLY_S, True, id="1s-on-trim"),
 NOT_DRAGGED = (1.1, 0.5)  # the others' max |e| after its return ≤ 1.1 × theirs while it was out
 # (from 2 s after the kill to its return) + 0.5 m: the issue's "within 10 %" of their flight
 # without it. Without the gate, from 125 m off, it dragged them from 2-3 m to 13-14 m.
+NOT_DRAGGED_MIN_OUT_S = 5.0  # on trim at least this long: the window while out is ≥ 3 s
 
 
 def _placement_m(sc, index: int, t_s: float, pos_m, theta_placed: float) -> tuple[float, float]:
@@ -492,8 +493,9 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         assert not v[t_new < t_in_us].any()
         print(f"UAV {victim}: in the formation again {(t_in_us - t_new[0]) / 1e6:.1f} s "
               "after its return")
-    # the others flew on after its return as they did while it was out (NOT_DRAGGED)
-    for s in others:
+    # the others flew on after its return as they did while it was out (NOT_DRAGGED), where it
+    # was out long enough to say how they fly without it (the 1 s case is not)
+    for s in others if on_trim_s >= NOT_DRAGGED_MIN_OUT_S else ():
         t, e = end.t_us[s], np.abs(end.e_m[s])
         out_max = e[(t > t_kill_us + 2_000_000) & (t < t_new[0])].max()
         after_max = e[t >= t_new[0]].max()

@@ -39,6 +39,15 @@ the fault and the return land on):
   after it is valid again (peak 28.5–34.5 m), re-arm 34.6, 34.1 and 55.7 s (peak 40.8–44.6 m):
   bimodal, as the restart was, when a late swing puts "for good" 20 s later. All inside the
   bounds, which are kept.
+* With the ramp's top speed and the gate (jsbsim-b's rejoin_ramp_speed_m_s = 2.5 and
+  rejoin_gate_m = 10, 2026-12-24 night, idle): the vehicle is held out of the others' formation
+  (its rows invalid) from its return until 32.7–36.5 s later, 10.0–10.1 m from its slot, and the
+  time is now measured from the return (the re-arm at t = 50 s, the restarted firmware's first
+  row), not from the first valid row. Restart back within 2 m 42.7 and 41.2 s after its return
+  (peak 31.5 and 29.4 m), re-arm 44.0 s in both runs (peak 41.5 and 41.0 m), with no swing: the
+  others no longer slow down to meet it, so the catch-up is the vehicle's own, slower and
+  monotone. The restart's bound is kept; the re-arm's is tightened from 75 to 60 s (44.0 plus
+  ~35 %, the margin the restart's keeps).
 """
 from __future__ import annotations
 
@@ -58,7 +67,7 @@ from hil_tests.support.stack import ManualFlight
 OUT_S, BACK_S, END_S = 40.0, 50.0, 150.0
 VICTIM = 2
 OTHERS = (1, 3)
-BACK_WITHIN_S = {"restart": 55.0, "rearm": 75.0}  # measured 19.0–40.07 s, 55.3–58.5 s
+BACK_WITHIN_S = {"restart": 55.0, "rearm": 60.0}  # measured 41.2–42.7 s, 44.0 s (the gate)
 
 
 def _slot_error_m(sc, truth) -> tuple[np.ndarray, np.ndarray]:

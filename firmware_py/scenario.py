@@ -16,6 +16,7 @@ Pure data: no clock, no I/O beyond reading the one file.
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -161,15 +162,15 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "path_sync_lag_s": Field("float", 0.0, lo=0.0, hi=100.0,
                                  doc="lag τ_c (s) of the target's path-speed correction "
                                      "(0: none)"),
-        "rejoin_ramp_s": Field("float", 0.0, lo=0.0, hi=600.0,
+        "rejoin_ramp_s": Field("float", 0.0, lo=0.0, hi=600.0, unit="s",
                                doc="a vehicle back in the formation flies from where it is to "
                                    "its slot along a C2 ramp of this many seconds (0: the law "
                                    "takes the whole error at once)"),
-        "rejoin_ramp_speed_m_s": Field("float", 0.0, lo=0.0, hi=100.0,
+        "rejoin_ramp_speed_m_s": Field("float", 0.0, lo=0.0, hi=100.0, unit="m/s",
                                        doc="the rejoin ramp is stretched beyond rejoin_ramp_s "
                                            "so that it asks for at most this speed towards "
                                            "the slot (0: rejoin_ramp_s whatever the error)"),
-        "rejoin_gate_m": Field("float", 0.0, lo=0.0, hi=1e4,
+        "rejoin_gate_m": Field("float", 0.0, lo=0.0, hi=1e4, unit="m",
                                doc="a vehicle back in the formation is out of its neighbours' "
                                    "consensus and coordination (its neighbour state invalid) "
                                    "until its ramp is flown and it is within this many metres "
@@ -490,12 +491,27 @@ def _check_value(where: str, key: str, spec: Field, value: Any) -> Any:
     return check(where, key, spec, value)
 
 
+LIST_ALL_MAX = 10  # an unknown key's error lists every known one up to this many
+
+
+def _one_of(what: str, spec: dict[str, Field], key: str) -> str:
+    """What an unknown `key` should have been: every name of `spec` when there are few, else the
+    nearest ones (the error stays one short line, whatever the table grows to)."""
+    names = list(spec)
+    if len(names) <= LIST_ALL_MAX:
+        return f"{what} ({', '.join(names)})"
+    near = difflib.get_close_matches(key, names, n=4, cutoff=0.5)
+    hint = (f"nearest {', '.join(near)}" if near
+            else "none near it: SCHEMA in firmware_py/scenario.py")
+    return f"{what} ({len(names)} of them; {hint})"
+
+
 def _check_fields(where: str, prefix: str, spec: dict[str, Field], given: dict[str, Any],
                   unknown_expected: str) -> dict[str, Any]:
     """Check a table against its field specs: unknown keys refused, defaults filled in."""
     for key in given:
         if key not in spec:
-            raise field_error(where, f"{prefix}.{key}", unknown_expected, key)
+            raise field_error(where, f"{prefix}.{key}", _one_of(unknown_expected, spec, key), key)
     out: dict[str, Any] = {}
     for key, fspec in spec.items():
         if key in given:
@@ -512,14 +528,14 @@ def _check_section(where: str, name: str, given: Any) -> dict[str, Any]:
     spec = SCHEMA[name]
     if not isinstance(given, dict):
         raise field_error(where, name, "a table [" + name + "]", given)
-    return _check_fields(where, name, spec, given, "one of the fields " + ", ".join(spec))
+    return _check_fields(where, name, spec, given, "one of the fields")
 
 
 def _check_leader(where: str, leader: dict[str, Any]) -> None:
     spec = PATH_PARAMS[leader["path"]]
     leader["params"] = _check_fields(
         where, "leader.params", spec, leader["params"],
-        f"a parameter of path '{leader['path']}' (" + ", ".join(spec) + ")")
+        f"a parameter of path '{leader['path']}'")
 
 
 def _check_square(where: str, key: str, m: list[list[float]], n: int, symmetric: bool) -> None:

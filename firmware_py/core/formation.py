@@ -460,9 +460,9 @@ def formation_step(F, I, EF, EI, O, time_usec, own, nbr, nbr_valid, adjacency_ro
         # ramp no longer moves its offset) and along it (its θ's disagreement with theirs, in
         # metres of path); latched until the next rejoin
         gate = F[B.RJ_GATE_M]
-        if (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] <= gate * gate
-                and abs(disagreement) * speed <= gate):
-            I[B.I_RJ_JOINING] = 0
+        if gate <= 0.0 or (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] <= gate * gate
+                           and abs(disagreement) * speed <= gate):
+            I[B.I_RJ_JOINING] = 0  # (a gate set to 0 meanwhile: no gate, in at once)
     dp_dot = (d[3], d[4], d[5])
     k1 = F[B.BS_K1]; k2 = F[B.BS_K2]
     s_e = consensus(e[0], e[1], e[2], nbr, 0, a, me)
@@ -713,6 +713,11 @@ class FormationController:
         self.dob.gain = float(p.DOB_GAIN)
         self.cmd.phi_max = float(p.LIM_PHI_MAX)
         self.cmd.gamma_max = float(p.LIM_GAMMA_MAX)
+        # the rejoin's: the ramp's length and top speed take effect at the next rejoin, the gate
+        # on the next tick (0 lets a vehicle still joining into the formation at once)
+        self.F[B.RJ_RAMP_S] = float(p.FORM_RJ_RAMP)
+        self.F[B.RJ_SPEED_M_S] = float(p.FORM_RJ_SPD)
+        self.F[B.RJ_GATE_M] = float(p.FORM_RJ_GATE)
 
     def reset(self) -> None:
         self.esn.reset(); self.dob.reset(); self.bs.reset(); self.cmd.reset(); self.theta.reset()

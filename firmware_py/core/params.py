@@ -83,6 +83,10 @@ _SERVED: tuple[tuple[str, str, bool], ...] = (
     ("FW_FS_TMO_MS", "firmware.failsafe_timeout_ms", False),
     ("FW_TELEM_HZ", "firmware.telemetry_hz", False),
     ("SYSID_THISMAV", "vehicle.sysid", True),
+    # the rejoin (after the rest, so that the older parameters keep their indices)
+    ("FORM_RJ_RAMP", "controller.rejoin_ramp_s", False),
+    ("FORM_RJ_SPD", "controller.rejoin_ramp_speed_m_s", False),
+    ("FORM_RJ_GATE", "controller.rejoin_gate_m", False),
 )
 
 

@@ -339,3 +339,21 @@ def test_cli_reproduce_bad_arguments_exit_nonzero_with_one_line(tmp_path, args, 
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert fragment in lines[0]
     assert not (tmp_path / "runs").exists()
+
+
+def test_an_unknown_field_of_a_long_table_names_the_nearest_and_stays_short():
+    """[controller] has more fields than LIST_ALL_MAX: the error names the nearest ones, not all
+    (a listing of every field grew past the one-line limit of the bad-input tests)."""
+    from firmware_py.scenario import LIST_ALL_MAX, SCHEMA, ScenarioError, load_scenario
+
+    assert len(SCHEMA["controller"]) > LIST_ALL_MAX
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("jsbsim-b", {"controller.rejoin_gate": 1.0})
+    text = str(err.value)
+    assert "one of the fields" in text and "nearest rejoin_gate_m" in text
+    assert "path_sync_lag_s" not in text and len(text) < 250
+    with pytest.raises(ScenarioError, match="none near it: SCHEMA in firmware_py/scenario.py"):
+        load_scenario("jsbsim-b", {"controller.zzzzzz": 1.0})
+    # a short table still lists every name
+    with pytest.raises(ScenarioError, match=r"\(ax_m, ay_m, z_m\)"):
+        load_scenario("jsbsim-b", {"leader.params.bx_m": 1.0})

@@ -279,3 +279,26 @@ def test_rejoin_gate_and_top_speed_are_on_for_the_airframes_and_off_for_the_pape
     for name in ("jsbsim-a", "jsbsim-b"):
         ctl = load_scenario(name).controller
         assert ctl.rejoin_gate_m == 10.0 and ctl.rejoin_ramp_speed_m_s == 2.5
+
+
+def test_the_rejoin_fields_are_mavlink_parameters_and_a_gate_set_to_0_lets_it_in():
+    """FORM_RJ_RAMP, FORM_RJ_SPD and FORM_RJ_GATE serve the three fields (defaults the
+    scenario's) and reach the law between ticks; a vehicle still joining when its gate is set
+    to 0 is in the formation on the next tick (not held until its error is exactly 0)."""
+    from firmware_py.core import blocks as B
+    from firmware_py.core.params import param_defaults
+
+    sc, c, own = _gated()
+    p = param_defaults(sc, 2)
+    assert (p.FORM_RJ_RAMP, p.FORM_RJ_SPD, p.FORM_RJ_GATE) == (20.0, 0.0, 10.0)
+    n = sc.n_vehicles
+    out = ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    c.update(50_000_000, own, *args, out)
+    c.update(71_000_000, own, *args, out)  # ramp done, 30 m off: still out
+    assert c.joining
+    p.FORM_RJ_RAMP, p.FORM_RJ_SPD, p.FORM_RJ_GATE = 30.0, 1.5, 0.0
+    c.apply_params(p)
+    assert (c.F[B.RJ_RAMP_S], c.F[B.RJ_SPEED_M_S], c.F[B.RJ_GATE_M]) == (30.0, 1.5, 0.0)
+    c.update(71_002_000, own, *args, out)
+    assert not c.joining

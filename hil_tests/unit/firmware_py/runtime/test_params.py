@@ -217,3 +217,25 @@ def test_perf_dump_command_sends_the_counters_as_statustext():
     assert any(t.startswith("law") for t in texts)
     assert any("pixhawk n=100" in t for t in texts)
     assert all(len(t) <= 50 for t in texts)
+
+
+def test_the_parameter_table_in_docs_firmware_md_is_the_declared_one():
+    """docs/firmware.md's table lists every parameter of PARAMS, in MAVLink index order, with
+    its type, unit, range and scenario field (its defaults and words may say more)."""
+    from hil_tests.support.processes import REPO_ROOT
+
+    text = (REPO_ROOT / "docs" / "firmware.md").read_text(encoding="utf-8")
+    rows = [line.split("|")[1:-1] for line in text.splitlines()
+            if line.startswith("| `") and line.count("|") == 8]
+    table = [[c.strip() for c in r] for r in rows]
+    assert [r[0].strip("`") for r in table] == [p.name for p in PARAMS]
+
+    def number(x: float) -> str:
+        return f"{x:g}"
+
+    for r, p in zip(table, PARAMS):
+        assert r[1] == p.type, p.name
+        assert r[2] == (p.unit or "—"), p.name
+        assert r[3] == f"{number(p.lo)} … {number(p.hi)}", p.name
+        field = "—" if p.source == "vehicle.sysid" else p.source
+        assert r[5] == f"`{field}`", p.name

@@ -12,11 +12,12 @@
 - One firmware is stopped for 1 s (SIGSTOP), under the simulator's vehicle timeout: the fleet waits
   for it, and the simulator's keepalive keeps the other two out of their failsafe.
 - One firmware is killed mid-flight (jsbsim-b, 10 s in; its command goes to trim while it is
-  dead, for 1 s or 7 s of the others' flight, the latter also under backstepping): the simulator
-  reports it (by system id) and flies on, the others drop it from the graph (counted) and keep
-  formation; restarted, it answers again ("answers again"), reports its rejoin, places its
-  virtual target at the nearest point of its path, comes back to the others' error and leaves
-  the others at theirs.
+  dead, for 1 s, 7 s (opt-in, also under backstepping) or 14 s of the others' flight): the
+  simulator reports it (by system id) and flies on, the others drop it from the graph (counted)
+  and keep formation; restarted, it answers again ("answers again"), reports its rejoin, places
+  its virtual target at the nearest point of its path, is held out of the others' formation (its
+  NBR invalid) for at least its ramp, and leaves the others at their error. After 1 s and 7 s it
+  comes back to the others' error; after 14 s (80-159 m off) it need not.
 - The simulator is killed: every firmware enters failsafe and exits cleanly when told to (SIGINT,
   within a deadline, status 130, no traceback); nothing hangs.
 """

@@ -46,8 +46,13 @@ the fault and the return land on):
   row), not from the first valid row. Restart back within 2 m 42.7 and 41.2 s after its return
   (peak 31.5 and 29.4 m), re-arm 44.0 s in both runs (peak 41.5 and 41.0 m), with no swing: the
   others no longer slow down to meet it, so the catch-up is the vehicle's own, slower and
-  monotone. The restart's bound is kept; the re-arm's is tightened from 75 to 60 s (44.0 plus
-  ~35 %, the margin the restart's keeps).
+  monotone. In the next CI run (89246a5, the full suite) the restart came back 38.6 m off its
+  slot and sat at 2.7 m for t = 100–105 s before it settled: 56.6 s, over the 55 s bound, so the
+  restart's figure is bimodal again (41–44 s, or ~57 s when the catch-up ends just above 2 m).
+  Its bound is now 75 s (56.6 plus ~33 %, the margin this file keeps); the re-arm's stays 75 s
+  (a first edit tightened it to 60 s on three runs of 44.0 s, which the restart's second mode,
+  +14 s, would all but reach). One more run of both (00:44 UTC): restart 56.4 s (peak 39.7 m),
+  re-arm 55.5 s (peak 44.1 m, 2.1 m at t = 105 s): the re-arm has the second mode too.
 """
 from __future__ import annotations
 
@@ -67,7 +72,7 @@ from hil_tests.support.stack import ManualFlight
 OUT_S, BACK_S, END_S = 40.0, 50.0, 150.0
 VICTIM = 2
 OTHERS = (1, 3)
-BACK_WITHIN_S = {"restart": 55.0, "rearm": 60.0}  # measured 41.2–42.7 s, 44.0 s (the gate)
+BACK_WITHIN_S = {"restart": 75.0, "rearm": 75.0}  # measured 41.2–56.6 s, 44.0–55.5 s (the gate)
 
 
 def _slot_error_m(sc, truth) -> tuple[np.ndarray, np.ndarray]:

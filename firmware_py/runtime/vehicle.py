@@ -711,7 +711,7 @@ class VehicleLoop:
             return
         self._joining_told = joining
         if joining:
-            gate_m = float(self.scenario.controller.rejoin_gate_m)
+            gate_m = float(self.params.FORM_RJ_GATE)  # the gate in effect (a GCS may set it)
             off_m = float(getattr(self.controller, "rejoin_error_m", math.nan))
             self._statustext(P.MAV_SEVERITY_NOTICE,
                              f"joining {off_m:.0f} m off: out until within {gate_m:g} m")

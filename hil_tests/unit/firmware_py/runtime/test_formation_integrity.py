@@ -75,6 +75,20 @@ def test_a_rejoining_vehicle_publishes_invalid_until_its_law_has_it_in_its_slot(
     assert loop.count.slot_joins == 1
 
 
+def test_the_joining_text_names_the_gate_in_effect_not_the_scenarios():
+    """FORM_RJ_GATE set from a GCS (here the snapshot the loop reads) is the gate the law
+    applies, so it is the one the GCS is told."""
+    loop, clock, sim, law, _ = make_loop(gcs=True)
+    assert loop.scenario.controller.rejoin_gate_m == 10.0
+    loop.params.FORM_RJ_GATE = 25.0
+    law.joining = False
+    _fly(loop, sim, clock, 0, 2)
+    law.joining = True
+    _fly(loop, sim, clock, 2, 3)
+    texts = [t for _, t in sim.of("statustext") if t.startswith("joining ")]
+    assert len(texts) == 1 and texts[0].endswith("out until within 25 m")
+
+
 def test_failsafe_vehicle_publishes_invalid():
     loop, clock, sim, law, _ = make_loop(pacing="realtime")
     for k in range(3):

@@ -44,6 +44,7 @@ goes on.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -254,13 +255,21 @@ class TruthRecorder:
         self.count += 1
 
     def save(self, path: Path, sysids: Sequence[int], meta: dict) -> None:
+        """Write what was recorded (atomically: a reader never sees half a file). A disk that is
+        full or a folder that cannot be written is a one-line UserError naming the file."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, time_usec=self.time_usec[:self.count], state=self.state[:self.count],
-                 fields=np.array(TRUTH_FIELDS), sysids=np.array(sysids, dtype=np.int64),
-                 meta=np.array(json.dumps(meta, default=str)))
-        os.replace(tmp, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(tmp, time_usec=self.time_usec[:self.count], state=self.state[:self.count],
+                     fields=np.array(TRUTH_FIELDS), sysids=np.array(sysids, dtype=np.int64),
+                     meta=np.array(json.dumps(meta, default=str)))
+            os.replace(tmp, path)
+        except OSError as exc:
+            with contextlib.suppress(OSError):  # no partial file left beside the real ones
+                tmp.unlink()
+            raise UserError(f"--truth {path}: could not write the ground truth "
+                            f"({self.count} samples): {exc.strerror or exc}") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -882,6 +891,19 @@ def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None
     write_json_atomic(path, {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}})
 
 
+def _save_truth_of_broken_flight(truth, truth_path, backend, scenario, pacing) -> None:
+    """The flight ended on an exception (which goes on up): the ground truth recorded until then
+    is still written, marked as such, so that the flight's folder keeps what it flew. A failure
+    to write it is logged, not raised: the exception that ended the flight is the one to see."""
+    meta = {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
+            "pacing": pacing, "status": 1, "reason": "the simulator stopped on an error",
+            "ticks": truth.count * truth.every}
+    try:
+        truth.save(truth_path, backend.sysids, meta)
+    except UserError as exc:
+        log.error("%s", exc)
+
+
 def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockstep",
             base_port: int | None = None, ports_file: Path | None = None,
             gcs_urls: Sequence[str] = (), truth_path: Path | None = None, truth_every: int = 1,
@@ -919,7 +941,35 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
     def on_signal(signum, frame):
         sim.stop_signal = signum
 
+    # The handlers stay until the files are written: a second SIGINT or a SIGTERM that comes
+    # while the tlogs close and the truth is written (seconds on a loaded machine) must not cut
+    # them short. SIGKILL still stops it at once.
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = _fly_then_close(sim, scenario, backend, links, pacing, truth, truth_path,
+                                 ports_file, started_path, connect_timeout_s)
+        meta = {"scenario": scenario.scenario.name, "path": scenario.path,
+                "backend": backend.name, "pacing": pacing, "status": result.status,
+                "reason": result.reason, "ticks": result.ticks, "time_usec": result.time_usec,
+                "wall_s": result.wall_s, "cpu_s": result.cpu_s,
+                # simulated seconds over the wall seconds of the simulator's run, first tick to last
+                "real_time_factor": round(result.realtime_factor, 3),
+                "counters": result.counters}
+        if truth is not None:
+            truth.save(truth_path, backend.sysids, meta)
+        if summary_path is not None:
+            Path(summary_path).write_text(json.dumps(meta, indent=1, default=str))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return result
+
+
+def _fly_then_close(sim, scenario, backend, links, pacing, truth, truth_path, ports_file,
+                    started_path, connect_timeout_s) -> SimResult:
+    """Wait for the heartbeats, fly, close every link; a flight that ends on an exception still
+    writes the ground truth it recorded."""
+    result = None
     try:
         if ports_file is not None:
             write_ports_file(ports_file, backend.sysids, links)
@@ -934,18 +984,9 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
         else:
             result = sim.run()
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        sim.close()
-    meta = {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
-            "pacing": pacing, "status": result.status, "reason": result.reason,
-            "ticks": result.ticks, "time_usec": result.time_usec, "wall_s": result.wall_s,
-            "cpu_s": result.cpu_s,
-            # simulated seconds over the wall seconds of the simulator's run, first tick to last
-            "real_time_factor": round(result.realtime_factor, 3),
-            "counters": result.counters}
-    if truth is not None:
-        truth.save(truth_path, backend.sysids, meta)
-    if summary_path is not None:
-        Path(summary_path).write_text(json.dumps(meta, indent=1, default=str))
+        try:
+            sim.close()
+        finally:
+            if result is None and truth is not None and truth.count:
+                _save_truth_of_broken_flight(truth, truth_path, backend, scenario, pacing)
     return result

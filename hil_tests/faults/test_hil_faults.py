@@ -214,7 +214,7 @@ def test_state_stop_puts_every_firmware_in_failsafe_and_back(procs, tmp_path):
         wall_minus_mono = wall_minus_monotonic_s()
     finally:
         flight.sim.signal(signal.SIGCONT)
-        flight.sim.stop()  # SIGINT: it writes its tlogs
+        flight.stop_sim()  # SIGINT: it writes its tlogs
         flight.stop_firmwares()
         flight.close()
     assert all(alive.values()), alive
@@ -291,7 +291,7 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
     finally:
         flight.fw[victim].signal(signal.SIGCONT)
         t_sim_stop = time.monotonic()
-        flight.sim.stop()
+        flight.stop_sim()
         flight.stop_firmwares()
         flight.close()
     assert all(alive.values()), alive
@@ -461,8 +461,12 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         if sim_stopped:
             flight.sim.signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
         stopped = flight.stop_firmwares()
-        flight.sim.stop()
+        sim_stop = flight.stop_sim()
         flight.close()
+    # The simulator stopped on its SIGINT (exit 130) or at its end (0), and so wrote its ground
+    # truth: not on a later signal, nor on an error (2: say, a disk too full for the truth).
+    assert sim_stop[1] in ("sigint", "exited") and sim_stop[0] in (0, 130), \
+        (sim_stop, flight.sim.describe())
     # The others dropped it from their graph and took it back (their neighbour tables count it).
     for s in others:
         r = flight.report(s)

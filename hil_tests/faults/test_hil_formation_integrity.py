@@ -166,7 +166,7 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, controller, pr
     finally:
         flight.stop_firmwares()
         if flight.sim is not None:
-            flight.sim.stop()
+            flight.stop_sim()
         flight.close()
         if proxy is not None:
             proxy.stop()

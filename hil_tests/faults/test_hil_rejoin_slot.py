@@ -133,7 +133,7 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
             flight.sim.signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
         flight.stop_firmwares()
         if flight.sim is not None:
-            flight.sim.stop()
+            flight.stop_sim()
         flight.close()
     nbr = flight.nbr()
     t_v, valid_v = np.asarray(nbr.t_us[VICTIM]) * 1e-6, np.asarray(nbr.valid[VICTIM])

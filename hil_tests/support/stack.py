@@ -272,6 +272,11 @@ class ManualFlight:
     def stop_firmwares(self, grace_s: float = 5.0) -> dict[int, tuple]:
         return {s: p.stop(grace_s) for s, p in self.fw.items()}
 
+    def stop_sim(self, grace_s: float = 15.0) -> tuple[int | None, str]:
+        """SIGINT the simulator and give it time to close its tlogs and write its ground truth
+        (tens of MB; seconds on a loaded machine) before the next signal; (exit status, how)."""
+        return self.sim.stop(grace_s)
+
     def truth(self) -> dict:
         """The simulator's ground truth: time_usec[T], state[T, N, F], fields, sysids."""
         with np.load(self.truth_path) as z:

@@ -107,3 +107,81 @@ def test_truth_recorder_decimates_and_saves_npz(tmp_path):
 def test_truth_recorder_refuses_a_bad_decimation():
     with pytest.raises(UserError):
         TruthRecorder(1, 10, every=0)
+
+
+def _recorded(n_samples: int) -> TruthRecorder:
+    rec = TruthRecorder(1, max_ticks=10)
+    for k in range(n_samples):
+        rec.record(k, k * 2000, np.full((1, len(TRUTH_FIELDS)), float(k)))
+    return rec
+
+
+def test_truth_that_cannot_be_written_is_one_user_error(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # a file where the truth's folder would be
+    with pytest.raises(UserError, match=rf"--truth {blocker / 't.npz'}: could not write the "
+                                        r"ground truth \(3 samples\): "):
+        _recorded(3).save(blocker / "t.npz", [1], {})
+
+
+def test_truth_on_a_full_disk_is_one_user_error_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    import errno
+
+    def full_disk(file, **arrays):
+        with open(file, "wb") as f:
+            f.write(b"PK\x03\x04 half an archive")  # what a write cut short leaves
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full_disk)
+    with pytest.raises(UserError, match="could not write the ground truth .*No space left"):
+        _recorded(2).save(tmp_path / "t.npz", [1], {})
+    assert list(tmp_path.iterdir()) == []  # neither the truth nor its temporary file
+
+
+def test_a_flight_that_ends_on_an_error_still_writes_the_truth_it_recorded(tmp_path, monkeypatch):
+    """run_sim: an exception out of the loop goes on up, but the ground truth recorded until
+    then is written (marked as a broken flight), not lost with it."""
+    from firmware_py.scenario import load_scenario
+    from sitl.sim import Simulator, run_sim
+
+    def two_ticks_then_fail(self):
+        self._record(0)
+        self._record(1)
+        raise RuntimeError("the backend broke")
+
+    monkeypatch.setattr(Simulator, "wait_heartbeats", lambda self, timeout_s=0.0: None)
+    monkeypatch.setattr(Simulator, "run", two_ticks_then_fail)
+    truth = tmp_path / "truth.npz"
+    with pytest.raises(RuntimeError, match="the backend broke"):
+        run_sim(load_scenario("paper-b"), backend_name="kinematic", base_port=0,
+                truth_path=truth, duration_s=1.0)
+    d = np.load(truth)
+    assert d["state"].shape[0] == 2 and list(d["time_usec"]) == [0, 0]
+    meta = json.loads(str(d["meta"]))
+    assert meta["status"] == 1 and meta["reason"] == "the simulator stopped on an error"
+
+
+def test_the_signal_handlers_stay_until_the_files_are_written(tmp_path, monkeypatch):
+    """A SIGTERM (the next step of a stop after SIGINT) that comes while the simulator writes its
+    ground truth and summary is caught, not the default handler's end of the process."""
+    import signal
+
+    from firmware_py.scenario import load_scenario
+    from sitl.sim import SimResult, Simulator, run_sim
+
+    handlers_while_writing = []
+    real_save = TruthRecorder.save
+
+    def save(self, path, sysids, meta):
+        handlers_while_writing.append(signal.getsignal(signal.SIGTERM))
+        real_save(self, path, sysids, meta)
+
+    monkeypatch.setattr(Simulator, "wait_heartbeats", lambda self, timeout_s=0.0: None)
+    monkeypatch.setattr(Simulator, "run", lambda self: SimResult(130, "stopped by SIGINT"))
+    monkeypatch.setattr(TruthRecorder, "save", save)
+    before = signal.getsignal(signal.SIGTERM)
+    run_sim(load_scenario("paper-b"), backend_name="kinematic", base_port=0,
+            truth_path=tmp_path / "truth.npz", summary_path=tmp_path / "sim.json", duration_s=1.0)
+    assert handlers_while_writing and handlers_while_writing[0] not in (before, signal.SIG_DFL)
+    assert signal.getsignal(signal.SIGTERM) == before  # and put back once they are
+    assert (tmp_path / "truth.npz").exists() and (tmp_path / "sim.json").exists()

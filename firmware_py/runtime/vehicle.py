@@ -724,7 +724,10 @@ class VehicleLoop:
         """A formation that falls apart keeps flying, group by group: the GCS is told once per
         split, and once when it is whole again."""
         nb = self.neighbours
-        own_in = self.flies_formation(False)
+        # A vehicle back but not yet in its slot is out of its neighbours' graph (its NBR rows
+        # say invalid), so it is out of its own count too: all see the same groups.
+        own_in = (self.flies_formation(False)
+                  and not getattr(self.controller, "joining", False))
         # The groups depend only on who is present, the topology and this vehicle: every change
         # of presence counts a drop-out or a return, so those counters are the cache's key.
         if (nb.dropouts == self._split_dropouts and nb.returns == self._split_returns

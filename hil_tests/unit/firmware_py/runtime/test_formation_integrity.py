@@ -243,3 +243,20 @@ def test_a_restarted_simulator_is_refused_in_one_clear_line():
     texts = [t for _, t in sim.of("statustext") if t.startswith("state time ")]
     assert texts == ["state time 2->0 s: sim restarted? refused"], texts
     assert loop.count.stale_states == 5
+
+
+def test_a_joining_hub_counts_the_groups_its_neighbours_see():
+    """jsbsim-a's star about UAV 1: while UAV 1 is back but not yet in its slot its NBR rows say
+    invalid, so 2 and 3 are apart; UAV 1 counts itself out as they do, and whole again once in."""
+    loop, clock, sim, law, _ = make_loop(sysid=1)
+    law.joining = False
+    _fly(loop, sim, clock, 0, 5, nbrs=[(2, True), (3, True)])
+    assert loop.formation_groups == 1
+    law.joining = True
+    _fly(loop, sim, clock, 5, 10, nbrs=[(2, True), (3, True)])
+    assert loop.formation_groups == 2
+    assert [t for _, t in sim.of("statustext")].count("formation split into 2 groups") == 1
+    law.joining = False
+    _fly(loop, sim, clock, 10, 15, nbrs=[(2, True), (3, True)])
+    assert loop.formation_groups == 1
+    assert [t for _, t in sim.of("statustext")].count("formation whole again") == 1

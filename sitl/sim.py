@@ -154,7 +154,8 @@ class LockstepGate:
     time matches (else it is stale and counted; a repeat of it is counted in `duplicates`);
     `overdue()` lists the vehicles that have not answered `timeout_ns` after the vehicle's last
     answer (or the tick's start). A vehicle marked `lost` (timed out, commands held) is not
-    waited for until it answers a current tick again.
+    waited for until it answers again: the current tick, the one before it, or any tick whose
+    state was sent after it was lost.
     """
 
     def __init__(self, n: int, timeout_ms: int, clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -169,9 +170,11 @@ class LockstepGate:
         self.prev_time_usec = -1  # the tick before the current one (a dropped vehicle's rejoin)
         self.opened_ns = 0
         self.waiting = n
+        self.all_lost = False  # set by begin()
         self.stale = [0] * n
         self.got = [False] * n  # vehicle i's own answer to the current tick has come
         self.duplicates = [0] * n  # answers to the current tick after the first (re-answers)
+        self.lost_at_usec = [-1] * n  # the tick during which vehicle i was marked lost
 
     def begin(self, time_usec: int) -> None:
         self.prev_time_usec = self.time_usec
@@ -180,16 +183,22 @@ class LockstepGate:
         self.answered = list(self.lost)  # lost vehicles count as answered (held)
         self.got = [False] * self.n
         self.waiting = self.n - sum(self.answered)
+        # every vehicle lost: the tick is complete as it opens, and nothing waits on the links
+        self.all_lost = self.waiting == 0
 
     def answer(self, i: int, time_usec: int) -> bool:
         """True for vehicle i's first answer to the current tick (the one to use); a stale one
         or a repeat (a firmware re-answers a re-sent state with the answer it cached) is False."""
         if time_usec != self.time_usec:
             self.stale[i] += 1
-            if self.lost[i] and time_usec == self.prev_time_usec:
-                # A dropped vehicle answers again, one tick behind (it is sent each state once
-                # and the others answer first): wait for it again from the next tick on, where
-                # it is re-sent its state like any other (issue 4: it rarely got back in step).
+            if self.lost[i] and (time_usec == self.prev_time_usec
+                                 or self.lost_at_usec[i] < time_usec < self.time_usec):
+                # A dropped vehicle answers again, behind: one tick (it is sent each state once
+                # and the others answer first), or several when nobody is waited for and the
+                # simulator flies ahead of every answer (each vehicle lost at once: a stall of
+                # the whole link). An answer to a state sent after it was lost shows it alive:
+                # wait for it again from the next tick on, where it is re-sent its state like
+                # any other (issue 4: it rarely got back in step).
                 self.lost[i] = False
                 log.warning("vehicle %d answers again at t = %.3f s", self.sysids[i],
                             time_usec / 1e6)
@@ -223,7 +232,9 @@ class LockstepGate:
 
     def mark_lost(self, i: int) -> None:
         self.lost[i] = True
+        self.lost_at_usec[i] = self.time_usec
         self.accept_held(i)
+
 
 
 # ---------------------------------------------------------------------------------------------
@@ -649,6 +660,11 @@ class Simulator:
             if split and answered_now:
                 self._step_answered(stepped)
             if gate.complete:
+                if gate.all_lost:
+                    # Nobody is waited for, so the loop does not wait on the links: read them
+                    # anyway, or no vehicle is ever heard again (each flew to the end on its
+                    # held or trim command after a 300 ms stall of a CI machine, 2026-12-25).
+                    self.poll_ready(0.0)
                 tick += 1
                 end = self._complete_tick(tick, split, stepped)
                 if end is not None:

@@ -154,6 +154,28 @@ def test_a_silent_vehicle_is_reported_and_its_command_held(procs, tmp_path):
     assert "vehicle 3 did not answer within 300 ms" in sim.stderr()
 
 
+
+def test_every_vehicle_lost_at_once_is_taken_back_when_they_answer_again(procs, tmp_path):
+    """The responder (all three vehicles) stalls for 0.8 s of wall time at t = 1 s: the simulator
+    loses every vehicle at its 300 ms timeout and flies on, waiting for nobody; their answers,
+    once they come, take each back and the flight is in lockstep again. Before, the simulator
+    read no link while nobody was waited for: each vehicle flew to the end on its held command
+    (a CI run of 2026-12-25, after a 300 ms stall of the test process's proxy)."""
+    sim, ports, summary = _sim(procs, tmp_path, "--backend", "kinematic", "--duration-s", "4",
+                               "--speed-factor", "1", "--param", "sitl.vehicle_timeout_ms=300",
+                               "--param", "sitl.on_timeout=hold", scenario="paper-b")
+    _responder(procs, ports, "--stall-at-s", "1", "--stall-s", "0.8")
+    assert _finish(sim) == 0, sim.describe()
+    v = json.loads(summary.read_text())["counters"]["vehicles"]
+    err = sim.stderr()
+    for s in ("1", "2", "3"):
+        assert v[s]["timeouts"] == 1, v[s]
+        assert f"vehicle {s} did not answer within 300 ms" in err
+        assert f"vehicle {s} answers again" in err, err
+        # back in lockstep at once: of the 2000 ticks it missed the ~250 flown (at 1x) between
+        # the timeout and its return, and at most 50 (0.1 s) more (before: 1500 missed)
+        assert v[s]["answers"] >= 2000 - 250 - 50, v[s]
+
 def test_while_a_tick_waits_the_vehicles_that_answered_it_are_kept_alive(procs, tmp_path):
     """Vehicle 3 goes silent at 0.5 s and the simulator waits 1 s for it. Vehicles 1 and 2,
     which answered, are sent the tick's state again every half failsafe timeout (100 ms), so

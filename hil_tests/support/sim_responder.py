@@ -11,6 +11,9 @@ Faults on demand (for the tests):
         clamped by the simulator) from sim time T on
   --silent-sysid S --silent-from-s T                        vehicle S stops answering at T
   --nbr                                                      also send a neighbour state per tick
+  --stall-at-s T --stall-s W     the whole process stops for W s of wall time at the first state
+        of sim time T or later (every vehicle silent at once: a stalled machine or link), then
+        answers on, the states that waited in its sockets first
 Exits when no state has come for --idle-exit-s seconds after the first one (the simulator ended).
 
     python3 -m hil_tests.support.sim_responder --ports-file PORTS.json [--throttle 0.57] [...]
@@ -38,6 +41,8 @@ def main(argv=None) -> int:  # noqa: C901, PLR0915 -- the fake simulator's whole
     ap.add_argument("--silent-sysid", type=int, default=0)
     ap.add_argument("--silent-from-s", type=float, default=0.0)
     ap.add_argument("--nbr", action="store_true")
+    ap.add_argument("--stall-at-s", type=float, default=-1.0)
+    ap.add_argument("--stall-s", type=float, default=0.0)
     ap.add_argument("--idle-exit-s", type=float, default=3.0)
     ap.add_argument("--max-wall-s", type=float, default=600.0)
     args = ap.parse_args(argv)
@@ -73,6 +78,7 @@ def main(argv=None) -> int:  # noqa: C901, PLR0915 -- the fake simulator's whole
         sel.register(ln.fileno(), selectors.EVENT_READ, k)
     bad_us = int(args.bad_from_s * 1e6)
     silent_us = int(args.silent_from_s * 1e6)
+    stall_us = int(args.stall_at_s * 1e6) if args.stall_at_s >= 0 else None
     answered = [0] * len(links)
     nbr_in = [0] * len(links)  # neighbour states of the other vehicles, forwarded by the sim
     got_state = [False] * len(links)
@@ -87,7 +93,7 @@ def main(argv=None) -> int:  # noqa: C901, PLR0915 -- the fake simulator's whole
         silent = sysid == args.silent_sysid
 
         def on_msg(msg, obj):
-            nonlocal last_state
+            nonlocal last_state, stall_us
             mid = msg.get_msgId()
             if mid == 350 and msg.get_srcSystem() != sysid:
                 nbr_in[k] += 1
@@ -97,6 +103,9 @@ def main(argv=None) -> int:  # noqa: C901, PLR0915 -- the fake simulator's whole
             got_state[k] = True
             last_state = time.monotonic()
             t = obj.time_usec
+            if stall_us is not None and t >= stall_us:
+                stall_us = None
+                time.sleep(args.stall_s)
             if silent and t >= silent_us:
                 return
             if args.nbr:

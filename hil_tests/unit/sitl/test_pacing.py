@@ -76,6 +76,30 @@ def test_lockstep_gate_does_not_wait_for_a_lost_vehicle_until_it_answers_again()
     assert not g.complete
 
 
+
+def test_lockstep_gate_takes_back_a_lost_vehicle_on_an_answer_to_any_state_sent_since():
+    """Every vehicle lost at once (a stall of the whole link): the ticks are complete as they
+    open, the simulator flies ahead of the answers, and each answer comes several ticks behind.
+    One to a state sent after the vehicle was lost shows it alive: it is waited for again."""
+    clk = FakeClock()
+    g = LockstepGate(2, timeout_ms=10, clock_ns=clk)
+    g.begin(0)
+    clk.t += 20_000_000
+    assert g.overdue() == [0, 1]
+    g.mark_lost(0)
+    g.mark_lost(1)
+    assert g.complete and not g.all_lost  # this tick was waited for
+    for t in (2000, 4000, 6000, 8000):
+        g.begin(t)
+        assert g.complete and g.all_lost
+    assert not g.answer(0, 0)  # its answer to the tick it was lost in: stale, still lost
+    assert g.lost[0]
+    assert not g.answer(0, 4000)  # three ticks behind, but sent after it was lost: back
+    assert not g.lost[0] and g.lost[1]
+    g.begin(10_000)
+    assert not g.all_lost and g.waiting == 1  # it is waited for again; the other one is not
+    assert g.answer(0, 10_000) and g.complete
+
 def test_accept_held_counts_a_rejected_answer_as_answered():
     g = LockstepGate(1, timeout_ms=10, clock_ns=FakeClock())
     g.begin(0)

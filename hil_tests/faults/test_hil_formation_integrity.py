@@ -37,7 +37,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from hil_tests.support.geometry import truth_origins_m
-from hil_tests.support.lossy_proxy import DOWN, LossyProxy
+from hil_tests.support.lossy_proxy import DOWN, LossyProxyProcess
 from hil_tests.support.processes import wait_for
 from hil_tests.support.stack import ManualFlight
 
@@ -132,7 +132,7 @@ def _start_fault(fault, flight, proxy) -> None:
         flight.fw[VICTIM].signal(signal.SIGKILL)
         flight.fw[VICTIM].wait(5)
     else:  # failsafe: its states (and the neighbours' states forwarded with them) stop
-        route = [r.listen_port for r in proxy.routes].index(flight.fw_ports[VICTIM])
+        route = proxy.listen_ports.index(flight.fw_ports[VICTIM])
         proxy.block(DOWN, route=route)
 
 
@@ -154,7 +154,9 @@ def test_uav_leaving_at_40_s_the_others_keep_the_formation(fault, controller, pr
         overrides.update({"sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     sc = load_scenario("jsbsim-b", overrides)
     assert sc.controller.path_sync == "consensus" and sc.controller.kind == controller
-    proxy = LossyProxy().start() if fault == "failsafe" else None
+    # The proxy in a process of its own: as a thread of this process, a 300 ms stall of it (a
+    # CI run of 2026-12-25) cut every link at once, and the others went into failsafe.
+    proxy = LossyProxyProcess().start() if fault == "failsafe" else None
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True, proxy=proxy)
     try:
         flight.start()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import struct
 import threading
@@ -11,7 +12,7 @@ import time
 
 import pytest
 
-from hil_tests.support.lossy_proxy import DOWN, UP, LossyProxy
+from hil_tests.support.lossy_proxy import DOWN, UP, LossyProxy, LossyProxyProcess
 
 
 def _udp() -> socket.socket:
@@ -31,6 +32,7 @@ class Sink:
     def __init__(self, sock: socket.socket):
         self.sock = sock
         self.got: list[tuple[bytes, float]] = []
+        self.last_addr = None  # whom the last datagram came from (a proxy's upstream socket)
         self._stop = threading.Event()
         sock.settimeout(0.05)
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -39,11 +41,12 @@ class Sink:
     def _run(self):
         while not self._stop.is_set():
             try:
-                data, _ = self.sock.recvfrom(65536)
+                data, addr = self.sock.recvfrom(65536)
             except socket.timeout:
                 continue
             except OSError:
                 return
+            self.last_addr = addr
             self.got.append((data, time.monotonic()))
 
     def take(self, quiet_s: float = 0.3, deadline_s: float = 20.0,
@@ -234,6 +237,39 @@ def test_block_of_one_route_leaves_the_others_open():
     finally:
         for s in (*sims, *fws):
             s.close()
+
+
+@pytest.mark.timeout(60)
+def test_the_proxy_in_a_process_of_its_own_forwards_cuts_one_route_and_ends_with_stop():
+    """LossyProxyProcess: the same routes and cuts, served by a process of its own (a stall of
+    the test's process is then no stall of the links); stop() leaves no process."""
+    sims, fws = zip(*(_pair() for _ in range(2)))
+    proxy = LossyProxyProcess()
+    try:
+        with proxy:
+            pid = proxy._proc.pid
+            ports = [proxy.add_route(_port(s)) for s in sims]
+            assert proxy.listen_ports == ports
+            ups = []
+            for fw, port, sim in zip(fws, ports, sims):
+                fw.sock.sendto(b"hello", ("127.0.0.1", port))
+                assert sim.take() == [b"hello"]
+                ups.append(sim.last_addr)
+            t_cut = proxy.block(DOWN, route=1)
+            assert abs(t_cut - time.monotonic()) < 5.0  # CLOCK_MONOTONIC: one per machine
+            for sim, up in zip(sims, ups):
+                sim.sock.sendto(b"state", up)
+            assert fws[0].take() == [b"state"], "route 0 is not cut"
+            assert fws[1].take() == [], "route 1's DOWN is cut"
+            routes = proxy.counters()["routes"]
+            assert routes[1][DOWN]["dropped"] == 1 and routes[0][DOWN]["forwarded"] == 1
+            assert routes[0][UP]["forwarded"] == routes[1][UP]["forwarded"] == 1
+    finally:
+        for s in (*sims, *fws):
+            s.close()
+    assert proxy._proc is None
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # ended and reaped
 
 
 def test_bad_settings_are_refused():

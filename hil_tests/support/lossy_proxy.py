@@ -18,7 +18,10 @@ and direction: received, dropped, forwarded, bytes.
 
 As a process:
 `python3 -m hil_tests.support.lossy_proxy --to 127.0.0.1:4560 --loss 0.05 --delay-ms 0 20`
-prints the listening port on its first line and runs until SIGINT/SIGTERM.
+prints the listening port on its first line and runs until SIGINT/SIGTERM. With `--control` it
+takes its routes and cuts as JSON lines on stdin and answers each on stdout: that is
+`LossyProxyProcess`, the same proxy out of the test's process, so that a stall of the test
+process (its other threads, its garbage collector, the scheduler) is not a stall of every link.
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ import random
 import selectors
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -71,6 +75,9 @@ class Route:
     @property
     def listen_port(self) -> int:
         return self.listen.getsockname()[1]
+
+
+CONTROL_TIMEOUT_S = 10.0  # for one answer of the proxy process (it answers in microseconds)
 
 
 class LossyProxy:
@@ -162,6 +169,12 @@ class LossyProxy:
             else:
                 self.blocked[direction].clear()
             return time.monotonic()
+
+    @property
+    def listen_ports(self) -> list[int]:
+        """Each route's listening port, in add_route order (the `route` number of block())."""
+        with self._lock:
+            return [r.listen_port for r in self.routes]
 
     def _cut(self, route: Route, direction: str) -> bool:
         return route.blocked[direction] or self.blocked[direction].is_set()
@@ -262,25 +275,120 @@ class LossyProxy:
                         self._schedule(route, direction, data, time.monotonic())
 
 
+class LossyProxyProcess:
+    """A LossyProxy in a process of its own (`--control`), driven over its stdin and stdout:
+    add_route, listen_ports, block and counters as LossyProxy's; a context manager. Every call
+    has a deadline, and stop() ends the process (SIGKILL after 5 s)."""
+
+    def __init__(self, *, loss: float = 0.0, delay_min_ms: float = 0.0,
+                 delay_max_ms: float = 0.0, seed: int = 0, reorder: bool = False):
+        self._argv = [sys.executable, "-m", "hil_tests.support.lossy_proxy", "--control",
+                      "--loss", repr(float(loss)), "--delay-ms", repr(float(delay_min_ms)),
+                      repr(float(delay_max_ms)), "--seed", str(int(seed))]
+        if reorder:
+            self._argv.append("--reorder")
+        self._proc: subprocess.Popen | None = None
+        self.listen_ports: list[int] = []
+
+    def start(self) -> "LossyProxyProcess":
+        self._proc = subprocess.Popen(self._argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      text=True, bufsize=1)
+        self._read()  # {"ready": true}: its loop runs
+        return self
+
+    def _read(self) -> dict:
+        sel = selectors.DefaultSelector()
+        sel.register(self._proc.stdout, selectors.EVENT_READ)
+        try:
+            if not sel.select(CONTROL_TIMEOUT_S):
+                raise RuntimeError(f"lossy proxy process: no answer within {CONTROL_TIMEOUT_S} s")
+        finally:
+            sel.close()
+        line = self._proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"lossy proxy process ended (status {self._proc.poll()})")
+        return json.loads(line)
+
+    def _call(self, **command) -> dict:
+        self._proc.stdin.write(json.dumps(command) + "\n")
+        self._proc.stdin.flush()
+        return self._read()
+
+    def add_route(self, target_port: int, target_host: str = "127.0.0.1") -> int:
+        port = int(self._call(op="route", port=int(target_port), host=target_host)["port"])
+        self.listen_ports.append(port)
+        return port
+
+    def block(self, direction: str, on: bool = True, route: int | None = None) -> float:
+        return float(self._call(op="block", direction=direction, on=bool(on), route=route)["t"])
+
+    def counters(self) -> dict:
+        return self._call(op="counters")
+
+    def stop(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._proc.stdin.close()  # end of its commands: it stops its loop and exits
+            self._proc.wait(5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            self._proc.kill()
+            self._proc.wait(5.0)
+        self._proc.stdout.close()
+        self._proc = None
+
+    def __enter__(self) -> "LossyProxyProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _serve_control(proxy: LossyProxy) -> None:
+    """`--control`: one JSON command per stdin line, one JSON answer per stdout line, until
+    stdin ends (LossyProxyProcess)."""
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        op = cmd["op"]
+        if op == "route":
+            answer = {"port": proxy.add_route(cmd["port"], cmd["host"])}
+        elif op == "block":
+            answer = {"t": proxy.block(cmd["direction"], cmd["on"], cmd["route"])}
+        elif op == "counters":
+            answer = proxy.counters()
+        else:
+            answer = {"error": f"unknown op {op!r}"}
+        print(json.dumps(answer), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="lossy_proxy", description=__doc__.splitlines()[0])
-    p.add_argument("--to", action="append", required=True, metavar="HOST:PORT",
+    p.add_argument("--to", action="append", default=[], metavar="HOST:PORT",
                    help="the simulator port of one route (repeat for several)")
+    p.add_argument("--control", action="store_true",
+                   help="routes and cuts from JSON lines on stdin (LossyProxyProcess)")
     p.add_argument("--loss", type=float, default=0.0)
     p.add_argument("--delay-ms", type=float, nargs=2, default=(0.0, 0.0), metavar=("MIN", "MAX"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reorder", action="store_true")
     args = p.parse_args(argv)
+    if not args.to and not args.control:
+        p.error("give --to HOST:PORT (one or more), or --control")
     proxy = LossyProxy(loss=args.loss, delay_min_ms=args.delay_ms[0],
                        delay_max_ms=args.delay_ms[1], seed=args.seed, reorder=args.reorder)
     ports = []
     for target in args.to:
         host, _, port = target.rpartition(":")
         ports.append(proxy.add_route(int(port), host or "127.0.0.1"))
+    proxy.start()
+    if args.control:  # it ends with its stdin (its parent's stop(), or its parent gone)
+        _serve_control(proxy)
+        proxy.stop()
+        return 0
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
-    proxy.start()
     print(json.dumps({"listen_ports": ports}), flush=True)
     done.wait()
     proxy.stop()

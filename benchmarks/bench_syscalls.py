@@ -76,6 +76,22 @@ def _run_step(what: str, cmd: list[str], env: dict, timeout_s: float) -> bool:
     return True
 
 
+def _print_link_counts(run: Path, sysid: str, ticks: int) -> None:
+    """The firmware's own counts beside the hook's: its answers (one a tick) and every
+    datagram its links sent. The rest of them are telemetry that the GCS stage sends on the
+    firmware's wall clock, so there are more of them a tick the slower the flight runs."""
+    for path in sorted(run.glob("firmware-*.json")):
+        report = json.loads(path.read_text()).get(sysid)
+        if report is None:
+            continue
+        links = report.get("links", {})
+        answers = links.get("sim", {}).get("out_by_type", {}).get("SERVO_OUTPUT_RAW", 0)
+        datagrams = sum(ln.get("datagrams_out", 0) for ln in links.values())
+        print(f"  {'answers':<11} {answers / ticks:5.2f}/tick  (its report)")
+        print(f"  {'datagrams':<11} {datagrams / ticks:5.2f}/tick  sent by its links (its report)")
+        return
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -136,6 +152,8 @@ def main() -> int:
                       f"{cpu_call * n / ticks:6.1f} a tick   wall {wall_call:6.1f} a call, "
                       f"{wall_call * n / ticks:6.1f} a tick   ({timed} timed)")
             print(f"  {'all':<11} CPU {cpu_sum:6.1f} µs a tick in these calls")
+            if role.startswith("firmware "):
+                _print_link_counts(run, role.split()[1], ticks)
             pieces = d.get("pieces", {})
             if pieces:
                 print("  the tick's pieces, wall µs a call (sampled): median, p90")

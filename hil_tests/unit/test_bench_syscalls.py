@@ -30,7 +30,12 @@ def test_the_hook_counts_the_calls_of_every_process_of_the_flight():
         fw = blocks[f"firmware {k}"]
         # one state datagram in and one answer out per tick (the start-up's few besides)
         assert 0.98 <= _per_tick(fw, "recv_data") <= 1.1, fw
-        assert 0.98 <= _per_tick(fw, "send") <= 1.1, fw
+        assert 0.98 <= _per_tick(fw, "answers") <= 1.02, fw  # the firmware's own count
+        # Each send the hook counts is a datagram of the firmware's links: beside the answers,
+        # the telemetry its GCS stage sends on its wall clock, so more a tick the slower the
+        # flight (1.11-1.15 a tick at 0.7-0.85x real time on a slow hour of 2026-12-25, where
+        # this test's bound of 1.1 on the sends themselves failed)
+        assert abs(_per_tick(fw, "send") - _per_tick(fw, "datagrams")) <= 0.02, fw
         assert _per_tick(fw, "epoll_wait") >= 0.98, fw
     sim = blocks["simulator"]
     assert 2.9 <= _per_tick(sim, "sendto") <= 3.3, sim  # three states a tick

@@ -906,13 +906,18 @@ def write_ports_file(path: Path, sysids: Sequence[int], links: Sequence) -> None
     write_json_atomic(path, {"vehicles": {str(s): ln.local_port for s, ln in zip(sysids, links)}})
 
 
+def _flight_meta(scenario, backend, pacing: str, status: int, reason: str, **more) -> dict:
+    """The truth's and the summary's metadata: which flight, how it ended, then `more`."""
+    return {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
+            "pacing": pacing, "status": status, "reason": reason, **more}
+
+
 def _save_truth_of_broken_flight(truth, truth_path, backend, scenario, pacing) -> None:
     """The flight ended on an exception (which goes on up): the ground truth recorded until then
     is still written, marked as such, so that the flight's folder keeps what it flew. A failure
     to write it is logged, not raised: the exception that ended the flight is the one to see."""
-    meta = {"scenario": scenario.scenario.name, "path": scenario.path, "backend": backend.name,
-            "pacing": pacing, "status": 1, "reason": "the simulator stopped on an error",
-            "ticks": truth.count * truth.every}
+    meta = _flight_meta(scenario, backend, pacing, 1, "the simulator stopped on an error",
+                        ticks=truth.count * truth.every)
     try:
         truth.save(truth_path, backend.sysids, meta)
     except UserError as exc:
@@ -963,13 +968,13 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
     try:
         result = _fly_then_close(sim, scenario, backend, links, pacing, truth, truth_path,
                                  ports_file, started_path, connect_timeout_s)
-        meta = {"scenario": scenario.scenario.name, "path": scenario.path,
-                "backend": backend.name, "pacing": pacing, "status": result.status,
-                "reason": result.reason, "ticks": result.ticks, "time_usec": result.time_usec,
-                "wall_s": result.wall_s, "cpu_s": result.cpu_s,
-                # simulated seconds over the wall seconds of the simulator's run, first tick to last
-                "real_time_factor": round(result.realtime_factor, 3),
-                "counters": result.counters}
+        meta = _flight_meta(scenario, backend, pacing, result.status, result.reason,
+                            ticks=result.ticks, time_usec=result.time_usec, wall_s=result.wall_s,
+                            cpu_s=result.cpu_s,
+                            # simulated seconds over the wall seconds of the simulator's run,
+                            # first tick to last
+                            real_time_factor=round(result.realtime_factor, 3),
+                            counters=result.counters)
         if truth is not None:
             truth.save(truth_path, backend.sysids, meta)
         if summary_path is not None:

@@ -154,7 +154,6 @@ def test_a_silent_vehicle_is_reported_and_its_command_held(procs, tmp_path):
     assert "vehicle 3 did not answer within 300 ms" in sim.stderr()
 
 
-
 def test_every_vehicle_lost_at_once_is_taken_back_when_they_answer_again(procs, tmp_path):
     """The responder (all three vehicles) stalls for 0.8 s of wall time at t = 1 s: the simulator
     loses every vehicle at its 300 ms timeout and flies on, waiting for nobody; their answers,
@@ -175,6 +174,7 @@ def test_every_vehicle_lost_at_once_is_taken_back_when_they_answer_again(procs, 
         # back in lockstep at once: of the 2000 ticks it missed the ~250 flown (at 1x) between
         # the timeout and its return, and at most 50 (0.1 s) more (before: 1500 missed)
         assert v[s]["answers"] >= 2000 - 250 - 50, v[s]
+
 
 def test_while_a_tick_waits_the_vehicles_that_answered_it_are_kept_alive(procs, tmp_path):
     """Vehicle 3 goes silent at 0.5 s and the simulator waits 1 s for it. Vehicles 1 and 2,

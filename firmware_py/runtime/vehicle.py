@@ -345,6 +345,12 @@ class VehicleLoop:
         return (not failsafe_active and self.armed and self.in_formation and self._law_ok
                 and not getattr(self.cout, "diverged", False))
 
+    def _counted_in_formation(self, flies: bool) -> bool:
+        """Whether its neighbours count it (its NBR `valid`): it flies the formation and is not
+        joining, i.e. a vehicle back but not yet in its slot (controller.rejoin_gate_m) flies the
+        law and hears its neighbours, but they do not count it until it is there (core)."""
+        return flies and not getattr(self.controller, "joining", False)
+
     # ----------------------------------------------------------------------------- params
     def _parameters_update(self) -> None:
         """The one place parameter values reach the objects that use them, between ticks (PX4's
@@ -568,9 +574,7 @@ class VehicleLoop:
                     and getattr(self.controller, "rejoined_at_usec", -1) != sim_time):
                 rejoin()
         self._published_valid = flies
-        # a vehicle back but not yet in its slot (controller.rejoin_gate_m) flies the law and
-        # hears its neighbours, but they do not count it until it is there (core: `joining`)
-        ns.valid = flies and not getattr(self.controller, "joining", False)
+        ns.valid = self._counted_in_formation(flies)
         ns.topology = self.graph.index
         sp.send_neighbour(ns)
         if new_state or time_usec is None or fs:
@@ -724,10 +728,8 @@ class VehicleLoop:
         """A formation that falls apart keeps flying, group by group: the GCS is told once per
         split, and once when it is whole again."""
         nb = self.neighbours
-        # A vehicle back but not yet in its slot is out of its neighbours' graph (its NBR rows
-        # say invalid), so it is out of its own count too: all see the same groups.
-        own_in = (self.flies_formation(False)
-                  and not getattr(self.controller, "joining", False))
+        # out of its own count when its neighbours leave it out: all see the same groups
+        own_in = self._counted_in_formation(self.flies_formation(False))
         # The groups depend only on who is present, the topology and this vehicle: every change
         # of presence counts a drop-out or a return, so those counters are the cache's key.
         if (nb.dropouts == self._split_dropouts and nb.returns == self._split_returns

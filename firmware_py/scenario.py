@@ -170,6 +170,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                        doc="the rejoin ramp is stretched beyond rejoin_ramp_s "
                                            "so that it asks for at most this speed towards "
                                            "the slot (0: rejoin_ramp_s whatever the error)"),
+        # rest: the ramp starts at rest (ṙ(0) = 0), the rejoin's velocity error is the law's at
+        # once; velocity: it starts at the vehicle's own velocity error and brings it to 0 within
+        # half the acceleration of a turn at the bank limit (core/formation.py, the ramp)
+        "rejoin_ramp_start": Field("str", "rest", choices=("rest", "velocity"),
+                                   doc="the rejoin ramp starts at rest (the law takes the "
+                                       "velocity error at once) or at the vehicle's velocity"),
         "rejoin_gate_m": Field("float", 0.0, lo=0.0, hi=1e4, unit="m",
                                doc="a vehicle back in the formation is out of its neighbours' "
                                    "consensus and coordination (its neighbour state invalid) "

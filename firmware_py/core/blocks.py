@@ -62,6 +62,10 @@ _F, F_FIXED = _layout([
     # the rejoin's gate and the ramp's top speed (formation.py, rejoin_gate_m and
     # rejoin_ramp_speed_m_s), and this rejoin's ramp duration (RJ_RAMP_S or longer)
     ("RJ_GATE_M", 1), ("RJ_SPEED_M_S", 1), ("RJ_T_S", 1),
+    # the rejoin ramp's start: 1 = from the vehicle's own velocity error (rejoin_ramp_start =
+    # velocity), 0 = from rest; the velocity error it starts from and how long it takes
+    # to bring it to 0
+    ("RJ_FROM_VELOCITY", 1), ("RJ_V0", 3), ("RJ_TV_S", 1),
 ])
 BS_K1 = _F["BS_K1"]
 BS_K2 = _F["BS_K2"]
@@ -105,6 +109,9 @@ BS_CROSS_K3 = _F["BS_CROSS_K3"]
 RJ_GATE_M = _F["RJ_GATE_M"]
 RJ_SPEED_M_S = _F["RJ_SPEED_M_S"]
 RJ_T_S = _F["RJ_T_S"]
+RJ_FROM_VELOCITY = _F["RJ_FROM_VELOCITY"]
+RJ_V0 = _F["RJ_V0"]
+RJ_TV_S = _F["RJ_TV_S"]
 
 # ---------------------------------------------------------------- I (int64)
 _I, I_SIZE = _layout([

@@ -153,6 +153,10 @@ E_RUNAWAY_M = 1e6
 REJOIN_ITERATIONS = 30
 RAMP_PEAK_RATE = 1.875  # the smoothstep's steepest slope, ds/dτ at τ = 1/2 (30/16)
 REJOIN_MAX_STEP_M = 200.0  # a Newton step moves the target at most this far along the path
+HERMITE_PEAK_ACCEL = 3.9402  # max |H1''| of the ramp's velocity part, at τ = 0.2427
+# the ramp's velocity part asks for at most this share of the lateral acceleration of a turn at
+# the bank limit, g·tan(φ_max); the rest is the path's own turn and the error part's
+REJOIN_ACCEL_SHARE = 0.75
 
 
 def _OSlot(idx: int, cast=float) -> FSlot:
@@ -298,25 +302,43 @@ def rejoin(F, I, time_usec, x, y, zp, psi, gam, V, start):
     F[B.TH_PHI] = _clip(phi, -tdm, tdm)
     I[I_REJOINED_AT] = time_usec
     if F[B.RJ_RAMP_S] > 0.0:
-        # the ramp starts from the error the law would see now, e = p − Δp − p0(θ)
-        _start_rejoin_ramp(F, I, t_s, r0 - v[0], r1 - v[1], r2 - v[2])
+        # the ramp starts from the error the law would see now, e = p − Δp − p0(θ), and its
+        # velocity error ė = f − Δṗ, f = V·(its direction) − p0'(θ)·θ̇ (backstepping.kinematics_s;
+        # used when rejoin_ramp_start = velocity)
+        _start_rejoin_ramp(F, I, t_s, r0 - v[0], r1 - v[1], r2 - v[2],
+                           v0 - v[3] * F[B.TH_PHI] - d[3], v1 - v[4] * F[B.TH_PHI] - d[4],
+                           v2 - v[5] * F[B.TH_PHI] - d[5])
     if F[B.RJ_GATE_M] > 0.0:
         I[B.I_RJ_JOINING] = 1  # out of its neighbours' formation until it is in its slot
 
 
 @njit(cache=True)
-def _start_rejoin_ramp(F, I, t_s, e0, e1, e2):
-    """The ramp from e0 at t_s; its duration T = rejoin_ramp_s, or longer where that would ask
-    for more than rejoin_ramp_speed_m_s (the smoothstep's peak rate is RAMP_PEAK_RATE·e0/T)."""
+def _start_rejoin_ramp(F, I, t_s, e0, e1, e2, ed0, ed1, ed2):
+    """The ramp from the error e0 at t_s, and from the velocity error ė0 when it starts from the
+    vehicle's velocity (RJ_FROM_VELOCITY; else from rest, v0 = 0). Its error part takes
+    rejoin_ramp_s, or longer where that would ask for more than rejoin_ramp_speed_m_s (the
+    smoothstep's peak rate is RAMP_PEAK_RATE·e0/T); its velocity part takes Tv, long enough that
+    its acceleration stays within REJOIN_ACCEL_SHARE of a turn at the bank limit; the ramp ends
+    when both have (T = max of the two)."""
     F[B.RJ_T0_S] = t_s
     F[B.RJ_E0] = e0
     F[B.RJ_E0 + 1] = e1
     F[B.RJ_E0 + 2] = e2
+    from_velocity = F[B.RJ_FROM_VELOCITY] != 0.0
+    F[B.RJ_V0] = ed0 if from_velocity else 0.0
+    F[B.RJ_V0 + 1] = ed1 if from_velocity else 0.0
+    F[B.RJ_V0 + 2] = ed2 if from_velocity else 0.0
     T = F[B.RJ_RAMP_S]
     v_top = F[B.RJ_SPEED_M_S]
     if v_top > 0.0:
         T = max(T, RAMP_PEAK_RATE * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) / v_top)
-    F[B.RJ_T_S] = T
+    # the velocity part's acceleration peaks at HERMITE_PEAK_ACCEL·|v0|/Tv: Tv from its share of
+    # g·tan(φ_max) (0 for a ramp from rest: no velocity part)
+    a_share = REJOIN_ACCEL_SHARE * G_M_S2 * math.tan(F[B.CMD_PHI_MAX])
+    v0n = math.sqrt(F[B.RJ_V0] ** 2 + F[B.RJ_V0 + 1] ** 2 + F[B.RJ_V0 + 2] ** 2)
+    Tv = HERMITE_PEAK_ACCEL * v0n / a_share
+    F[B.RJ_TV_S] = Tv
+    F[B.RJ_T_S] = max(T, Tv)
     I[B.I_RJ_ACTIVE] = 1
 
 
@@ -329,8 +351,12 @@ def _with_rejoin_ramp(F, I, d, t_s):
     slot, C2 at both ends; the law tracks it with r's derivatives as feed-forward, so its demand
     is the ramp's (≤ 1.875 e0/T of speed, ≤ 5.8 e0/T² of acceleration) instead of k1·e0 at
     once. T is this rejoin's (RJ_T_S: rejoin_ramp_s, stretched by `rejoin` so that the speed
-    stays within rejoin_ramp_speed_m_s). The velocity error of the rejoin is the law's from the
-    start. Done (I_RJ_ACTIVE = 0) at τ ≥ 1."""
+    stays within rejoin_ramp_speed_m_s, or longer for its velocity part). From rest
+    (rejoin_ramp_start = rest) the rejoin's velocity error is the law's at once; from the
+    vehicle's velocity, r also carries v0·Tv·H1(τv) below, so the law sees ė = 0 too and the
+    target turns from the vehicle's own velocity to the ramp's within an acceleration budget,
+    where a J3Cub asked for the whole velocity error at once flew at the bank limit in a limit
+    cycle (docs/controller.md). Done (I_RJ_ACTIVE = 0) at τ ≥ 1."""
     T = F[B.RJ_T_S]
     tau = (t_s - F[B.RJ_T0_S]) / T if T > 0.0 else 1.0
     if tau >= 1.0:
@@ -343,9 +369,23 @@ def _with_rejoin_ramp(F, I, d, t_s):
     hd = (-30.0 * t2 + 60.0 * t3 - 30.0 * t4) / T     # its time derivatives
     hdd = (-60.0 * tau + 180.0 * t2 - 120.0 * t3) / (T * T)
     e0 = F[B.RJ_E0]; e1 = F[B.RJ_E0 + 1]; e2 = F[B.RJ_E0 + 2]
-    return (d[0] + e0 * h, d[1] + e1 * h, d[2] + e2 * h,
-            d[3] + e0 * hd, d[4] + e1 * hd, d[5] + e2 * hd,
-            d[6] + e0 * hdd, d[7] + e1 * hdd, d[8] + e2 * hdd)
+    # from the velocity error v0 (RJ_V0, 0 for a ramp from rest): + v0·Tv·H1(τv), the quintic
+    # Hermite basis with H1(0) = 0, H1'(0) = 1 and H1 = H1' = H1'' = 0 at τv = 1, over
+    # Tv (RJ_TV_S ≤ T: _start_rejoin_ramp)
+    Tv = F[B.RJ_TV_S]
+    tv = (t_s - F[B.RJ_T0_S]) / Tv if Tv > 0.0 else 1.0
+    g = gd = gdd = 0.0
+    if tv < 1.0:
+        if tv < 0.0:
+            tv = 0.0
+        v2_ = tv * tv; v3_ = v2_ * tv; v4_ = v3_ * tv; v5_ = v4_ * tv
+        g = Tv * (tv - 6.0 * v3_ + 8.0 * v4_ - 3.0 * v5_)
+        gd = 1.0 - 18.0 * v2_ + 32.0 * v3_ - 15.0 * v4_
+        gdd = (-36.0 * tv + 96.0 * v2_ - 60.0 * v3_) / Tv
+    v0 = F[B.RJ_V0]; v1 = F[B.RJ_V0 + 1]; v2 = F[B.RJ_V0 + 2]
+    return (d[0] + e0 * h + v0 * g, d[1] + e1 * h + v1 * g, d[2] + e2 * h + v2 * g,
+            d[3] + e0 * hd + v0 * gd, d[4] + e1 * hd + v1 * gd, d[5] + e2 * hd + v2 * gd,
+            d[6] + e0 * hdd + v0 * gdd, d[7] + e1 * hdd + v1 * gdd, d[8] + e2 * hdd + v2 * gdd)
 
 
 @njit(cache=True)
@@ -664,6 +704,7 @@ class FormationController:
         F[B.SYNC_LAG_S] = self.sync.lag_s
         F[B.RJ_RAMP_S] = float(ctl.rejoin_ramp_s)  # 0: no ramp, the rejoin as before
         F[B.RJ_SPEED_M_S] = float(ctl.rejoin_ramp_speed_m_s)  # 0: the ramp takes T whatever e0
+        F[B.RJ_FROM_VELOCITY] = 1.0 if ctl.rejoin_ramp_start == "velocity" else 0.0
         F[B.RJ_GATE_M] = float(ctl.rejoin_gate_m)  # 0: in the formation from the rejoin on
         self._no_theta = np.zeros(n)  # the neighbour-θ argument of a tick given none
         F[FM_THETA_SCALE] = self.theta_scale
@@ -718,6 +759,7 @@ class FormationController:
         self.F[B.RJ_RAMP_S] = float(p.FORM_RJ_RAMP)
         self.F[B.RJ_SPEED_M_S] = float(p.FORM_RJ_SPD)
         self.F[B.RJ_GATE_M] = float(p.FORM_RJ_GATE)
+        self.F[B.RJ_FROM_VELOCITY] = float(p.FORM_RJ_START)  # index of rejoin_ramp_start
 
     def reset(self) -> None:
         self.esn.reset(); self.dob.reset(); self.bs.reset(); self.cmd.reset(); self.theta.reset()

@@ -87,6 +87,7 @@ _SERVED: tuple[tuple[str, str, bool], ...] = (
     ("FORM_RJ_RAMP", "controller.rejoin_ramp_s", False),
     ("FORM_RJ_SPD", "controller.rejoin_ramp_speed_m_s", False),
     ("FORM_RJ_GATE", "controller.rejoin_gate_m", False),
+    ("FORM_RJ_START", "controller.rejoin_ramp_start", False),
 )
 
 
@@ -126,6 +127,8 @@ def _scenario_value(scenario: Any, source: str, sysid: int) -> Any:
     value = getattr(getattr(scenario, section), field)
     if field == "kind":
         value = CONTROLLER_KINDS.index(value)
+    elif isinstance(value, str):  # a choice, served as its index
+        value = schema_field(source).choices.index(value)
     return value
 
 

@@ -24,7 +24,6 @@
 from __future__ import annotations
 
 import math
-import os
 import signal
 import time
 
@@ -371,17 +370,20 @@ REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is 
 # until it is within 10 m of its slot (rejoin_ramp_speed_m_s, rejoin_gate_m; docs/controller.md
 # "Rejoin"). It came back from 22-44 m (7 s, three flights), 80 m and 127 m (14 s: in its slot
 # 66 and 95 s after its return), but not from 61 m (7 s, a CI run: 21-45 m off its ramp's target
-# when the flight ended 48 s after its return) nor from 153-159 m (14 s). So the CI case checks
-# only what the gate guarantees: 14 s on trim, it is held out and the others fly on as they did
-# without it. The 7 s cases, which must come back, run with FORMATION_LONG_REJOIN=1: measurements.
-_LONG = pytest.mark.skipif(os.environ.get("FORMATION_LONG_REJOIN") != "1",
-                           reason="FORMATION_LONG_REJOIN=1 runs the long outage's measurements")
+# when the flight ended 48 s after its return) nor from 153-159 m (14 s): it came back heading
+# ~33° off its path onto a ramp that started at rest, and its bank stayed at the limit. So the
+# 7 s cases were taken out of CI. Since jsbsim-b's ramp starts at the vehicle's own velocity
+# (rejoin_ramp_start = velocity, 2026-12-25) the in-process JSBSim loop brings every return
+# from 25-69 m back within 26-51 s (benchmarks/rejoin_jsbsim.py, 12 flights), and through the
+# stack the 7 s cases came back from 33 m with |e| <= 5.8 m on the way: they are in CI again.
+# The 14 s case still checks only what the gate guarantees (its ramp, 1.875·95/2.5 = 71 s from
+# the 95 m it came back from, is longer than the 60 s flown): held out, the others unaffected.
 REJOIN_LONG_FLY_S = 75.0  # from 65 m the ramp alone is 1.875·65/2.5 = 49 s
 # (time on trim, law, seconds flown after the return, whether it must be back by then)
 REJOIN_CASES = [pytest.param(1.0, None, REJOIN_FLY_S, True, id="1s-on-trim"),
-                pytest.param(7.0, None, REJOIN_LONG_FLY_S, True, id="7s-on-trim", marks=_LONG),
+                pytest.param(7.0, None, REJOIN_LONG_FLY_S, True, id="7s-on-trim"),
                 pytest.param(7.0, "backstepping", REJOIN_LONG_FLY_S, True,
-                             id="7s-on-trim-backstepping", marks=_LONG),
+                             id="7s-on-trim-backstepping"),
                 pytest.param(14.0, None, 60.0, False, id="14s-on-trim-held-out")]
 NOT_DRAGGED = (1.1, 0.5)  # the others' max |e| after its return ≤ 1.1 × theirs while it was out
 # (from 2 s after the kill to its return) + 0.5 m: the issue's "within 10 %" of their flight

@@ -92,8 +92,10 @@ def test_rejoin_ramp_starts_with_no_error_and_hands_over_the_whole_error_at_its_
     # once (and saturates); with it the law sees e = 0, and the vehicle's own target reaches its
     # slot along the ramp, the ramp off at T. The velocity error is the law's from the start.
     T = 20.0
-    sc, c, own = _far_off_start(T, across_m=30.0, heading_off_rad=math.radians(25.0))
-    _, c0, own0 = _far_off_start(0.0, across_m=30.0, heading_off_rad=math.radians(25.0))
+    rest = {"controller.rejoin_ramp_start": "rest"}
+    sc, c, own = _far_off_start(T, across_m=30.0, heading_off_rad=math.radians(25.0), over=rest)
+    _, c0, own0 = _far_off_start(0.0, across_m=30.0, heading_off_rad=math.radians(25.0),
+                                 over=rest)
     n = sc.n_vehicles
     out, out0 = ControlOutput(), ControlOutput()
     args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
@@ -144,6 +146,76 @@ def test_rejoin_ramp_is_the_offsets_smoothstep_with_its_derivatives():
     assert np.allclose(at(13.0 - 1e-9), 0.0, atol=1e-6)  # C2 into the slot
     assert I[B.I_RJ_ACTIVE] == 1
     assert np.array_equal(at(13.0), np.zeros(9)) and I[B.I_RJ_ACTIVE] == 0
+
+
+def test_rejoin_ramp_from_velocity_starts_with_no_velocity_error_and_keeps_its_turn():
+    """rejoin_ramp_start = velocity: 30 m across the path and 25° off its heading, the law sees
+    e = 0 and ė = 0 at the rejoin (from rest it sees the vehicle's ~13 m/s across the path);
+    the ramp's velocity part takes Tv = 3.94·|v0| / (½·g·tan φ_max) (its acceleration at most
+    that share of a turn at the bank limit), and the ramp ends when both parts have."""
+    from firmware_py.core import blocks as B
+    from firmware_py.core.commands import G_M_S2
+    from firmware_py.core.formation import HERMITE_PEAK_ACCEL, REJOIN_ACCEL_SHARE
+
+    T = 20.0
+    sc, c, own = _far_off_start(T, across_m=30.0, heading_off_rad=math.radians(25.0),
+                                over={"controller.rejoin_ramp_start": "velocity"})
+    _, cr, ownr = _far_off_start(T, across_m=30.0, heading_off_rad=math.radians(25.0),
+                                 over={"controller.rejoin_ramp_start": "rest"})
+    n = sc.n_vehicles
+    out, outr = ControlOutput(), ControlOutput()
+    args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
+    t0_us = 50_000_000
+    assert c.update(t0_us, own, *args, out) == 0 and cr.update(t0_us, ownr, *args, outr) == 0
+    row, rowr = np.zeros((4, 3)), np.zeros((4, 3))
+    c.publish_into(row)  # e, f̃, ė, f̃̇
+    cr.publish_into(rowr)
+    assert float(np.linalg.norm(row[0])) < 1e-9 and float(np.linalg.norm(row[2])) < 1e-9
+    v0 = float(np.linalg.norm(rowr[2]))  # from rest, ė is the vehicle's own velocity error
+    assert v0 == pytest.approx(30.0 * math.sin(math.radians(25.0)), rel=0.05)
+    assert np.allclose(c.F[B.RJ_V0:B.RJ_V0 + 3], rowr[2])
+    a_share = REJOIN_ACCEL_SHARE * G_M_S2 * math.tan(sc.limits.phi_max_rad)
+    assert c.F[B.RJ_TV_S] == pytest.approx(HERMITE_PEAK_ACCEL * v0 / a_share, rel=1e-9)
+    assert c.F[B.RJ_T_S] == max(T, c.F[B.RJ_TV_S])
+    assert cr.F[B.RJ_V0:B.RJ_V0 + 3].tolist() == [0.0, 0.0, 0.0]  # from rest: no velocity part
+
+
+def test_rejoin_ramp_velocity_part_is_the_quintic_hermite_with_its_derivatives():
+    """r = e0·(1 − s(τ)) + v0·Tv·H1(τv): r(0) = e0, ṙ(0) = v0, r̈(0) = 0, all three 0 at the end,
+    the analytic derivatives those of r, |r̈| of the velocity part ≤ HERMITE_PEAK_ACCEL·|v0|/Tv;
+    the velocity part done at Tv while the error part goes on to T."""
+    from firmware_py.core import blocks as B
+    from firmware_py.core.formation import HERMITE_PEAK_ACCEL, _with_rejoin_ramp
+
+    F = np.zeros(B.F_FIXED)
+    I = np.zeros(B.I_SIZE, dtype=np.int64)
+    T, Tv, t0 = 30.0, 12.0, 3.0
+    F[B.RJ_T_S] = T
+    F[B.RJ_TV_S] = Tv
+    F[B.RJ_T0_S] = t0
+    e0, v0 = np.array([12.0, -5.0, 2.0]), np.array([-9.0, 14.0, -1.5])
+    F[B.RJ_E0:B.RJ_E0 + 3] = e0
+    F[B.RJ_V0:B.RJ_V0 + 3] = v0
+    I[B.I_RJ_ACTIVE] = 1
+    zero = (0.0,) * 9
+    at = lambda t: np.array(_with_rejoin_ramp(F, I, zero, t))  # noqa: E731
+    assert np.allclose(at(t0), np.r_[e0, v0, 0, 0, 0])
+    h = 1e-4
+    for t in (3.5, 6.0, 9.0, 14.9, 15.1, 25.0):
+        r = at(t)
+        assert np.allclose((at(t + h)[:3] - at(t - h)[:3]) / (2 * h), r[3:6], atol=1e-6)
+        assert np.allclose((at(t + h)[3:6] - at(t - h)[3:6]) / (2 * h), r[6:], atol=1e-5)
+    F_e = F.copy()
+    F_e[B.RJ_V0:B.RJ_V0 + 3] = 0.0  # the error part alone
+    at_e = lambda t: np.array(_with_rejoin_ramp(F_e, I, zero, t))  # noqa: E731
+    part_v = np.array([at(t0 + Tv * k / 400)[6:] - at_e(t0 + Tv * k / 400)[6:]
+                       for k in range(401)])
+    assert np.abs(part_v).max() <= HERMITE_PEAK_ACCEL * np.abs(v0).max() / Tv * 1.0001
+    assert np.abs(part_v).max() >= 0.99 * HERMITE_PEAK_ACCEL * np.abs(v0).max() / Tv
+    assert np.allclose(at(t0 + Tv - 1e-9), at_e(t0 + Tv - 1e-9), atol=1e-6)  # C2 at Tv
+    assert np.array_equal(at(t0 + Tv + 1.0), at_e(t0 + Tv + 1.0))
+    assert np.allclose(at(t0 + T - 1e-9), 0.0, atol=1e-6)
+    assert np.array_equal(at(t0 + T), np.zeros(9)) and I[B.I_RJ_ACTIVE] == 0
 
 
 def test_rejoin_ramp_is_on_for_the_airframes_and_off_for_the_paper():
@@ -279,10 +351,11 @@ def test_rejoin_gate_and_top_speed_are_on_for_the_airframes_and_off_for_the_pape
     for name in ("jsbsim-a", "jsbsim-b"):
         ctl = load_scenario(name).controller
         assert ctl.rejoin_gate_m == 10.0 and ctl.rejoin_ramp_speed_m_s == 2.5
+        assert ctl.rejoin_ramp_start == "velocity"
 
 
 def test_the_rejoin_fields_are_mavlink_parameters_and_a_gate_set_to_0_lets_it_in():
-    """FORM_RJ_RAMP, FORM_RJ_SPD and FORM_RJ_GATE serve the three fields (defaults the
+    """FORM_RJ_RAMP, FORM_RJ_SPD, FORM_RJ_GATE and FORM_RJ_START serve the four fields (defaults the
     scenario's) and reach the law between ticks; a vehicle still joining when its gate is set
     to 0 is in the formation on the next tick (not held until its error is exactly 0)."""
     from firmware_py.core import blocks as B
@@ -291,14 +364,16 @@ def test_the_rejoin_fields_are_mavlink_parameters_and_a_gate_set_to_0_lets_it_in
     sc, c, own = _gated()
     p = param_defaults(sc, 2)
     assert (p.FORM_RJ_RAMP, p.FORM_RJ_SPD, p.FORM_RJ_GATE) == (20.0, 0.0, 10.0)
+    assert p.FORM_RJ_START == 1 and c.F[B.RJ_FROM_VELOCITY] == 1.0  # "velocity", as an index
     n = sc.n_vehicles
     out = ControlOutput()
     args = (np.zeros((n, 4, 3)), np.zeros(n, bool), np.zeros(n))
     c.update(50_000_000, own, *args, out)
     c.update(71_000_000, own, *args, out)  # ramp done, 30 m off: still out
     assert c.joining
-    p.FORM_RJ_RAMP, p.FORM_RJ_SPD, p.FORM_RJ_GATE = 30.0, 1.5, 0.0
+    p.FORM_RJ_RAMP, p.FORM_RJ_SPD, p.FORM_RJ_GATE, p.FORM_RJ_START = 30.0, 1.5, 0.0, 0
     c.apply_params(p)
     assert (c.F[B.RJ_RAMP_S], c.F[B.RJ_SPEED_M_S], c.F[B.RJ_GATE_M]) == (30.0, 1.5, 0.0)
+    assert c.F[B.RJ_FROM_VELOCITY] == 0.0  # from rest, from the next rejoin
     c.update(71_002_000, own, *args, out)
     assert not c.joining

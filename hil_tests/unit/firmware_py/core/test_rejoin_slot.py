@@ -14,6 +14,12 @@ ramp's top speed (2.5 m/s) and the gate (held out of the others' formation until
 its slot; jsbsim-b's defaults since that night): restart 58.8 s (peak 72.7 m), re-arm 46.3 s
 (peak 54.5 m), slower because the others no longer slow down to meet it (38.8 s with the gate
 off); the uncapped control case 12.1 m against the others' 4.0 m.
+With the ramp started at the vehicle's own velocity error (rejoin_ramp_start = velocity,
+jsbsim-b's default since 2026-12-25, for the airframe's far rejoins; docs/controller.md "The
+ramp from the vehicle's velocity"): restart 70.6 s (peak 90.0 m), re-arm 46.4 s (peak 54.6 m).
+Model (1) turns at once and needs no such start, so here it only costs time: the target flies
+on with the vehicle's velocity error before it turns back. The uncapped control case keeps the
+ramp from rest, where that second equilibrium was found (from its velocity, 4.0 against 4.0 m).
 """
 from __future__ import annotations
 
@@ -24,9 +30,9 @@ import pytest
 from firmware_py.scenario import load_scenario
 from hil_tests.support.outage_loop import fly, time_back_s
 
-BACK_WITHIN_S = 70.0  # the bound: measured 58.8 s (restart) and 46.3 s (re-arm), plus 19-51 %
+BACK_WITHIN_S = 85.0  # the bound: measured 70.6 s (restart) and 46.4 s (re-arm), plus 20-83 %
 VICTIM = 1  # UAV 2
-OUT_S, BACK_S, END_S = 40.0, 50.0, 130.0
+OUT_S, BACK_S, END_S = 40.0, 50.0, 150.0
 CONTROL_END_S = 100.0  # the control cases: 50 s after the return shows what they show
 
 
@@ -60,7 +66,8 @@ def test_ramped_rejoin_with_the_cross_coupling_gain_uncapped_is_held_off():
     reaches thousands per second, holds f̃ at 0, and the vehicle's |e| settles near wind/(k1 +
     2 k2), 10–14 m, where the others' is 4–5 m (measured: slot error 2–12 m to t = 150 s; with
     the gate, |e| 12.1 m against 4.0 m over t = 90–100 s)."""
-    sc = load_scenario("jsbsim-b", {"controller.cross_gain_max_k3": 0.0})
+    sc = load_scenario("jsbsim-b", {"controller.cross_gain_max_k3": 0.0,
+                                    "controller.rejoin_ramp_start": "rest"})
     ts, slot, err = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart",
                         with_error=True)
     last = ts >= CONTROL_END_S - 10.0

@@ -58,6 +58,8 @@ def test_every_shipped_scenario_serves_exactly_the_values_it_flies(path):
                  getattr(getattr(sc, section), field))
         if p.name == "FORM_KIND":
             flown = CONTROLLER_KINDS.index(flown)
+        elif isinstance(flown, str):  # another choice (FORM_RJ_START), served as its index
+            flown = schema_field(p.source).choices.index(flown)
         assert v.get(p.name) == flown, p.name
 
 

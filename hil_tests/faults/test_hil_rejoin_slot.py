@@ -54,8 +54,9 @@ the fault and the return land on):
   +14 s, would all but reach). One more run of both (00:44 UTC): restart 56.4 s (peak 39.7 m),
   re-arm 55.5 s (peak 44.1 m, 2.1 m at t = 105 s): the re-arm has the second mode too.
 * With the ramp started at the vehicle's own velocity (jsbsim-b's rejoin_ramp_start = velocity,
-  2026-12-25 06:14 UTC, idle, one run): restart 44.1 s (peak 34.8 m), re-arm 60.1 s (peak
-  57.5 m): the re-armed vehicle's target first glides on with it before it turns back. The
+  2026-12-25 06:14 and 06:22 UTC, idle, two runs): restart 44.1 and 56.5 s (peak 34.8 and
+  41.1 m), re-arm 60.1 and 53.2 s (peak 57.5 and 50.8 m): the re-armed vehicle's target first
+  glides on with it before it turns back. The
   in-process JSBSim loop gives the same shift (benchmarks/rejoin_jsbsim.py --fault disarm, out
   at 40.0 and 40.4 s: 54.9 and 53.1 s from rest, 64.2 and 54.7 s from its velocity; a start from
   its horizontal velocity alone, tried, 61.1 and 55.1 s). Inside the bounds, which are kept.

@@ -375,7 +375,7 @@ REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is 
 # 7 s cases were taken out of CI. Since jsbsim-b's ramp starts at the vehicle's own velocity
 # (rejoin_ramp_start = velocity, 2026-12-25) the in-process JSBSim loop brings every return
 # from 25-69 m back within 26-51 s (benchmarks/rejoin_jsbsim.py, 12 flights), and through the
-# stack the 7 s cases came back from 33 m with |e| <= 5.8 m on the way: they are in CI again.
+# stack the 7 s cases came back from 33-48 m with |e| <= 5.9 m on the way: they are in CI again.
 # The 14 s case still checks only what the gate guarantees (its ramp, 1.875·95/2.5 = 71 s from
 # the 95 m it came back from, is longer than the 60 s flown): held out, the others unaffected.
 REJOIN_LONG_FLY_S = 75.0  # from 65 m the ramp alone is 1.875·65/2.5 = 49 s

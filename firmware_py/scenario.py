@@ -172,7 +172,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
                                            "the slot (0: rejoin_ramp_s whatever the error)"),
         # rest: the ramp starts at rest (ṙ(0) = 0), the rejoin's velocity error is the law's at
         # once; velocity: it starts at the vehicle's own velocity error and brings it to 0 within
-        # half the acceleration of a turn at the bank limit (core/formation.py, the ramp)
+        # 3/4 of the acceleration of a turn at the bank limit (core/formation.py, the ramp)
         "rejoin_ramp_start": Field("str", "rest", choices=("rest", "velocity"),
                                    doc="the rejoin ramp starts at rest (the law takes the "
                                        "velocity error at once) or at the vehicle's velocity"),

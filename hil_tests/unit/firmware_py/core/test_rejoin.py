@@ -151,7 +151,7 @@ def test_rejoin_ramp_is_the_offsets_smoothstep_with_its_derivatives():
 def test_rejoin_ramp_from_velocity_starts_with_no_velocity_error_and_keeps_its_turn():
     """rejoin_ramp_start = velocity: 30 m across the path and 25° off its heading, the law sees
     e = 0 and ė = 0 at the rejoin (from rest it sees the vehicle's ~13 m/s across the path);
-    the ramp's velocity part takes Tv = 3.94·|v0| / (½·g·tan φ_max) (its acceleration at most
+    the ramp's velocity part takes Tv = 3.94·|v0| / (¾·g·tan φ_max) (its acceleration at most
     that share of a turn at the bank limit), and the ramp ends when both parts have."""
     from firmware_py.core import blocks as B
     from firmware_py.core.commands import G_M_S2

@@ -157,6 +157,11 @@ def fly(sc, kind: str, victim: int, out_s: float, trim_s: float, end_s: float,  
             "series": (ts, slot, err[:, victim], np.array(phis))}
 
 
+def _bad(text: str) -> int:
+    print(f"rejoin_jsbsim.py: {text}", file=sys.stderr)
+    return 2
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="jsbsim-b")
@@ -180,11 +185,12 @@ def main() -> int:
         if a.set:
             sc = rebuild(sc, param_overrides(a.set))
     except UserError as exc:  # a ScenarioError too: one line naming what was wrong
-        ap.error(str(exc))
+        return _bad(str(exc))
     late = [t for t in a.out_s if t < 0.0 or t + a.trim_s + 10.0 > a.end_s]
-    if late:
-        ap.error(f"--out-s {late[0]:g}: the return (+ --trim-s {a.trim_s:g} s) must leave at "
-                 f"least 10 s of flight before --end-s {a.end_s:g}")
+    if late or a.trim_s <= 0.0:
+        return _bad(f"--out-s {late[0] if late else a.out_s[0]:g}: out at t >= 0 for --trim-s "
+                    f"{a.trim_s:g} s > 0, leaving at least 10 s of flight before --end-s "
+                    f"{a.end_s:g}")
     kind = a.kind or sc.controller.kind
     what = "on trim" if a.fault == "restart" else "disarmed"
     print(f"{a.scenario}, {kind}, UAV 3 {what} for {a.trim_s} s from each out_s, flown to "

@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_py.base.constants import CONTROLLER_KINDS
 from firmware_py.scenario import REQUIRED, SCHEMA, VEHICLE_FIELDS, Field
 
 # MAV_PARAM_TYPE values (common.xml) for the two types the table uses.
@@ -125,9 +124,7 @@ def _scenario_value(scenario: Any, source: str, sysid: int) -> Any:
     if section == "vehicle":
         return sysid
     value = getattr(getattr(scenario, section), field)
-    if field == "kind":
-        value = CONTROLLER_KINDS.index(value)
-    elif isinstance(value, str):  # a choice, served as its index
+    if isinstance(value, str):  # a choice (FORM_KIND, FORM_RJ_START), served as its index
         value = schema_field(source).choices.index(value)
     return value
 

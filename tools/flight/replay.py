@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware_py.base.constants import TICK_US
+from firmware_py.base.constants import CONTROLLER_KINDS, TICK_US
 from firmware_py.base.errors import UserError
-from firmware_py.core.params import CONTROLLER_KINDS, PARAMS, check_value
+from firmware_py.core.params import PARAMS, check_value
 from firmware_py.runtime.clock import FakeClock
 from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.vehicle import STEP_REANSWER, VehicleLoop

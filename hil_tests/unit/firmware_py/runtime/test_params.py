@@ -5,9 +5,9 @@ import math
 
 import pytest
 
+from firmware_py.base.constants import CONTROLLER_KINDS
 from firmware_py.core.params import (
     BY_NAME,
-    CONTROLLER_KINDS,
     MAV_PARAM_TYPE_INT32,
     MAV_PARAM_TYPE_REAL32,
     PARAMS,
@@ -56,9 +56,7 @@ def test_every_shipped_scenario_serves_exactly_the_values_it_flies(path):
         section, field = p.source.split(".")
         flown = (sc.vehicles[0].sysid if section == "vehicle" else
                  getattr(getattr(sc, section), field))
-        if p.name == "FORM_KIND":
-            flown = CONTROLLER_KINDS.index(flown)
-        elif isinstance(flown, str):  # another choice (FORM_RJ_START), served as its index
+        if isinstance(flown, str):  # a choice (FORM_KIND, FORM_RJ_START), served as its index
             flown = schema_field(p.source).choices.index(flown)
         assert v.get(p.name) == flown, p.name
 

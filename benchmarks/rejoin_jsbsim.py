@@ -41,6 +41,7 @@ from firmware_py.core.graph import SwitchingGraph  # noqa: E402
 from firmware_py.core.inner_loop import InnerLoop, InnerLoopOutput  # noqa: E402
 from firmware_py.core.offsets import FormationOffsets  # noqa: E402
 from firmware_py.scenario import load_scenario  # noqa: E402
+from hil_tests.support.outage_loop import time_back_s  # noqa: E402
 from sitl.jsbsim_backend import JSBSimBackend  # noqa: E402
 
 
@@ -138,13 +139,7 @@ def fly(sc, kind: str, victim: int, out_s: float, trim_s: float, end_s: float,  
     ts, slot, err = np.array(ts), np.array(slot), np.array(err)
     back_s = out_s + trim_s
     after = ts >= back_s
-    outside = np.flatnonzero(slot[after] > 2.0)
-    if outside.size == 0:
-        t_in = 0.0
-    elif outside[-1] == after.sum() - 1:
-        t_in = math.nan
-    else:
-        t_in = float(ts[after][outside[-1] + 1] - back_s)
+    t_in = time_back_s(ts, slot, back_s)  # within 2 m for good, as the slot tests measure it
     others = [j for j in range(n) if j != victim]
     back_e = float(slot[after][0])
     return {"out_s": out_s, "back_e_m": back_e, "in_slot_after_s": t_in,

@@ -303,11 +303,11 @@ def rejoin(F, I, time_usec, x, y, zp, psi, gam, V, start):
     I[I_REJOINED_AT] = time_usec
     if F[B.RJ_RAMP_S] > 0.0:
         # the ramp starts from the error the law would see now, e = p − Δp − p0(θ), and its
-        # velocity error ė = f − Δṗ, f = V·(its direction) − p0'(θ)·θ̇ (backstepping.kinematics_s;
-        # used when rejoin_ramp_start = velocity)
+        # velocity error ė = f − Δṗ, with the f its first tick computes (formation_step; used
+        # when rejoin_ramp_start = velocity)
+        f, _, _ = kinematics_s(V, psi, gam, v[3], v[4], v[5], v[6], v[7], v[8], F[B.TH_PHI])
         _start_rejoin_ramp(F, I, t_s, r0 - v[0], r1 - v[1], r2 - v[2],
-                           v0 - v[3] * F[B.TH_PHI] - d[3], v1 - v[4] * F[B.TH_PHI] - d[4],
-                           v2 - v[5] * F[B.TH_PHI] - d[5])
+                           f[0] - d[3], f[1] - d[4], f[2] - d[5])
     if F[B.RJ_GATE_M] > 0.0:
         I[B.I_RJ_JOINING] = 1  # out of its neighbours' formation until it is in its slot
 

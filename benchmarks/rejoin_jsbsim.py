@@ -7,9 +7,10 @@
 The full stack's kill-and-restart (hil_tests/faults/test_hil_faults.py) depends on the wall-clock
 instant of the kill, so each flight comes back from somewhere else (22–159 m off its path,
 docs/controller.md "From further off"). This flies the same fault deterministically, without
-MAVLink or processes: the jsbsim-b scenario's three J3Cubs in `JSBSimBackend`, each with its
-own `FormationController` and `InnerLoop` (the firmware's law and inner loop, the NBR rows and θ_j
-one tick old, as in lockstep), the victim (UAV 3) on trim from `out_s` for `trim_s` (a dead
+MAVLink or processes (tools/flight/outage_loop.py on its JSBSim airframe): the jsbsim-b
+scenario's three J3Cubs in `JSBSimBackend`, each with its own `FormationController` and
+`InnerLoop` (the firmware's law and inner loop, the NBR rows and θ_j one tick old, as in
+lockstep), the victim (UAV 3) on trim from `out_s` for `trim_s` (a dead
 firmware: the simulator flies its trim command, its neighbours drop it), then a fresh controller
 and inner loop (a restarted firmware: its first tick is after t = 0, so it rejoins). Not the stack
 bit for bit (no float32 wire rounding, no failsafe stage); the same airframe, laws and gains.
@@ -30,126 +31,32 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from firmware_py.base.structs import ActuatorCommand, VehicleState  # noqa: E402
-from firmware_py.core.formation import ControlOutput, FormationController  # noqa: E402
-from firmware_py.core.graph import SwitchingGraph  # noqa: E402
-from firmware_py.core.inner_loop import InnerLoop, InnerLoopOutput  # noqa: E402
-from firmware_py.core.offsets import FormationOffsets  # noqa: E402
 from firmware_py.scenario import load_scenario  # noqa: E402
-from hil_tests.support.outage_loop import time_back_s  # noqa: E402
-from sitl.jsbsim_backend import JSBSimBackend  # noqa: E402
+from tools.flight.outage_loop import FlightFailed, JSBSimAirframe, fly, time_back_s  # noqa: E402
 
 
-def _inner(sc, i: int) -> InnerLoop:
-    v = sc.vehicles[i]
-    return InnerLoop(sc.inner_loop, v.airspeed_m_s, gamma_max_rad=sc.limits.gamma_max_rad,
-                     gamma_trim_rad=v.gamma_rad)
-
-
-def fly(sc, kind: str, victim: int, out_s: float, trim_s: float, end_s: float,  # noqa: C901, PLR0912, PLR0915 -- one scripted flight, read top to bottom
-        fault: str = "restart") -> dict:
-    n = sc.n_vehicles
-    tick = int(sc.scenario.tick_us)
-    dt = tick * 1e-6
-    backend = JSBSimBackend(sc)
-    backend.reset()
-    ctrls = [FormationController(sc, i, kind) for i in range(n)]
-    inners = [_inner(sc, i) for i in range(n)]
-    outs = [ControlOutput() for _ in range(n)]
-    iouts = [InnerLoopOutput() for _ in range(n)]
-    cmds = [ActuatorCommand(s) for s in backend.sysids]
-    states = [VehicleState() for _ in range(n)]
-    graph = SwitchingGraph(sc.graph, n)
-    offsets = FormationOffsets(sc.formation, n)
-    v_ref = [float(v.airspeed_m_s) for v in sc.vehicles]
-    nbr_prev, nbr_next = np.zeros((n, 4, 3)), np.zeros((n, 4, 3))
-    th_prev, th_next = np.zeros(n), np.zeros(n)
-    valid_prev, valid_next = np.zeros(n, bool), np.zeros(n, bool)
-    adj = np.zeros(n)
-    own = np.zeros(6)
-    dp, dpd, dpdd = np.zeros(3), np.zeros(3), np.zeros(3)
-    k_out, k_back = int(round(out_s / dt)), int(round((out_s + trim_s) / dt))
-    ts, slot, err, sat, phis = [], [], [], [], []
-    phi_max = float(sc.limits.phi_max_rad)
-    for k in range(int(round(end_s / dt))):
-        t_us = k * tick
-        graph.update(t_us)
-        A = graph.adjacency
-        for i in range(n):
-            backend.write_state(i, states[i])
-        for i in range(n):
-            st = states[i]
-            if i == victim and k == k_back:
-                if fault == "restart":  # the restarted firmware: a fresh law and inner loop
-                    ctrls[i] = FormationController(sc, i, kind)
-                    inners[i] = _inner(sc, i)
-                else:  # re-armed: the running law rejoins (vehicle.py, on the valid edge)
-                    ctrls[i].request_rejoin()
-            disarmed = fault == "disarm" and i == victim and k_out <= k < k_back
-            if fault == "restart" and i == victim and k_out <= k < k_back:  # dead: trim, no row
-                valid_next[i] = False
-                c = cmds[i]
-                c.aileron, c.elevator, c.throttle, c.rudder = (float(x)
-                                                               for x in backend.trim_cmd[i])
-                continue
-            own[:] = (st.x_m, st.y_m, st.z_m, st.yaw_rad, st.gamma_rad, st.airspeed_m_s)
-            np.multiply(A[i], valid_prev, out=adj)
-            adj[i] = 0.0
-            o = outs[i]
-            ctrls[i].update(t_us, own, nbr_prev, valid_prev, adj, o, nbr_theta=th_prev)
-            if o.diverged:
-                raise SystemExit(f"UAV {i + 1} diverged at t = {t_us / 1e6:.3f} s")
-            ctrls[i].publish_into(nbr_next[i])
-            th_next[i] = o.theta_rad
-            valid_next[i] = not disarmed and not ctrls[i].joining
-            dv = float(o.airspeed_corr_m_s)
-            inners[i].airspeed_ref_m_s = v_ref[i] + (dv if math.isfinite(dv) else 0.0)
-            io = iouts[i]
-            inners[i].update(tick, o.phi_c_rad, o.gamma_c_rad, st, io)
-            c = cmds[i]
-            if disarmed:  # throttle cut, surfaces centred; the law and inner loop run on
-                c.aileron = c.elevator = c.throttle = c.rudder = 0.0
-            else:
-                c.aileron, c.elevator, c.throttle, c.rudder = (io.aileron, io.elevator,
-                                                               io.throttle, io.rudder)
-            if i == victim and k >= k_back:
-                sat.append(abs(o.phi_c_rad) >= 0.999 * phi_max)
-        if k % 50 == 0:
-            origin = np.zeros((n, 3))
-            for i in range(n):
-                offsets.eval_into(t_us * 1e-6, i, dp, dpd, dpdd)
-                origin[i] = (states[i].x_m, states[i].y_m, states[i].z_m) - dp
-            others = [j for j in range(n) if j != victim]
-            ts.append(t_us * 1e-6)
-            slot.append(float(np.linalg.norm(origin[victim] - origin[others].mean(axis=0))))
-            err.append([float(np.linalg.norm(o.e_m)) for o in outs])
-            phis.append(outs[victim].phi_c_rad)
-        backend.step(tick, cmds)
-        if backend.fault is not None:
-            raise SystemExit(backend.fault)
-        nbr_prev, nbr_next = nbr_next, nbr_prev
-        th_prev, th_next = th_next, th_prev
-        valid_prev, valid_next = valid_next, valid_prev
-    backend.close()
-    ts, slot, err = np.array(ts), np.array(slot), np.array(err)
+def summary(sc, kind: str, victim: int, out_s: float, trim_s: float, end_s: float,
+            fault: str = "restart") -> dict:
+    """The module docstring's figures of one flight (tools/flight/outage_loop.py on the JSBSim
+    airframe); raises FlightFailed."""
     back_s = out_s + trim_s
+    r = fly(sc, kind, victim, out_s, back_s, end_s, airframe=JSBSimAirframe(sc), fault=fault)
+    ts, slot, err = r.t_s, r.slot_m, r.e_m
     after = ts >= back_s
-    t_in = time_back_s(ts, slot, back_s)  # within 2 m for good, as the slot tests measure it
-    others = [j for j in range(n) if j != victim]
-    back_e = float(slot[after][0])
-    return {"out_s": out_s, "back_e_m": back_e, "in_slot_after_s": t_in,
+    others = [j for j in range(sc.n_vehicles) if j != victim]
+    before = (ts > sc.scenario.transient_s) & (ts < out_s)
+    return {"out_s": out_s, "back_e_m": float(slot[after][0]),
+            # within 2 m for good, as the slot tests measure it
+            "in_slot_after_s": time_back_s(ts, slot, back_s),
             "victim_last10_max_e_m": float(err[ts >= end_s - 10, victim].max()),
             "others_after_max_e_m": float(err[after][:, others].max()),
-            "others_before_max_e_m": float(err[(ts > sc.scenario.transient_s) & (ts < out_s)]
-                                           [:, others].max()) if out_s > sc.scenario.transient_s
+            "others_before_max_e_m": float(err[before][:, others].max()) if before.any()
             else math.nan,
-            "bank_saturated_share": float(np.mean(sat)) if sat else math.nan,
-            "series": (ts, slot, err[:, victim], np.array(phis))}
+            "bank_saturated_share": r.bank_at_limit_share,
+            "series": (ts, slot, err[:, victim], r.victim_phi_c_rad)}
 
 
 def _bad(text: str) -> int:
@@ -192,7 +99,11 @@ def main() -> int:
           f"{a.end_s} s; set: {a.set or '-'}")
     for out_s in a.out_s:
         c0 = time.process_time()
-        r = fly(sc, kind, sc.n_vehicles - 1, out_s, a.trim_s, a.end_s, a.fault)
+        try:
+            r = summary(sc, kind, sc.n_vehicles - 1, out_s, a.trim_s, a.end_s, a.fault)
+        except FlightFailed as exc:
+            print(f"rejoin_jsbsim.py: out {out_s:g} s: {exc}", file=sys.stderr)
+            return 1
         print(f"out {out_s:5.2f} s: back {r['back_e_m']:6.1f} m from its slot, in its slot "
               f"{r['in_slot_after_s']:5.1f} s after, its max |e| over the last 10 s "
               f"{r['victim_last10_max_e_m']:6.1f} m, the others' after its return "

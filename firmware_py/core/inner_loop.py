@@ -282,6 +282,16 @@ class InnerLoop:
         self.rejected_inputs = 0
         self.reset()
 
+    @classmethod
+    def of_vehicle(cls, scenario: Any, index: int) -> "InnerLoop":
+        """Vehicle `index`'s inner loop as its firmware starts it: the scenario's gains and γ
+        limit, the vehicle's trim airspeed and flight-path angle; a passthrough of φ_c and γ_c
+        unless the scenario flies JSBSim (the kinematic model takes the commands themselves)."""
+        vehicle = scenario.vehicles[index]
+        return cls(scenario.inner_loop, vehicle.airspeed_m_s,
+                   passthrough=scenario.scenario.backend != "jsbsim",
+                   gamma_max_rad=scenario.limits.gamma_max_rad, gamma_trim_rad=vehicle.gamma_rad)
+
     def reset(self) -> None:
         self.roll_int = 0.0  # integrator contributions, normalised surface units
         self.pitch_int = 0.0

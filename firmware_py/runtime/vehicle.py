@@ -111,10 +111,7 @@ class VehicleLoop:
         # (sitl.kinematic_airspeed_tau_s > 0); otherwise controls[6] stays 0, as before.
         self.kinematic_airspeed = (not self.jsbsim
                                    and float(scenario.sitl.kinematic_airspeed_tau_s) > 0.0)
-        self.inner = InnerLoop(scenario.inner_loop, vehicle.airspeed_m_s,
-                               passthrough=not self.jsbsim,
-                               gamma_max_rad=scenario.limits.gamma_max_rad,
-                               gamma_trim_rad=vehicle.gamma_rad)
+        self.inner = InnerLoop.of_vehicle(scenario, self.index)
         self.airspeed_ref_m_s = float(vehicle.airspeed_m_s)
         self.iout = InnerLoopOutput()
         self.neighbours = NeighbourGraph(sysids, self.index, self.params.FW_NBR_TMO_MS * 1000,

@@ -72,9 +72,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from hil_tests.support.geometry import truth_origins_m
-from hil_tests.support.outage_loop import time_back_s
 from hil_tests.support.processes import wait_for
 from hil_tests.support.stack import ManualFlight
+from tools.flight.outage_loop import time_back_s
 
 OUT_S, BACK_S, END_S = 40.0, 50.0, 150.0
 VICTIM = 2

@@ -1,6 +1,7 @@
 """`benchmarks/rejoin_jsbsim.py` runs: a short restart and a short re-arm on the JSBSim airframe
-each print their result line, and its bad arguments are one line. Its figures are not checked
-(a study script: docs/controller.md "The ramp from the vehicle's velocity")."""
+each print their result line; its bad arguments, and a law that diverges, are one line. Its
+figures are not checked (a study script: docs/controller.md "The ramp from the vehicle's
+velocity")."""
 from __future__ import annotations
 
 import re
@@ -37,3 +38,13 @@ def test_bad_arguments_are_one_line(args, says):
     r = _run(*args)
     assert r.returncode == 2
     assert says in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_diverging_law_ends_the_run_in_one_line():
+    """(42) as printed diverges within a few ticks (docs/reproduction.md)."""
+    r = _run("--out-s", "2", "--trim-s", "1", "--end-s", "14", "--kind", "proposed",
+             "--set", "esn.mode=literal")
+    assert r.returncode == 1
+    line = r.stderr.strip()
+    assert line.startswith("rejoin_jsbsim.py: out 2 s: UAV 1 diverged at t = 0.0"), r.stderr
+    assert "(w3_hat)" in line and len(line.splitlines()) == 1, r.stderr

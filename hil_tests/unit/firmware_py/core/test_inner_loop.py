@@ -205,3 +205,20 @@ def test_energy_hold_velocity_guard_and_reset():
     oref = InnerLoopOutput()
     ref.update(2000, 0.0, 0.0, _moving(vx=10.0), oref)
     assert (out.elevator, out.throttle) == (oref.elevator, oref.throttle)
+
+
+@pytest.mark.parametrize("name,passthrough", [("jsbsim-b", False), ("paper-b", True)])
+def test_a_vehicle_inner_loop_is_built_from_its_scenario(name, passthrough):
+    """`InnerLoop.of_vehicle`, as a firmware starts it (runtime/vehicle.py) and the in-process
+    outage loop restarts it: the scenario's gains and γ limit, the vehicle's trim, and a
+    passthrough of the commands on the kinematic backend."""
+    from firmware_py.scenario import load_scenario
+
+    sc = load_scenario(name)
+    il = InnerLoop.of_vehicle(sc, 2)
+    v = sc.vehicles[2]
+    assert il.passthrough is passthrough
+    assert il.airspeed_ref_m_s == float(v.airspeed_m_s)
+    assert il.gamma_trim_rad == float(v.gamma_rad)
+    assert il.gamma_max_rad == float(sc.limits.gamma_max_rad)
+    assert all(getattr(il, g) == float(getattr(sc.inner_loop, g)) for g in InnerLoop.GAIN_FIELDS)

@@ -28,7 +28,7 @@ import math
 import pytest
 
 from firmware_py.scenario import load_scenario
-from hil_tests.support.outage_loop import fly, time_back_s
+from tools.flight.outage_loop import fly, time_back_s
 
 BACK_WITHIN_S = 85.0  # the bound: measured 70.6 s (restart) and 46.4 s (re-arm), plus 20-83 %
 VICTIM = 1  # UAV 2
@@ -42,7 +42,8 @@ def test_rejoin_is_back_within_2_m_of_its_slot_within_the_bound(fault):
     sc = load_scenario("jsbsim-b")
     assert sc.controller.path_sync == "consensus" and sc.controller.rejoin_ramp_s > 0
     assert sc.controller.rejoin_gate_m > 0 and sc.controller.rejoin_ramp_speed_m_s > 0
-    ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault=fault)
+    r = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault=fault)
+    ts, slot = r.t_s, r.slot_m
     assert slot[(ts > OUT_S) & (ts <= BACK_S + 5.0)].max() > 20.0  # the outage did throw it out
     back = time_back_s(ts, slot, BACK_S)
     print(f"\n{fault}: back within 2 m of its slot {back:.1f} s after t = {BACK_S:g} s "
@@ -54,7 +55,8 @@ def test_rejoin_is_back_within_2_m_of_its_slot_within_the_bound(fault):
 @pytest.mark.slow
 def test_rejoin_without_coordination_stays_out_of_its_slot():
     sc = load_scenario("jsbsim-b", {"controller.path_sync": "none"})
-    ts, slot = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart")
+    r = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart")
+    ts, slot = r.t_s, r.slot_m
     assert math.isnan(time_back_s(ts, slot, BACK_S))
     assert slot[ts >= CONTROL_END_S - 10.0].min() > 20.0
 
@@ -68,8 +70,8 @@ def test_ramped_rejoin_with_the_cross_coupling_gain_uncapped_is_held_off():
     the gate, |e| 12.1 m against 4.0 m over t = 90–100 s)."""
     sc = load_scenario("jsbsim-b", {"controller.cross_gain_max_k3": 0.0,
                                     "controller.rejoin_ramp_start": "rest"})
-    ts, slot, err = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart",
-                        with_error=True)
+    r = fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, CONTROL_END_S, fault="restart")
+    ts, slot, err = r.t_s, r.slot_m, r.e_m
     last = ts >= CONTROL_END_S - 10.0
     others = [j for j in range(sc.n_vehicles) if j != VICTIM]
     mine, theirs = err[last, VICTIM].max(), err[last][:, others].max()

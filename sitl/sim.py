@@ -11,6 +11,12 @@
                or at most `speed_factor` × real time when one is given (`--speed-factor`, PX4's
                PX4_SIM_SPEED_FACTOR): the next states wait until the wall clock since the first
                state reaches the flight's time over the factor.
+    pause      lockstep, `--pause-at S` (repeatable): when the flight's clock reaches S s the
+               simulator forwards what it holds for the GCS outputs, says so on stderr and stops
+               itself (SIGSTOP) before it sends that tick's states; SIGCONT resumes it. The frozen
+               flight is then the same at every run (a debugger attaches, a script kills or
+               starts a firmware at a known simulated time, not wherever the wall clock puts it);
+               the firmwares wait for the next state as for any stalled simulator.
     realtime   tick k starts at the absolute deadline t0 + k·tick on `time.monotonic_ns()`; the
                newest command of each vehicle is used; a tick that starts more than
                `late_threshold_us` (100 µs) after its deadline is counted late.
@@ -301,6 +307,24 @@ class SimResult:
         return (self.time_usec / 1e6) / self.wall_s if self.wall_s > 0 else 0.0
 
 
+def check_pause_at(pause_at_s: Sequence[float], pacing: str, end_usec: int | None = None) -> None:
+    """`--pause-at`'s one-line refusals (run_sim, Simulator)."""
+    for t_s in pause_at_s:
+        if not (isinstance(t_s, (int, float)) and math.isfinite(t_s) and t_s > 0.0):
+            raise UserError(f"--pause-at {t_s}: expected a flight time in seconds > 0")
+        if end_usec is not None and t_s * 1e6 >= end_usec:
+            raise UserError(f"--pause-at {t_s:g}: not before the flight's end at "
+                            f"{end_usec / 1e6:g} s")
+    if pause_at_s and pacing != "lockstep":
+        raise UserError("--pause-at: lockstep only (a real-time flight cannot stop its clock)")
+
+
+def pause_times_us(pause_at_s: Sequence[float], pacing: str, end_usec: int) -> list[int]:
+    """The checked pause times in µs, soonest last (the Simulator pops them as they come)."""
+    check_pause_at(pause_at_s, pacing, end_usec)
+    return sorted((int(round(t_s * 1e6)) for t_s in pause_at_s), reverse=True)
+
+
 def check_speed_factor(speed_factor: float, pacing: str) -> None:
     """The lockstep speed cap's one-line refusals (run_sim, Simulator)."""
     if not (isinstance(speed_factor, (int, float)) and math.isfinite(speed_factor)
@@ -319,7 +343,7 @@ class Simulator:
                  gcs_links: Sequence = (), end_usec: int | None = None,
                  truth: TruthRecorder | None = None, late_threshold_us: int = 100,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
-                 speed_factor: float = 0.0) -> None:
+                 speed_factor: float = 0.0, pause_at_s: Sequence[float] = ()) -> None:
         if pacing not in ("lockstep", "realtime"):
             raise UserError(f"unknown pacing {pacing!r}: expected lockstep or realtime")
         check_speed_factor(speed_factor, pacing)
@@ -341,6 +365,9 @@ class Simulator:
         # Lockstep at most this many times real time (0: as fast as the machine allows).
         self.speed_factor = float(speed_factor)
         self._pace_origin = None  # (wall ns, time_usec) of the first state sent, for the cap
+        # Lockstep: the flight times (µs) still to pause at, soonest last (popped as reached).
+        self._pauses_us = pause_times_us(pause_at_s, pacing, self.end_usec)
+        self.pauses = 0  # counted: pauses taken
         self.timeout_ms = int(scenario.sitl.vehicle_timeout_ms)
         # Lockstep: the state of a tick is re-sent to a vehicle that has not answered it after
         # `sitl.retransmit_ms` of wall time (a lost datagram costs this, not the vehicle timeout).
@@ -710,6 +737,8 @@ class Simulator:
         if not last:
             if self.speed_factor > 0.0:
                 self._cap_speed(backend.time_usec)
+            if self._pauses_us and backend.time_usec >= self._pauses_us[-1]:
+                self._pause(backend.time_usec)
             send_state = self._send_state
             for i in range(self.n):
                 send_state(i)
@@ -723,6 +752,20 @@ class Simulator:
         if self.stop_signal is not None:
             return self._stop_status()
         return None
+
+    def _pause(self, time_usec: int) -> None:
+        """`--pause-at`: stop this process (SIGSTOP) before the states of `time_usec` are sent.
+        The GCS outputs get what is queued for them first, so a ground station sees the flight
+        up to the pause. After SIGCONT the tick goes on as any stalled one (the speed cap counts
+        from the resumption; the vehicle timeout from the states sent then)."""
+        while self._pauses_us and time_usec >= self._pauses_us[-1]:
+            self._pauses_us.pop()
+        self.pauses += 1
+        self.flush_gcs()
+        log.warning("paused at t = %.3f s before its states (SIGSTOP); SIGCONT resumes",
+                    time_usec / 1e6)  # a logging stream handler flushes each line
+        os.kill(os.getpid(), signal.SIGSTOP)
+        log.warning("resumed at t = %.3f s", time_usec / 1e6)
 
     def _cap_speed(self, time_usec: int) -> None:
         """`speed_factor`: hold the next states until the wall clock since the first state has
@@ -852,7 +895,7 @@ class Simulator:
                 "link": self.links[i].counters.as_dict(),
             }
         out = {"pacing": self.pacing, "backend": self.backend.name, "vehicles": per,
-               "forwarded": self.forwarded,
+               "forwarded": self.forwarded, "pauses": self.pauses,
                "gcs_links": [ln.counters.as_dict() for ln in self.gcs_links]}
         if self.pacing == "realtime":
             out["realtime"] = self.pacer.summary()
@@ -929,14 +972,17 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
             gcs_urls: Sequence[str] = (), truth_path: Path | None = None, truth_every: int = 1,
             tlog_dir: Path | None = None, duration_s: float | None = None,
             connect_timeout_s: float = 0.0, summary_path: Path | None = None,
-            started_path: Path | None = None, speed_factor: float = 0.0) -> SimResult:
+            started_path: Path | None = None, speed_factor: float = 0.0,
+            pause_at_s: Sequence[float] = ()) -> SimResult:
     """The whole process: backend, links, heartbeats, loop, files. Returns the result.
 
     `speed_factor`: lockstep at most that many times real time (0: as fast as it can).
+    `pause_at_s`: lockstep flight times at which the process stops itself (SIGSTOP) until SIGCONT.
     `started_path`: written (`{"flying": true}`) once every vehicle's HEARTBEAT has been heard,
     before the first state goes out: from then on a firmware that dies is one vehicle that stops
     answering (the simulator flies it on `sitl.on_timeout`), not a flight that never began."""
     check_speed_factor(speed_factor, pacing)  # before anything is opened
+    check_pause_at(pause_at_s, pacing)  # and again against the flight's end, once known
     for path, what in ((ports_file, "--ports-file"), (started_path, "--started-file"),
                        (summary_path, "--summary"), (truth_path, "--truth")):
         if path is not None:
@@ -952,11 +998,12 @@ def run_sim(scenario, *, backend_name: str | None = None, pacing: str = "lockste
                 else int(round(duration_s * 1e6)) // backend.tick_us * backend.tick_us)
     if end_usec <= 0:
         raise UserError(f"duration {duration_s} s is shorter than one tick")
+    check_pause_at(pause_at_s, pacing, end_usec)
     truth = (TruthRecorder(backend.n, end_usec // backend.tick_us, truth_every)
              if truth_path is not None else None)
     links, gcs = open_links(scenario, base_port=base, tlog_dir=tlog_dir, gcs_urls=gcs_urls)
     sim = Simulator(scenario, backend, links, pacing=pacing, gcs_links=gcs, end_usec=end_usec,
-                    truth=truth, speed_factor=speed_factor)
+                    truth=truth, speed_factor=speed_factor, pause_at_s=pause_at_s)
 
     def on_signal(signum, frame):
         sim.stop_signal = signum

@@ -343,7 +343,9 @@ def test_a_stopped_firmware_does_not_put_the_others_in_failsafe(procs, tmp_path)
 # others (over the last 2 s its error is of the formation's own level: the proposed controller's
 # along-track error on jsbsim-b is 13–17 m in the turn for every UAV, docs/sitl.md).
 REJOIN_SCENARIO = "jsbsim-b"
-KILL_AFTER_S = 10.0
+KILL_AFTER_S = 10.5  # the simulator pauses here for the kill: the middle of the 10.2-10.8 s the
+# wall clock put it at before, where the returns were as far as below (killed at 10.0 s they
+# came from 5.6 m, 14.4-18.9 m and 48 m, the milder end; at 10.5 s from 5.7, 30.1-35.7 and 144 m)
 REJOIN_FLY_S = 45.0  # past the rejoin bound of faults/test_hil_rejoin_slot.py (40 s): 15 s was
 # shorter than a rejoin takes (22-38 s measured there), and held only while the others were as far
 # off as the paper's law keeps them (13-17 m); under the variant (1.7 m) a restart late in the turn
@@ -351,13 +353,15 @@ REJOIN_FLY_S = 45.0  # past the rejoin bound of faults/test_hil_rejoin_slot.py (
 PLACEMENT_TOL_M = 0.5  # its θ's point vs the nearest path point, and |e| of its first tick back vs
 # the true distance to it
 REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max |e| over the same 2 s
-# The outage is the flight between the kill and the simulator's SIGSTOP, which the test times by
-# polling the NBR log: uncapped (~6x real time) it was 1.7–2.1 s of flight on an idle machine and
-# 5.5–6.7 s when the machine was loaded (a CI run of 2026-12-24 failed so: from 35–40 m off its
-# path the restarted vehicle orbits its target, docs/controller.md "Rejoin"). Capped at 2x real
-# time the polling lag costs half the flight it did at 4x, and the outage is checked below.
-REJOIN_SPEED_FACTOR = "2"
-REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is left on trim
+# The outage is the flight from the simulator's pause for the kill (at KILL_AFTER_S) to the
+# restarted firmware's first tick after the pause for its restart (on_trim_s later). Timed by
+# polling the NBR log with the simulator running (before `formation sim --pause-at`), it was
+# 1.7-2.1 s of flight longer than meant on an idle machine, 5.5-6.7 s when loaded (a CI run of
+# 2026-12-24 failed so: from 35-40 m off its path the restarted vehicle orbits its target), and
+# the kill landed at 10.2-10.8 s; now the kill is at 10.0 s and the outage what it is said to be.
+REJOIN_OUTAGE_SLACK_S = 0.05  # of flight, kill to return, beyond the time it is left on trim:
+# measured one tick (2026-12-25, the four cases; the first state after the second pause goes to
+# the killed firmware's address, and the new one's heartbeat is read with the others' answers)
 # How long the others fly on without it before the simulator is stopped for the restart, and
 # with which law. 1 s: the short outage, back 5-9 m off its path. 7 s: the long one, 17-54 m off,
 # from where the backstepping law orbited its target at up to 107 m, never back, and the proposed
@@ -377,7 +381,9 @@ REJOIN_OUTAGE_SLACK_S = 3.0  # of flight, kill to return, beyond the time it is 
 # from 25-69 m back within 26-51 s (benchmarks/rejoin_jsbsim.py, 12 flights), and through the
 # stack the 7 s cases came back from 33-48 m with |e| <= 5.9 m on the way: they are in CI again.
 # The 14 s case still checks only what the gate guarantees (its ramp, 1.875·95/2.5 = 71 s from
-# the 95 m it came back from, is longer than the 60 s flown): held out, the others unaffected.
+# the 95 m it came back from when the kill landed at 10.2-10.8 s, was longer than the 60 s
+# flown; killed at 10.0 s since the simulator pauses for it, it comes back from 48 m, and its
+# ramp of 36 s ends inside the flight): held out, the others unaffected.
 REJOIN_LONG_FLY_S = 75.0  # from 65 m the ramp alone is 1.875·65/2.5 = 49 s
 # (time on trim, law, seconds flown after the return, whether it must be back by then)
 REJOIN_CASES = [pytest.param(1.0, None, REJOIN_FLY_S, True, id="1s-on-trim"),
@@ -420,30 +426,41 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         over["controller.kind"] = kind
     sc = load_scenario(REJOIN_SCENARIO, over)
     ticks_per_s = 1_000_000 // sc.scenario.tick_us
+    t_back_s = KILL_AFTER_S + on_trim_s
+    # each firmware waits for the paused simulator as long as it runs, as under `formation fly`
+    # (its default idle exit, 5 s, could end the others while a loaded machine starts the new one)
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True,
-                          sim_args=("--speed-factor", REJOIN_SPEED_FACTOR)).start()
+                          sim_args=("--pause-at", f"{KILL_AFTER_S:g}",
+                                    "--pause-at", f"{t_back_s:g}"),
+                          fw_args={v.sysid: ("--idle-exit-s", "0") for v in sc.vehicles}).start()
     victim = flight.sysids[-1]
     others = flight.sysids[:-1]
     sim_stopped = False
     try:
-        _wait_flying(flight, timeout_s=120, min_ticks=int(KILL_AFTER_S * ticks_per_s))
+        # The simulator stops itself at the kill and at the restart (--pause-at), so the time the
+        # vehicle is gone is flight time, the same at every run, not the machine's load. The
+        # others sit in their wall-clock failsafe meanwhile, which in lockstep sends nothing and
+        # changes nothing. (The firmware restarting with the simulator running cost, under load,
+        # 7 s of flight on trim instead of 3, the failed run of 2026-12-13; a kill timed by
+        # polling the GCS log put the return 1.7-6.7 s later than meant, the failed run of
+        # 2026-12-24.)
+        flight.wait_sim_paused(KILL_AFTER_S)
+        sim_stopped = True
         flight.fw[victim].signal(signal.SIGKILL)
         flight.fw[victim].wait(5)
-        t_kill_us = int(flight.nbr().t_us[victim][-1])
+        t_kill_us = int(round(KILL_AFTER_S * 1e6))  # the first state it did not answer
+        wait_for(lambda: flight.nbr().t_us[victim][-1] == t_kill_us - sc.scenario.tick_us, 10,
+                 what="its answer to the state before the pause at the GCS")
+        flight.sim.signal(signal.SIGCONT)
+        sim_stopped = False
         # The simulator reports the silent vehicle by system id, and flies on for the others.
         wait_for(lambda: f"vehicle {victim}" in flight.sim.stderr(), 20,
                  what="the simulator reporting the killed vehicle")
-        on_trim_us = int(on_trim_s * 1e6)
-        wait_for(lambda: all(flight.nbr().t_us[s][-1] > t_kill_us + on_trim_us for s in others),
-                 60, what=f"the others flying {on_trim_s:g} s on without it")
-        # The simulator is stopped while the firmware restarts: in lockstep the others would fly
-        # on for as long as the process takes to start, which under load was 7 s of flight on
-        # trim instead of 3 (and 37 m off its path instead of 9, from where the proposed law
-        # did not come back within the test's 15 s: the failed loaded run of 2026-12-13). So
-        # the time it is gone is flight time, not the machine's load. The others sit in their
-        # wall-clock failsafe meanwhile, which in lockstep sends nothing and changes nothing.
-        flight.sim.signal(signal.SIGSTOP)
+        flight.wait_sim_paused(t_back_s)
         sim_stopped = True
+        t_last_us = int(round(t_back_s * 1e6)) - sc.scenario.tick_us
+        wait_for(lambda: all(flight.nbr().t_us[s][-1] == t_last_us for s in others), 10,
+                 what="the others' answers to the state before the second pause at the GCS")
         mid = flight.nbr()
         t_restart = time.monotonic()
         flight.start_firmware(victim)
@@ -518,9 +535,10 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
     t_back_us = int(end.t_us[victim][len(mid.t_us[victim])])
     outage_s = (t_back_us - t_kill_us) / 1e6
     outage_max_s = on_trim_s + REJOIN_OUTAGE_SLACK_S
-    assert outage_s <= outage_max_s, (
-        f"the outage was {outage_s:.1f} s of flight, longer than the {outage_max_s:g} s "
-        "this case is for (the machine's load lengthened the kill-to-stop polling)")
+    assert on_trim_s <= outage_s <= outage_max_s, (
+        f"the outage was {outage_s:.3f} s of flight, not the {on_trim_s:g}-{outage_max_s:g} s "
+        "this case is for (the restarted firmware missed more than the first state after the "
+        "pause)")
     k = int(np.searchsorted(rec.time_usec, t_back_us))
     assert rec.time_usec[k] == t_back_us and np.isfinite(rec.theta_rad[k, i])
     f = rec.fields
@@ -539,8 +557,8 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
                                         & (end.t_us[s] <= t_end)]).max()
                    for s in others}
     others_2s = max(others_late.values())
-    print(f"UAV {victim} killed at t = {t_kill_us / 1e6:.2f} s, back at t = "
-          f"{t_back_us / 1e6:.2f} s: |e| {placed:.2f} m on its first "
+    print(f"UAV {victim} killed at t = {t_kill_us / 1e6:.3f} s, back at t = "
+          f"{t_back_us / 1e6:.3f} s: |e| {placed:.2f} m on its first "
           f"tick, nearest point of its path {nearest:.2f} m (its θ {off_m:.2f} m from that "
           f"point's); max |e| per second "
           + ", ".join(f"{x:.3g}" for x in per_s) + f" m; over the last 2 s {last_2s:.3g} m, the "

@@ -60,6 +60,11 @@ the fault and the return land on):
   in-process JSBSim loop gives the same shift (benchmarks/rejoin_jsbsim.py --fault disarm, out
   at 40.0 and 40.4 s: 54.9 and 53.1 s from rest, 64.2 and 54.7 s from its velocity; a start from
   its horizontal velocity alone, tried, 61.1 and 55.1 s). Inside the bounds, which are kept.
+* With the simulator paused for the fault and the return (`formation sim --pause-at 40
+  --pause-at 50`, 2026-12-25 09:58 UTC, idle): out at 40.000 s and back at 50.000 s (re-arm) or
+  50.002 s (restart) at every run, no longer 0.06-0.18 s after them wherever the polling put
+  them. Re-arm back within 2 m 48.2 s after its return (peak 47.9 m), restart 39.6 s (peak
+  29.4 m). Inside the bounds, which are kept.
 """
 from __future__ import annotations
 
@@ -101,8 +106,9 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
                                                                            tmp_path):
     """rearm: disarmed at 40 s (throttle cut, surfaces centred, NBR invalid), re-armed at 50 s.
     restart: its firmware SIGKILLed at 40 s (the simulator flies it on trim after 300 ms), and
-    a new firmware started once the others are at 50 s; the simulator is held (SIGSTOP) while it
-    starts, so the outage is flight time, not process start-up."""
+    a new firmware started at 50 s. The simulator stops itself at both (`--pause-at`) while the
+    test acts, so the fault and the return land on the same tick at every run, and the outage is
+    flight time, not the machine's load or process start-up."""
     from firmware_py.scenario import load_scenario
 
     overrides = {"controller.kind": "backstepping", "scenario.duration_s": END_S}
@@ -110,29 +116,34 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
         overrides.update({"sitl.vehicle_timeout_ms": 300, "sitl.on_timeout": "trim"})
     sc = load_scenario("jsbsim-b", overrides)
     assert sc.controller.path_sync == "consensus"
-    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True).start()
+    # each firmware waits for the paused simulator as long as it runs, as under `formation fly`
+    # (its default idle exit, 5 s, could end the others while a loaded machine starts the new one)
+    flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True,
+                          sim_args=("--pause-at", f"{OUT_S:g}", "--pause-at", f"{BACK_S:g}"),
+                          fw_args={v.sysid: ("--idle-exit-s", "0") for v in sc.vehicles})
+    flight.start()
     sim_stopped = False
     try:
-        wait_for(lambda: flight.form_time_s(VICTIM) >= OUT_S, 600, interval_s=0.01,
-                 what=f"UAV {VICTIM} at t = {OUT_S:g} s")
+        flight.wait_sim_paused(OUT_S, 600)
+        sim_stopped = True
         if fault == "rearm":
-            _arm(flight.fw_gcs[VICTIM], 0.0)
-            wait_for(lambda: flight.form_time_s(VICTIM) >= BACK_S, 600, interval_s=0.01,
-                     what=f"UAV {VICTIM} at t = {BACK_S:g} s")
-            _arm(flight.fw_gcs[VICTIM], 1.0)
+            _arm(flight.fw_gcs[VICTIM], 0.0)  # in its socket before the next state: on that tick
         else:
             flight.fw[VICTIM].signal(signal.SIGKILL)
             flight.fw[VICTIM].wait(5)
-            wait_for(lambda: min(flight.form_time_s(s) for s in OTHERS) >= BACK_S, 600,
-                     interval_s=0.01, what=f"UAVs {OTHERS} at t = {BACK_S:g} s")
-            flight.sim.signal(signal.SIGSTOP)
-            sim_stopped = True
+        flight.sim.signal(signal.SIGCONT)
+        sim_stopped = False
+        flight.wait_sim_paused(BACK_S, 600)
+        sim_stopped = True
+        if fault == "rearm":
+            _arm(flight.fw_gcs[VICTIM], 1.0)
+        else:
             t_restart = time.monotonic()
             flight.start_firmware(VICTIM)
             wait_for(lambda: any(t > t_restart for t, _ in flight.fw_gcs[VICTIM].of(
                 "HEARTBEAT", VICTIM)), 60, what="the restarted firmware's first heartbeat")
-            flight.sim.signal(signal.SIGCONT)
-            sim_stopped = False
+        flight.sim.signal(signal.SIGCONT)
+        sim_stopped = False
         rc = flight.wait_sim(600)
         assert rc == 0, flight.describe()
     finally:
@@ -144,7 +155,9 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
         flight.close()
     nbr = flight.nbr()
     t_v, valid_v = np.asarray(nbr.t_us[VICTIM]) * 1e-6, np.asarray(nbr.valid[VICTIM])
-    t_off = t_v[~valid_v][0] if fault == "rearm" else t_v[t_v < BACK_S][-1]
+    # out: its first invalid row, or the tick after the killed firmware's last
+    t_off = (t_v[~valid_v][0] if fault == "rearm"
+             else t_v[t_v < BACK_S][-1] + sc.scenario.tick_us * 1e-6)
     # back: re-armed once it was at BACK_S (its rows went on, invalid), or the restarted
     # firmware's first row
     t_on = BACK_S if fault == "rearm" else t_v[t_v > t_off][0]
@@ -159,7 +172,9 @@ def test_vehicle_back_after_10_s_is_within_2_m_of_its_slot_within_the_bound(faul
           f"t = {t_valid:.3f} s ({slot_at_valid:.1f} m from its slot); slot error peak "
           f"{peak:.1f} m, back within 2 m {back:.1f} s after its return; " + " ".join(
               f"{x:g}:{slot[np.argmin(abs(ts - x))]:.1f}" for x in range(30, int(END_S) + 1, 5)))
-    assert OUT_S <= t_off < OUT_S + 2.0 and BACK_S <= t_on < BACK_S + 3.0
+    # on the paused ticks (the restarted firmware misses the first state after the pause, sent
+    # to its predecessor's address: back at 50.002 s)
+    assert OUT_S <= t_off <= OUT_S + 0.05 and BACK_S <= t_on <= BACK_S + 0.05
     assert slot[(ts > t_off) & (ts <= t_on + 5.0)].max() > 20.0  # the outage did throw it out
     gate_m = sc.controller.rejoin_gate_m
     assert t_valid > t_on + 5.0  # held out while it was far

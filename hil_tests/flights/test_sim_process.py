@@ -7,6 +7,7 @@ import json
 import signal
 import socket
 import sys
+import time
 import tomllib
 
 import numpy as np
@@ -339,6 +340,49 @@ def test_lockstep_speed_factor_caps_the_pace_and_changes_nothing_else(procs, tmp
     (["--speed-factor", "2", "--realtime"], "--speed-factor 2: lockstep only"),
 ])
 def test_a_bad_speed_factor_is_one_line(args, words):
+    r = run_formation(["sim", "--scenario", "paper-b", "--backend", "kinematic", "--base-port",
+                       "0", *args], timeout_s=60)
+    assert r.returncode == 2
+    assert words in _one_line_error(r.stderr)
+
+
+def test_lockstep_pause_at_stops_the_simulator_at_that_flight_time_and_changes_nothing_else(
+        procs, tmp_path):
+    # `--pause-at 0.4 --pause-at 0.7`: the process stops itself at each, stays stopped until
+    # SIGCONT, and the flight is the one flown without pauses, to the bit
+    flights = {}
+    for paused in (False, True):
+        folder = tmp_path / ("paused" if paused else "straight")
+        folder.mkdir()
+        truth = folder / "truth.npz"
+        pauses = ("--pause-at", "0.4", "--pause-at", "0.7") if paused else ()
+        sim, ports, summary = _sim(procs, folder, "--backend", "kinematic", "--duration-s", "1",
+                                   "--truth", str(truth), *pauses, scenario="paper-b")
+        _responder(procs, ports)
+        for t_s in ("0.400", "0.700") if paused else ():
+            said = f"paused at t = {t_s} s"
+            wait_for(lambda said=said, sim=sim: sim.stopped() and said in sim.stderr(), 60,
+                     what=f"the simulator stopped at t = {t_s} s")
+            time.sleep(0.3)  # stopped it stays: nothing resumes it but SIGCONT
+            assert sim.stopped() and sim.alive()
+            sim.signal(signal.SIGCONT)
+        assert _finish(sim) == 0, sim.describe()
+        flights[paused] = (json.loads(summary.read_text()), np.load(truth))
+    meta, _ = flights[True]
+    assert meta["ticks"] == 500 and meta["counters"]["pauses"] == 2
+    assert "resumed at t = 0.700 s" in sim.stderr()
+    assert flights[False][0]["counters"]["pauses"] == 0
+    for name in ("time_usec", "state"):
+        assert np.array_equal(flights[False][1][name], flights[True][1][name]), name
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--pause-at", "0"], "--pause-at 0.0: expected a flight time in seconds > 0"),
+    (["--pause-at", "nan"], "--pause-at nan: expected a flight time in seconds > 0"),
+    (["--pause-at", "1", "--realtime"], "--pause-at: lockstep only"),
+    (["--pause-at", "2", "--duration-s", "1"], "--pause-at 2: not before the flight's end at 1 s"),
+])
+def test_a_bad_pause_time_is_one_line(args, words):
     r = run_formation(["sim", "--scenario", "paper-b", "--backend", "kinematic", "--base-port",
                        "0", *args], timeout_s=60)
     assert r.returncode == 2

@@ -122,6 +122,14 @@ class Proc:
     def alive(self) -> bool:
         return self.popen.poll() is None
 
+    def stopped(self) -> bool:
+        """Stopped by a signal (SIGSTOP, or one it sent itself): state T in /proc (Linux)."""
+        try:
+            stat = Path(f"/proc/{self.popen.pid}/stat").read_text()
+        except OSError:
+            return False
+        return stat.rsplit(")", 1)[1].split()[0] == "T"  # the field after "(comm)"
+
     def stdout(self) -> str:
         return self.out_path.read_text(errors="replace") if self.out_path.exists() else ""
 

@@ -269,6 +269,13 @@ class ManualFlight:
                                  + self.describe())
         return rc
 
+    def wait_sim_paused(self, t_s: float, timeout_s: float = 120.0) -> None:
+        """Until the simulator has stopped itself at flight time `t_s` (on a tick: sim_args
+        `--pause-at`); SIGCONT resumes it."""
+        said = f"paused at t = {t_s:.3f} s"
+        wait_for(lambda: self.sim.stopped() and said in self.sim.stderr(), timeout_s,
+                 what=f"the simulator paused at t = {t_s:g} s")
+
     def stop_firmwares(self, grace_s: float = 5.0) -> dict[int, tuple]:
         return {s: p.stop(grace_s) for s, p in self.fw.items()}
 

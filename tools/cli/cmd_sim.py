@@ -5,6 +5,7 @@
                   [--truth-every K] [--tlog-dir DIR] [--duration-s S] [--connect-timeout-s S]
                   [--param SECTION.FIELD=VALUE ...] [--summary PATH.json]
                   [--started-file PATH.json] [--speed-factor F]
+                  [--pause-at S ...]
 
 Exit status: 0 the scenario's end time was reached; 1 a fatal fault (a vehicle crashed or went
 non-finite, or a vehicle timed out with sitl.on_timeout = "stop"); 2 bad input (scenario, port in
@@ -55,6 +56,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--speed-factor", type=float, default=0.0, metavar="F",
                    help="lockstep at most F times real time (PX4's PX4_SIM_SPEED_FACTOR; "
                         "default 0: as fast as the machine allows)")
+    p.add_argument("--pause-at", type=float, action="append", default=[], metavar="S",
+                   help="lockstep: stop (SIGSTOP) when the flight's clock reaches S s, before "
+                        "that tick's states; SIGCONT resumes; repeatable")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and the final line")
     p.set_defaults(func=run)
 
@@ -79,7 +83,7 @@ def run(args) -> int:
                      truth_path=args.truth, truth_every=args.truth_every, tlog_dir=args.tlog_dir,
                      duration_s=args.duration_s, connect_timeout_s=args.connect_timeout_s,
                      summary_path=args.summary, started_path=args.started_file,
-                     speed_factor=args.speed_factor)
+                     speed_factor=args.speed_factor, pause_at_s=args.pause_at)
     c = result.counters
     bad = sum(v["rejected_messages"] + v["rejected_values"] + v["clamped_values"]
               for v in c.get("vehicles", {}).values())

@@ -358,7 +358,7 @@ REJOIN_LIMIT = 1.5  # its max |e| over the last 2 s ≤ this × the others' max 
 # polling the NBR log with the simulator running (before `formation sim --pause-at`), it was
 # 1.7-2.1 s of flight longer than meant on an idle machine, 5.5-6.7 s when loaded (a CI run of
 # 2026-12-24 failed so: from 35-40 m off its path the restarted vehicle orbits its target), and
-# the kill landed at 10.2-10.8 s; now the kill is at 10.0 s and the outage what it is said to be.
+# the kill landed at 10.2-10.8 s; now the kill is at 10.5 s and the outage what it is said to be.
 REJOIN_OUTAGE_SLACK_S = 0.05  # of flight, kill to return, beyond the time it is left on trim:
 # measured one tick (2026-12-25, the four cases; the first state after the second pause goes to
 # the killed firmware's address, and the new one's heartbeat is read with the others' answers)
@@ -382,8 +382,8 @@ REJOIN_OUTAGE_SLACK_S = 0.05  # of flight, kill to return, beyond the time it is
 # stack the 7 s cases came back from 33-48 m with |e| <= 5.9 m on the way: they are in CI again.
 # The 14 s case still checks only what the gate guarantees (its ramp, 1.875·95/2.5 = 71 s from
 # the 95 m it came back from when the kill landed at 10.2-10.8 s, was longer than the 60 s
-# flown; killed at 10.0 s since the simulator pauses for it, it comes back from 48 m, and its
-# ramp of 36 s ends inside the flight): held out, the others unaffected.
+# flown; killed at 10.5 s, where the simulator pauses for it, it came back from 144 m, a ramp of
+# 108 s): held out, the others unaffected.
 REJOIN_LONG_FLY_S = 75.0  # from 65 m the ramp alone is 1.875·65/2.5 = 49 s
 # (time on trim, law, seconds flown after the return, whether it must be back by then)
 REJOIN_CASES = [pytest.param(1.0, None, REJOIN_FLY_S, True, id="1s-on-trim"),
@@ -427,11 +427,12 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
     sc = load_scenario(REJOIN_SCENARIO, over)
     ticks_per_s = 1_000_000 // sc.scenario.tick_us
     t_back_s = KILL_AFTER_S + on_trim_s
+    t_end_s = t_back_s + fly_s
     # each firmware waits for the paused simulator as long as it runs, as under `formation fly`
     # (its default idle exit, 5 s, could end the others while a loaded machine starts the new one)
     flight = ManualFlight(procs, tmp_path / "f", sc, lockstep=True,
                           sim_args=("--pause-at", f"{KILL_AFTER_S:g}",
-                                    "--pause-at", f"{t_back_s:g}"),
+                                    "--pause-at", f"{t_back_s:g}", "--pause-at", f"{t_end_s:g}"),
                           fw_args={v.sysid: ("--idle-exit-s", "0") for v in sc.vehicles}).start()
     victim = flight.sysids[-1]
     others = flight.sysids[:-1]
@@ -469,13 +470,25 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
                  60, what="the restarted firmware's first heartbeat")
         flight.sim.signal(signal.SIGCONT)
         sim_stopped = False
-        n_back = int(fly_s * ticks_per_s)
-        wait_for(lambda: len(flight.nbr().t_us[victim]) > len(mid.t_us[victim]) + n_back,
-                 60 + fly_s, what=f"the restarted firmware flying {fly_s:g} s again")
+        # and pauses a third time fly_s after the return, where the test stops it: stopped by
+        # the polling, or at the flight's end, it could end on its own while the firmwares were
+        # being stopped, and a SIGINT that came during its exit killed it (exit -2, a CI run of
+        # 2026-12-25, uncapped, 5 s of flight short of its end)
+        flight.wait_sim_paused(t_end_s, 60 + 2 * fly_s)
+        sim_stopped = True
+        t_last_us = int(round(t_end_s * 1e6)) - sc.scenario.tick_us
+        wait_for(lambda: all(flight.nbr().t_us[s][-1] == t_last_us for s in flight.sysids), 10,
+                 what="every answer to the state before the last pause at the GCS")
         end = flight.nbr()
         rejoin_text = _first_text(flight.fw_gcs[victim], "rejoined")
         joining_text = _first_text(flight.fw_gcs[victim], "joining ")
         in_slot_text = _first_text(flight.fw_gcs[victim], "in its slot")
+        # SIGINT waits while it is stopped; resumed, it sends the states it paused before and
+        # stops on it (its files written, exit 130) before the firmwares are stopped
+        flight.sim.signal(signal.SIGINT)
+        flight.sim.signal(signal.SIGCONT)
+        sim_stopped = False
+        flight.sim.wait(60)
     finally:
         if sim_stopped:
             flight.sim.signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM

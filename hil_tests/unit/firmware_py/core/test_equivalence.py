@@ -34,7 +34,8 @@ def _worst(ref: np.ndarray, got: np.ndarray, fields) -> tuple[float, str, int]:
     """Largest relative difference, the field and tick where it is (NaN == NaN, inf == inf)."""
     both_nan = np.isnan(ref) & np.isnan(got)
     scale = np.maximum(np.abs(ref), np.abs(got))
-    diff = np.abs(ref - got)
+    with np.errstate(invalid="ignore"):  # inf − inf is NaN: taken as equal below (ref == got)
+        diff = np.abs(ref - got)
     rel = np.where(both_nan | (ref == got), 0.0, diff / np.where(scale > 0, scale, 1.0))
     rel = np.where(np.isnan(rel), np.inf, rel)
     k, j = np.unravel_index(int(np.argmax(rel)), rel.shape)

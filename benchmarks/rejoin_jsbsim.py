@@ -4,9 +4,10 @@
                                         [--fault restart|disarm] [--end-s 90]
                                         [--set SECTION.FIELD=VALUE ...] [--trace-every-s S]
 
-The full stack's kill-and-restart (hil_tests/faults/test_hil_faults.py) depends on the wall-clock
-instant of the kill, so each flight comes back from somewhere else (22–159 m off its path,
-docs/controller.md "From further off"). This flies the same fault deterministically, without
+The full stack's kill-and-restart (hil_tests/faults/test_hil_faults.py) flies one kill time
+(10.5 s, the simulator paused for it); until 2026-12-25 the kill landed wherever the wall clock
+put it, and each flight came back from somewhere else (22–159 m off its path, docs/controller.md
+"From further off"). This flies the same fault at any kill times, in seconds each, without
 MAVLink or processes (tools/flight/outage_loop.py on its JSBSim airframe): the jsbsim-b
 scenario's three J3Cubs in `JSBSimBackend`, each with its own `FormationController` and
 `InnerLoop` (the firmware's law and inner loop, the NBR rows and θ_j one tick old, as in

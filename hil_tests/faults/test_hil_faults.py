@@ -450,8 +450,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         flight.fw[victim].signal(signal.SIGKILL)
         flight.fw[victim].wait(5)
         t_kill_us = int(round(KILL_AFTER_S * 1e6))  # the first state it did not answer
-        wait_for(lambda: flight.nbr().t_us[victim][-1] == t_kill_us - sc.scenario.tick_us, 10,
-                 what="its answer to the state before the pause at the GCS")
+        flight.wait_rows_before(KILL_AFTER_S, [victim])
         flight.sim.signal(signal.SIGCONT)
         sim_stopped = False
         # The simulator reports the silent vehicle by system id, and flies on for the others.
@@ -459,9 +458,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
                  what="the simulator reporting the killed vehicle")
         flight.wait_sim_paused(t_back_s)
         sim_stopped = True
-        t_last_us = int(round(t_back_s * 1e6)) - sc.scenario.tick_us
-        wait_for(lambda: all(flight.nbr().t_us[s][-1] == t_last_us for s in others), 10,
-                 what="the others' answers to the state before the second pause at the GCS")
+        flight.wait_rows_before(t_back_s, others)
         mid = flight.nbr()
         t_restart = time.monotonic()
         flight.start_firmware(victim)
@@ -476,9 +473,7 @@ def test_killed_firmware_is_reported_dropped_and_rejoins_when_restarted(on_trim_
         # 2026-12-25, uncapped, 5 s of flight short of its end)
         flight.wait_sim_paused(t_end_s, 60 + 2 * fly_s)
         sim_stopped = True
-        t_last_us = int(round(t_end_s * 1e6)) - sc.scenario.tick_us
-        wait_for(lambda: all(flight.nbr().t_us[s][-1] == t_last_us for s in flight.sysids), 10,
-                 what="every answer to the state before the last pause at the GCS")
+        flight.wait_rows_before(t_end_s, flight.sysids)
         end = flight.nbr()
         rejoin_text = _first_text(flight.fw_gcs[victim], "rejoined")
         joining_text = _first_text(flight.fw_gcs[victim], "joining ")

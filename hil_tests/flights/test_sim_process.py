@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from firmware_py.scenario import SCENARIO_DIR
-from hil_tests.support.processes import formation_cmd, run_formation, wait_for
+from hil_tests.support.processes import formation_cmd, run_formation, wait_for, wait_paused
 from sitl.backend import TRUTH_FIELDS
 
 pytestmark = pytest.mark.timeout(120)
@@ -359,10 +359,8 @@ def test_lockstep_pause_at_stops_the_simulator_at_that_flight_time_and_changes_n
         sim, ports, summary = _sim(procs, folder, "--backend", "kinematic", "--duration-s", "1",
                                    "--truth", str(truth), *pauses, scenario="paper-b")
         _responder(procs, ports)
-        for t_s in ("0.400", "0.700") if paused else ():
-            said = f"paused at t = {t_s} s"
-            wait_for(lambda said=said, sim=sim: sim.stopped() and said in sim.stderr(), 60,
-                     what=f"the simulator stopped at t = {t_s} s")
+        for t_s in (0.4, 0.7) if paused else ():
+            wait_paused(sim, t_s, 60)
             time.sleep(0.3)  # stopped it stays: nothing resumes it but SIGCONT
             assert sim.stopped() and sim.alive()
             sim.signal(signal.SIGCONT)

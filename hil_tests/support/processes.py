@@ -58,6 +58,14 @@ def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = 
         time.sleep(interval_s)
 
 
+def wait_paused(sim, t_s: float, timeout_s: float) -> None:
+    """Until the simulator process `sim` (a Proc) has stopped itself at flight time `t_s` (on a
+    tick: `formation sim --pause-at`): stopped, and its stderr says where; SIGCONT resumes it."""
+    said = f"paused at t = {t_s:.3f} s"
+    wait_for(lambda: sim.stopped() and said in sim.stderr(), timeout_s,
+             what=f"the simulator paused at t = {t_s:g} s")
+
+
 def wall_minus_monotonic_s(samples: int = 50) -> float:
     """time.time() − time.monotonic(), s, to map another process's wall-clock stamps onto this
     process's monotonic clock. Read as the tightest of `samples` monotonic-wall-monotonic

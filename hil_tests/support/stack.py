@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from hil_tests.support.processes import formation_cmd, wait_for
+from hil_tests.support.processes import formation_cmd, wait_for, wait_paused
 
 NBR = "NBR"
 FORM = "FORM"
@@ -270,11 +270,15 @@ class ManualFlight:
         return rc
 
     def wait_sim_paused(self, t_s: float, timeout_s: float = 120.0) -> None:
-        """Until the simulator has stopped itself at flight time `t_s` (on a tick: sim_args
-        `--pause-at`); SIGCONT resumes it."""
-        said = f"paused at t = {t_s:.3f} s"
-        wait_for(lambda: self.sim.stopped() and said in self.sim.stderr(), timeout_s,
-                 what=f"the simulator paused at t = {t_s:g} s")
+        """Until the simulator has stopped itself at flight time `t_s` (sim_args `--pause-at`)."""
+        wait_paused(self.sim, t_s, timeout_s)
+
+    def wait_rows_before(self, t_s: float, sysids, timeout_s: float = 10.0) -> None:
+        """Until the GCS has each of `sysids`' NBR row of the tick before flight time `t_s`, as
+        its last: what a simulator paused at `t_s` forwarded before it stopped."""
+        t_us = int(round(t_s * 1e6)) - self.scenario.scenario.tick_us
+        wait_for(lambda: all(self.nbr().t_us[s][-1] == t_us for s in sysids), timeout_s,
+                 what=f"the rows of UAVs {list(sysids)} at t = {t_us / 1e6:.3f} s at the GCS")
 
     def stop_firmwares(self, grace_s: float = 5.0) -> dict[int, tuple]:
         return {s: p.stop(grace_s) for s, p in self.fw.items()}

@@ -23,9 +23,10 @@ The two airframes:
   InnerLoop. Dead: the aircraft's trim command. Disarmed: throttle cut and surfaces centred.
 
 Not the full stack bit for bit: no MAVLink (no float32 wire rounding), no processes, no failsafe
-stage, and the fault lands on a tick chosen here rather than where a wall clock puts a kill.
-That is the point: the same fault, flown deterministically (hil_tests/unit/firmware_py/core/
-test_rejoin_slot.py on model (1); benchmarks/rejoin_jsbsim.py on the airframe).
+stage. That is the point: the same fault, flown deterministically in one process, in seconds
+(hil_tests/unit/firmware_py/core/test_rejoin_slot.py on model (1); benchmarks/rejoin_jsbsim.py
+on the airframe). The full stack's fault tests land theirs on a chosen tick too, by pausing the
+simulator (`formation sim --pause-at`).
 """
 from __future__ import annotations
 

@@ -1,5 +1,3 @@
-import sys
+from tools.cli import run_process
 
-from tools.cli import main
-
-sys.exit(main())
+run_process()

@@ -13,7 +13,10 @@ would otherwise take a second instead of 0.4 s. Everywhere else imports sit at m
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
+import signal
 import sys
 
 # Subcommand name -> module.
@@ -61,5 +64,39 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run_process() -> None:
+    """The `formation` process (the console script and `python3 -m tools`): `main`, then exit
+    with its status.
+
+    A supervisor's SIGINT or SIGTERM can reach a command that has just finished on its own (a
+    simulator at its scenario's end while `formation fly` or a test stops the flight). Once
+    `main` has returned, its work and files are done, so such a late stop ends the process at
+    once with `main`'s own status. Without this, the interpreter's shutdown takes it as a
+    KeyboardInterrupt with a traceback, or dies on it once its signal module has put SIGINT
+    back to the default action (exit -2; SIGTERM: -15), and the supervisor reads a finished
+    flight as a killed one."""
+    atexit.register(_ignore_late_stops)  # registered first, so it runs after every other one
+    status = main()
+
+    def exit_with_status(signum, frame):
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError, RuntimeError):  # closed, or caught mid-write
+                pass
+        os._exit(status)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, exit_with_status)
+    sys.exit(status)
+
+
+def _ignore_late_stops() -> None:
+    """The last atexit callback: from here on only the interpreter's own finalisation is left,
+    which would reset a Python-level handler to the default action (kill) but keeps SIG_IGN."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run_process()

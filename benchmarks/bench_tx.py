@@ -1,5 +1,6 @@
 """CPU of the send path for the stack's per-tick messages: a firmware's answer (NBR, then
-SERVO_OUTPUT_RAW and HIL_ACTUATOR_CONTROLS) and the simulator's state (LOCAL_POSITION_NED_COV and
+SERVO_OUTPUT_RAW and HIL_ACTUATOR_CONTROLS: `Link.send_answer`, or in a tree without it the
+two sends it stands for) and the simulator's state (LOCAL_POSITION_NED_COV and
 HIL_STATE_QUATERNION), each framed, counted and written to the link's tlog as in a flight; the
 datagram is handed to a stand-in for the socket (the sendto syscall is not in the figure).
 
@@ -39,11 +40,16 @@ with tempfile.TemporaryDirectory() as tmp:
     n.e_m[:], n.theta_rad, n.valid = (0.1, 0.2, 0.3), 12.345, True
     s = VehicleState(1)
     s.x_m, s.y_m, s.z_m, s.airspeed_m_s, s.yaw_rad, s.lat_deg = 10.0, 20.0, 100.0, 20.0, 0.5, 47.0
+    send_answer = getattr(link, "send_answer", None)  # since 2026-12-25 (the compiled answer)
+
     def answers():
         for k in range(sends):
             a.time_usec = n.time_usec = 2000 * k
-            link.send_neighbour(n, flush=False)
-            link.send_actuator(a)
+            if send_answer is not None:
+                send_answer(n, a)
+            else:
+                link.send_neighbour(n, flush=False)
+                link.send_actuator(a)
 
     def states():
         for k in range(sends):

@@ -90,10 +90,12 @@ class Link:
         self._out = bytearray()
         self._hold = 0
         self._tlog = None
-        # a state's frames made by the compiled send (tx_kernel.py; off: the Python path below,
-        # which it reproduces byte for byte; the tests compare both). Never on a signing link.
+        # a state's and an answer's frames made by the compiled send (tx_kernel.py; off: the
+        # Python path below, which it reproduces byte for byte; the tests compare both). Never
+        # on a signing link.
         self.fast_tx = True
         self._state_scratch = None  # tx_kernel.StateScratch, on the first state sent
+        self._answer_scratch = None  # tx_kernel.AnswerScratch, on the first answer sent
         self._transport = _Udp(kind, host, port) if kind in ("udpin", "udpout") \
             else _Stream(kind, host, port)
         if tlog_path is not None:
@@ -307,6 +309,65 @@ class Link:
                     codec.MSG_DEBUG_FLOAT_ARRAY, flush)
         return True
 
+    def send_answer(self, n: NeighbourState, a: ActuatorCommand | None = None) -> bool:
+        """A firmware's answer to a tick: `send_neighbour(n, flush=False)`, then, unless `a` is
+        None, `send_actuator(a)` (which sends the datagram), with the same bytes, counters, seq
+        and tlog frames; through tx_kernel.answer_frames when it can take them (the tlog records
+        then carry one clock reading). Returns what send_actuator would (True without `a`: the
+        NBR waits for the next flush, as send_neighbour's does)."""
+        if (self.fast_tx and self._key is None and _in_int64(n.time_usec)
+                and (a is None or _in_int64(a.time_usec))
+                and len(self._out) + _tx().ANSWER_FRAMES_MAX_BYTES <= self._max_dgram
+                and self._send_answer_compiled(n, a)):
+            return True
+        self.send_neighbour(n, flush=False)
+        return True if a is None else self.send_actuator(a)
+
+    def _send_answer_compiled(self, n: NeighbourState, a: ActuatorCommand | None) -> bool:
+        """send_answer's frames through tx_kernel.answer_frames. False (nothing sent, nothing
+        changed): a command actuator_wire refuses, or a servo output no double holds, for the
+        Python path to refuse and count."""
+        tx = _tx()
+        sc = self._answer_scratch
+        if sc is None:
+            sc = self._answer_scratch = tx.AnswerScratch()
+        with_act = a is not None
+        try:
+            if with_act:
+                sc.values[:] = (*n.e_m, *n.ftilde_m_s, *n.edot_m_s, *n.ftilde_dot_m_s2,
+                                n.theta_rad, n.topology, 1.0 if n.valid else 0.0,
+                                *_command_floats(a), *a.pwm_us[:8])
+                act_usec, lockstep, armed = a.time_usec, bool(a.lockstep), bool(a.armed)
+            else:
+                sc.values[:tx.AN_ACT] = (*n.e_m, *n.ftilde_m_s, *n.edot_m_s,
+                                         *n.ftilde_dot_m_s2, n.theta_rad, n.topology,
+                                         1.0 if n.valid else 0.0)
+                act_usec, lockstep, armed = 0, False, False
+        except OverflowError:  # an integer no double holds
+            return False
+        mav = self.mav
+        tl = self._tlog
+        size = tx.answer_frames(sc.values, sc.buf, n.time_usec, act_usec, lockstep, armed,
+                                with_act, mav.seq, self.sysid, self.compid,
+                                0 if tl is None else time.time_ns() // 1000, tl is not None)
+        if size < 0:
+            return False
+        frames = 3 if with_act else 1
+        mav.seq = (mav.seq + frames) & 0xFF
+        self._out += sc.out_view[:size]
+        c = self.counters
+        c.msgs_out += frames
+        by_type = c.out_by_type
+        by_type[_NAME_DFA] = by_type.get(_NAME_DFA, 0) + 1
+        if with_act:
+            by_type[_NAME_SOR] = by_type.get(_NAME_SOR, 0) + 1
+            by_type[_NAME_HAC] = by_type.get(_NAME_HAC, 0) + 1
+        if tl is not None:
+            tl.write_records(sc.tlog_view[:size + frames * tx.TLOG_STAMP_BYTES], frames)
+        if with_act and not self._hold:
+            self.flush()
+        return True
+
     def send_telemetry(self, t: FormationTelemetry, *, flush=True) -> bool:
         self._queue(self._frame(codec.MSG_DEBUG_FLOAT_ARRAY, codec.telemetry_payload(t)),
                     codec.MSG_DEBUG_FLOAT_ARRAY, flush)
@@ -376,6 +437,9 @@ _state_floats = operator.attrgetter(*VehicleState.__slots__[2:])
 _INT64_LIMIT = 1 << 63
 _NAME_LPNC = NAMES[codec.MSG_LOCAL_POSITION_NED_COV]
 _NAME_HSQ = NAMES[codec.MSG_HIL_STATE_QUATERNION]
+_NAME_DFA = NAMES[codec.MSG_DEBUG_FLOAT_ARRAY]
+_NAME_SOR = NAMES[codec.MSG_SERVO_OUTPUT_RAW]
+_NAME_HAC = NAMES[codec.MSG_HIL_ACTUATOR_CONTROLS]
 _tk = None
 
 
@@ -399,6 +463,12 @@ def _all_finite(values) -> bool:
 
 _command_floats = operator.attrgetter("aileron", "elevator", "throttle", "rudder", "phi_c_rad",
                                       "gamma_c_rad", "airspeed_c_m_s")
+
+
+def _in_int64(t) -> bool:
+    """A time_usec the compiled sends take: an int within uint64 and int64 both (anything else
+    goes the Python way, whose result, frames or exception, stands)."""
+    return type(t) is int and 0 <= t < _INT64_LIMIT
 
 
 def actuator_wire(a: ActuatorCommand):

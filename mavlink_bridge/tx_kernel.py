@@ -1,5 +1,6 @@
-"""The compiled half of a state's send: the simulator's per-tick LOCAL_POSITION_NED_COV and
-HIL_STATE_QUATERNION framed in one call, with their tlog records.
+"""The compiled half of the per-tick sends: the simulator's state (LOCAL_POSITION_NED_COV and
+HIL_STATE_QUATERNION) and a firmware's answer (the NBR DEBUG_FLOAT_ARRAY, then SERVO_OUTPUT_RAW
+and HIL_ACTUATOR_CONTROLS), each framed in one call, with their tlog records.
 
 `Link.send_state` hands `state_frames` the state's 17 floats (VehicleState's slots from x_m on,
 in order) and gets the two frames MAVLink 2 puts on the wire, byte for byte what
@@ -12,6 +13,12 @@ the finiteness check before it, the counters by name, the tlog write and the dat
 It refuses nothing itself: a value float32 cannot hold makes it return −1, and the link then
 takes the Python path, which counts the refusal as it always has (`tx_dropped["out_of_range"]`).
 Unsigned links only (signing is hashlib's), and a time_usec within int64.
+
+`answer_frames` is `Link.send_answer`'s half in the same way: byte for byte the frames of
+`codec.neighbour_payload` and `codec.actuator_payloads` through `Link._frame`. Of those, only the
+NBR sends a value float32 cannot hold (as ±inf, a C cast's result, with θ's low part then 0, as
+the codec's overflow branch sends it); a command `actuator_wire` refuses (not finite, or beyond
+float32) returns −1, for the Python path to refuse and count.
 """
 from __future__ import annotations
 
@@ -22,11 +29,24 @@ from numba import njit
 
 from firmware_py.base.kernel_cache import guard_module
 
-from .codec import MSG_HIL_STATE_QUATERNION, MSG_LOCAL_POSITION_NED_COV, STATE_LAYOUT_VERSION
+from .codec import (
+    FLAG_LOCKSTEP,
+    MODE_ARMED,
+    MODE_HIL,
+    MSG_DEBUG_FLOAT_ARRAY,
+    MSG_HIL_ACTUATOR_CONTROLS,
+    MSG_HIL_STATE_QUATERNION,
+    MSG_LOCAL_POSITION_NED_COV,
+    MSG_SERVO_OUTPUT_RAW,
+    NBR_LAYOUT_VERSION,
+    NBR_NAME,
+    STATE_LAYOUT_VERSION,
+)
 from .frames import CRC_EXTRA, HDR_V2, MAGIC_V2
 from .tlog_scan import TLOG_STAMP_BYTES, _record, _x25
 
-__all__ = ["STATE_FRAMES_MAX_BYTES", "StateScratch", "state_frames", "warm_up_once"]
+__all__ = ["ANSWER_FRAMES_MAX_BYTES", "STATE_FRAMES_MAX_BYTES", "AnswerScratch", "StateScratch",
+           "answer_frames", "state_frames", "warm_up_once"]
 
 # the two frames at most: headers, the head payloads (72 and 58 bytes), CRCs
 STATE_FRAMES_MAX_BYTES = 2 * (HDR_V2 + 2) + 72 + 58
@@ -38,6 +58,25 @@ _I32_MIN, _I32_MAX = -2.0**31, 2.0**31 - 1
 (V_X, V_Y, V_Z, V_VX, V_VY, V_VZ, V_ROLL, V_PITCH, V_YAW, V_GAMMA, V_P, V_Q, V_R, V_AIRSPEED,
  V_LAT, V_LON, V_ALT) = range(17)
 N_VALUES = 17
+
+# The answer: codec's _NBR_HEAD ("<QH10s16f", 84 bytes), _SOR_HEAD ("<IHHHHHHHH", 20 bytes; the
+# port and servos 9–16 are zeros the trim drops) and _HAC ("<QQ16fB", 81 bytes)
+_NBR_SIZE, _SOR_SIZE, _HAC_SIZE = 84, 20, 81
+ANSWER_FRAMES_MAX_BYTES = 3 * (HDR_V2 + 2) + _NBR_SIZE + _SOR_SIZE + _HAC_SIZE
+_EXTRA_DFA = CRC_EXTRA[MSG_DEBUG_FLOAT_ARRAY][0]
+_EXTRA_SOR = CRC_EXTRA[MSG_SERVO_OUTPUT_RAW][0]
+_EXTRA_HAC = CRC_EXTRA[MSG_HIL_ACTUATOR_CONTROLS][0]
+_NBR_NAME = np.frombuffer(NBR_NAME.ljust(10, b"\x00"), dtype=np.uint8).copy()
+# answer_frames's values: the NBR's floats as the link hands them over (e, f̃, ė, f̃̇: 3 each;
+# θ, topology, valid), then the command's (ActuatorCommand's aileron … airspeed_c_m_s, the
+# wire's order), then the eight servo outputs
+N_NBR, N_ACT = 15, 7
+NB_THETA, NB_TOPOLOGY, NB_VALID = 12, 13, 14
+AN_ACT = N_NBR
+AN_PWM = AN_ACT + N_ACT
+# its byte buffer: the payload being framed (88 bytes, a multiple of 8), the frames, their tlog
+AN_OUT = 88
+AN_TLOG = AN_OUT + ANSWER_FRAMES_MAX_BYTES
 
 
 @njit(cache=True)
@@ -156,6 +195,106 @@ def state_frames(s, time_usec, sysid_f, seq, sysid, compid, pay, out, ends, tlog
     return _record(tlog, m, t_us, out, ends[0], o)
 
 
+@njit(cache=True)
+def _nbr(pay, v, time_usec):
+    """codec.neighbour_payload into pay[:84] (pay zeroed): each float the C cast to float32,
+    ±inf beyond its range; θ as float32(θ) and float32(θ − float32(θ)), the low part 0 when any
+    value was beyond float32's range (the codec's overflow branch) or θ is not finite."""
+    pay.view(np.uint64)[0] = np.uint64(time_usec)
+    pay[8] = NBR_LAYOUT_VERSION & 0xFF
+    pay[9] = NBR_LAYOUT_VERSION >> 8
+    for k in range(10):
+        pay[10 + k] = _NBR_NAME[k]
+    f = pay[20:].view(np.float32)  # the 16 floats (offset 20: 4-byte aligned)
+    fits = True
+    for k in range(NB_THETA):
+        fits = _f32(f, k, v[k]) and fits
+    th = v[NB_THETA]
+    fits = _f32(f, 12, th) and fits
+    fits = _f32(f, 13, v[NB_TOPOLOGY]) and fits
+    fits = _f32(f, 14, v[NB_VALID]) and fits
+    th_lo = 0.0
+    if fits and math.isfinite(th):
+        th_lo = th - np.float64(f[12])
+    f[15] = np.float32(th_lo)
+
+
+@njit(cache=True)
+def _sor(pay, v, time_usec):
+    """codec.actuator_payloads's SERVO_OUTPUT_RAW head into pay[:20]: time_usec's low 32 bits,
+    the eight outputs round()ed (ties to even) and held in uint16's range."""
+    pay.view(np.uint32)[0] = np.uint32(time_usec & 0xFFFFFFFF)
+    u16 = pay.view(np.uint16)
+    for k in range(8):
+        u16[2 + k] = _rint_clamp(v[AN_PWM + k], 0.0, 65535.0)
+
+
+@njit(cache=True)
+def _hac(pay, v, time_usec, lockstep, armed) -> bool:
+    """codec.actuator_payloads's HIL_ACTUATOR_CONTROLS into pay[:81] (pay zeroed); False when a
+    command does not fit float32 (struct would raise)."""
+    u64 = pay.view(np.uint64)
+    u64[0] = np.uint64(time_usec)
+    u64[1] = np.uint64(FLAG_LOCKSTEP if lockstep else 0)
+    f = pay[16:].view(np.float32)
+    ok = True
+    for k in range(N_ACT):
+        ok = ok and _f32(f, k, v[AN_ACT + k])
+    pay[80] = MODE_HIL | (MODE_ARMED if armed else 0)
+    return ok
+
+
+@njit(cache=True)
+def answer_frames(v, buf, nbr_usec, act_usec, lockstep, armed, with_act, seq, sysid, compid,
+                  t_us, log) -> int:
+    """The answer's frames into buf[AN_OUT:]: the NBR (seq), and when `with_act`
+    SERVO_OUTPUT_RAW (seq + 1) and HIL_ACTUATOR_CONTROLS (seq + 2); their tlog records, one per
+    frame, into buf[AN_TLOG:] when `log` (each TLOG_STAMP_BYTES longer than its frame). `v`:
+    the NBR's floats, then the command's and the eight servo outputs (AnswerScratch). Returns
+    the frames' length, or −1 when the command is one actuator_wire refuses (a value not
+    finite, or beyond float32) and nothing of it is to be used."""
+    if with_act:
+        for k in range(AN_ACT, AN_PWM + 8):
+            if not math.isfinite(v[k]):
+                return -1
+    pay = buf[:AN_OUT]
+    out = buf[AN_OUT:AN_TLOG]
+    pay[:] = 0
+    _nbr(pay, v, nbr_usec)
+    o = _frame(out, 0, pay, _NBR_SIZE, MSG_DEBUG_FLOAT_ARRAY, seq, sysid, compid, _EXTRA_DFA)
+    e0 = e1 = o
+    if with_act:
+        pay[:] = 0
+        _sor(pay, v, act_usec)
+        e1 = _frame(out, o, pay, _SOR_SIZE, MSG_SERVO_OUTPUT_RAW, seq + 1, sysid, compid,
+                    _EXTRA_SOR)
+        pay[:] = 0
+        if not _hac(pay, v, act_usec, lockstep, armed):
+            return -1
+        o = _frame(out, e1, pay, _HAC_SIZE, MSG_HIL_ACTUATOR_CONTROLS, seq + 2, sysid, compid,
+                   _EXTRA_HAC)
+    if log:
+        tlog = buf[AN_TLOG:]
+        m = _record(tlog, 0, t_us, out, 0, e0)
+        if with_act:
+            m = _record(tlog, m, t_us, out, e0, e1)
+            _record(tlog, m, t_us, out, e1, o)
+    return o
+
+
+class AnswerScratch:
+    """answer_frames's buffers, allocated once per link: `values` (the NBR's N_NBR floats, the
+    command's N_ACT, the eight servo outputs) and one byte buffer (payload, frames, tlog)."""
+
+    def __init__(self) -> None:
+        self.values = np.zeros(AN_PWM + 8)
+        self.buf = np.zeros(AN_TLOG + ANSWER_FRAMES_MAX_BYTES + 3 * TLOG_STAMP_BYTES,
+                            dtype=np.uint8)  # 8-byte aligned (numpy's allocation)
+        view = memoryview(self.buf)
+        self.out_view = view[AN_OUT:AN_TLOG]
+        self.tlog_view = view[AN_TLOG:]
+
+
 class StateScratch:
     """The kernel's buffers, allocated once per link."""
 
@@ -174,8 +313,8 @@ _warm = False
 
 
 def warm_up_once() -> None:
-    """Load `state_frames` from numba's cache (its first call: 0.1–0.5 s) before a loop starts
-    (run_sim, formation fly)."""
+    """Load `state_frames` and `answer_frames` from numba's cache (a first call: 0.1–0.5 s)
+    before a loop starts (run_sim, the firmware, formation fly)."""
     global _warm
     if _warm:
         return
@@ -183,6 +322,8 @@ def warm_up_once() -> None:
     sc = StateScratch()
     sc.values[V_AIRSPEED] = 30.0
     state_frames(sc.values, 0, 1.0, 0, 1, 51, sc.pay, sc.out, sc.ends, sc.tlog, 0, True)
+    an = AnswerScratch()
+    answer_frames(an.values, an.buf, 0, 0, True, True, True, 0, 1, 1, 0, True)
 
 
 # numba's cache watches this file only (firmware_py/base/kernel_cache.py)

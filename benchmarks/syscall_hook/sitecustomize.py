@@ -111,12 +111,12 @@ class _TimedEpoll:
 
 # Pieces of a firmware's tick, timed in wall time the same way (a firmware is rarely descheduled
 # inside its tick: its wall there is its CPU within a few per cent, docs/firmware.md): the law
-# stage's Python, the neighbour table's fill, the compiled law's call, and the answer's two sends.
+# stage's Python, the neighbour table's fill, the compiled law's call, and the answer's send
+# (NBR and actuator frames in one call since 2026-12-25).
 _TICK_PIECES = (("firmware_py.runtime.vehicle", "VehicleLoop", "_run_law"),
                 ("firmware_py.runtime.neighbours", "NeighbourGraph", "fill"),
                 ("firmware_py.core.formation", "FormationController", "update"),
-                ("mavlink_bridge.link", "Link", "send_neighbour"),
-                ("mavlink_bridge.link", "Link", "send_actuator"))
+                ("mavlink_bridge.link", "Link", "send_answer"))
 _pieces_done = [False]
 _pieces: dict[str, list[int]] = {}  # piece → its sampled wall durations (ns)
 

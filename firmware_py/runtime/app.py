@@ -35,7 +35,7 @@ from firmware_py.runtime.mav_port import MavPort
 from firmware_py.runtime.phase import PhaseKeeper
 from firmware_py.runtime.scheduler import Scheduler
 from firmware_py.runtime.vehicle import STEP_REANSWER, STEP_TICK, STEP_TIMER, VehicleLoop
-from mavlink_bridge import open_link, rx_kernel
+from mavlink_bridge import open_link, rx_kernel, tx_kernel
 
 MAV_COMP_ID_AUTOPILOT1 = 1
 # Lockstep: the simulator paces the ticks, not the wall clock. The host's own timer tick (the
@@ -78,8 +78,8 @@ class Host:
 
         * the compiled core's kernels, loaded from numba's cache on their first call: the law's
           step took 23–37 ms on its first call and the inner loop 4–7 ms (2026-12-17, idle);
-          the receive path's datagram scan (mavlink_bridge/rx_kernel.py) and the neighbour
-          table's (runtime/neighbours.py) likewise;
+          the receive path's datagram scan (mavlink_bridge/rx_kernel.py), the answer's send
+          (tx_kernel.py) and the neighbour table's (runtime/neighbours.py) likewise;
         * the start-up heap (numpy, scipy, pymavlink, the law: ~50 000 objects), collected and
           frozen: that full collection takes ~85 ms here (57–113 ms measured in `formation
           timing`), and done at tick 10 it was a hole of that length in the flight (in real
@@ -87,6 +87,7 @@ class Host:
           `freeze_after` ticks then only walks what the first ticks allocated."""
         warm_up_once()
         rx_kernel.warm_up_once()
+        tx_kernel.warm_up_once()  # the answer's frames (and the state's, which it loads too)
         neighbours.warm_up_once()
         self.loops[0].gc.freeze()
 

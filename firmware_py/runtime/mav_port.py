@@ -102,6 +102,11 @@ class MavPort:
         # held back and sent in one datagram with the actuator reply that follows it
         self.link.send_neighbour(ns, flush=False)
 
+    def send_answer(self, ns, cmd=None) -> None:
+        """The tick's answer: the neighbour state, then the actuator command (None: none this
+        tick; the NBR then waits for the next datagram), in one datagram."""
+        self.link.send_answer(ns, cmd)
+
     def send_telemetry(self, t) -> None:
         self.link.send_telemetry(t)
 

@@ -573,14 +573,15 @@ class VehicleLoop:
         self._published_valid = flies
         ns.valid = self._counted_in_formation(flies)
         ns.topology = self.graph.index
-        sp.send_neighbour(ns)
         if new_state or time_usec is None or fs:
             cmd = self.cmd
             if not new_state:
                 cmd.time_usec = sim_time
-            sp.send_actuator(cmd)
+            sp.send_answer(ns, cmd)
             if new_state and not self.intake.bad:
                 self.intake.answered(cmd.time_usec)
+        else:
+            sp.send_answer(ns)
 
     def lockstep_step(self, timer_due: bool, polled_ns: int | None = None) -> int:
         """What a lockstep driver does with this loop once its inputs are polled (the firmware
@@ -616,8 +617,7 @@ class VehicleLoop:
         if self.failsafe.good_state(self.now_us(), st.z_m, st.airspeed_m_s):
             self.inner.airspeed_ref_m_s = self.airspeed_ref_m_s
             self._statustext(P.MAV_SEVERITY_NOTICE, "failsafe cleared: state is back")
-        sp.send_neighbour(self.nstate)
-        sp.send_actuator(self.cmd)
+        sp.send_answer(self.nstate, self.cmd)
         self.count.reanswers += 1
         return True
 

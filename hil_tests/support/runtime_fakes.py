@@ -187,6 +187,11 @@ class FakePort:
     def send_neighbour(self, ns) -> None:
         self.sent.append(("neighbour", (ns.time_usec, tuple(ns.e_m), ns.valid)))
 
+    def send_answer(self, ns, cmd=None) -> None:
+        self.send_neighbour(ns)
+        if cmd is not None:
+            self.send_actuator(cmd)
+
     def send_telemetry(self, t) -> None:
         self.sent.append(("telemetry", (t.time_usec, tuple(t.e_m), t.controller, t.failsafe)))
 

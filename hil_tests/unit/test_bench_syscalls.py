@@ -47,7 +47,7 @@ def test_the_hook_counts_the_calls_of_every_process_of_the_flight():
         assert float(median) > 0 and float(p90) >= float(median) and int(n) > 0, (name, r.stdout)
         timed[name] = timed.get(name, 0) + 1
     assert timed["FormationController.update"] == 4, r.stdout  # three firmwares and the replay
-    assert timed["Link.send_actuator"] == 3, r.stdout  # the replay's answer is not sent
+    assert timed["Link.send_answer"] == 3, r.stdout  # the replay's answer is not sent
     assert "replay of firmware 1's log" in r.stdout, r.stdout
 
 

@@ -326,6 +326,11 @@ class ReplayLink:
         self.neighbours.append((n.time_usec, tuple(n.e_m), bool(n.valid)))
         return True
 
+    def send_answer(self, n, a=None) -> bool:
+        """As `Link.send_answer`: the neighbour state, then the command unless None."""
+        self.send_neighbour(n)
+        return True if a is None else self.send_actuator(a)
+
     def send_telemetry(self, t, flush=True) -> bool:
         return True
 

@@ -99,8 +99,10 @@ class KinematicAirframe:
     def fly_law(self, i: int, out: ControlOutput, disarmed: bool) -> None:
         self.phi_c[i] = out.phi_c_rad
         self.gamma_c[i] = out.gamma_c_rad
-        self.v_cmd[i] = self.disarm_airspeed_m_s if disarmed else self.v_ref[i] + \
-            out.airspeed_corr_m_s
+        # a non-finite correction is dropped, as the firmware drops it (vehicle.py, _run_law)
+        dv = float(out.airspeed_corr_m_s)
+        self.v_cmd[i] = (self.disarm_airspeed_m_s if disarmed
+                         else self.v_ref[i] + (dv if math.isfinite(dv) else 0.0))
 
     def restart(self, i: int) -> None:
         pass  # model (1) has no inner loop to start again

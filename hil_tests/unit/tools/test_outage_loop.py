@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.core.formation import ControlOutput
 from firmware_py.scenario import load_scenario
-from tools.flight.outage_loop import FlightFailed, fly, time_back_s
+from tools.flight.outage_loop import FlightFailed, KinematicAirframe, fly, time_back_s
 
 VICTIM = 1
 OUT_S, BACK_S, END_S = 30.0, 36.0, 40.0  # out after the transient, when it holds its slot
@@ -52,6 +53,19 @@ def test_an_unknown_fault_is_refused():
     sc = load_scenario("jsbsim-b")
     with pytest.raises(ValueError, match="fault 'reboot': expected one of restart, disarm"):
         fly(sc, "backstepping", VICTIM, OUT_S, BACK_S, END_S, fault="reboot")
+
+
+@pytest.mark.parametrize("dv", [math.nan, math.inf, -math.inf, 1.5])
+def test_the_kinematic_airframe_drops_a_non_finite_airspeed_correction(dv):
+    """As the firmware does (and the JSBSim airframe): the reference airspeed, not NaN, is held."""
+    sc = load_scenario("jsbsim-b")
+    air = KinematicAirframe(sc)
+    out = ControlOutput()
+    out.airspeed_corr_m_s = dv
+    air.fly_law(0, out, disarmed=False)
+    assert air.v_cmd[0] == air.v_ref[0] + (dv if math.isfinite(dv) else 0.0)
+    air.fly_law(0, out, disarmed=True)
+    assert air.v_cmd[0] == air.disarm_airspeed_m_s
 
 
 def test_a_diverging_law_ends_the_flight_in_one_line():

@@ -15,9 +15,10 @@ timing every call slowed the flight by ~15 %), and counts every call.
 
 In each firmware it also times pieces of the tick in wall time (the law stage's Python
 `_run_law`, `NeighbourGraph.fill`, the compiled law's `FormationController.update`, the answer's
-send `Link.send_answer`): medians, which the few calls a process is descheduled in do not move. The same hook
-then times the same pieces hot, in `formation replay` of firmware 1's log (the tick re-executed
-back to back, no sockets; its answer goes to the replay's own link, so no send is timed there).
+send `Link.send_answer`): medians, which the few calls a process is descheduled in do not move.
+The same hook then times the same pieces hot, in `formation replay` of firmware 1's log (the
+tick re-executed back to back, no sockets; its answer goes to the replay's own link, so no send
+is timed there).
 Prints one table per process, and the flight's real-time factor and CPU per vehicle-tick
 (status.json). Asserts nothing.
 """

@@ -95,13 +95,6 @@ class MavPort:
             self.ignored += 1
 
     # ----------------------------------------------------------------------------- outputs
-    def send_actuator(self, cmd) -> None:
-        self.link.send_actuator(cmd)
-
-    def send_neighbour(self, ns) -> None:
-        # held back and sent in one datagram with the actuator reply that follows it
-        self.link.send_neighbour(ns, flush=False)
-
     def send_answer(self, ns, cmd=None) -> None:
         """The tick's answer: the neighbour state, then the actuator command (None: none this
         tick; the NBR then waits for the next datagram), in one datagram."""

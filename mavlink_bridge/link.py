@@ -247,8 +247,7 @@ class Link:
         if not _all_finite(values):
             self.counters.tx_dropped["non_finite"] += 1
             return False
-        if (self.fast_tx and self._key is None and type(s.time_usec) is int
-                and 0 <= s.time_usec < _INT64_LIMIT
+        if (self.fast_tx and self._key is None and _in_int64(s.time_usec)
                 and 0 <= s.sysid <= 255
                 and len(self._out) + _tx().STATE_FRAMES_MAX_BYTES <= self._max_dgram
                 and self._send_state_compiled(s, values, flush)):
@@ -332,17 +331,14 @@ class Link:
         if sc is None:
             sc = self._answer_scratch = tx.AnswerScratch()
         with_act = a is not None
+        values = (*n.e_m, *n.ftilde_m_s, *n.edot_m_s, *n.ftilde_dot_m_s2, n.theta_rad,
+                  n.topology, 1.0 if n.valid else 0.0)
+        act_usec, lockstep, armed = 0, False, False
+        if with_act:
+            values += (*_command_floats(a), *a.pwm_us[:8])
+            act_usec, lockstep, armed = a.time_usec, bool(a.lockstep), bool(a.armed)
         try:
-            if with_act:
-                sc.values[:] = (*n.e_m, *n.ftilde_m_s, *n.edot_m_s, *n.ftilde_dot_m_s2,
-                                n.theta_rad, n.topology, 1.0 if n.valid else 0.0,
-                                *_command_floats(a), *a.pwm_us[:8])
-                act_usec, lockstep, armed = a.time_usec, bool(a.lockstep), bool(a.armed)
-            else:
-                sc.values[:tx.AN_ACT] = (*n.e_m, *n.ftilde_m_s, *n.edot_m_s,
-                                         *n.ftilde_dot_m_s2, n.theta_rad, n.topology,
-                                         1.0 if n.valid else 0.0)
-                act_usec, lockstep, armed = 0, False, False
+            sc.values[:len(values)] = values  # one conversion from the structs
         except OverflowError:  # an integer no double holds
             return False
         mav = self.mav

@@ -41,6 +41,21 @@ def _links():
     return out
 
 
+def _same_sends_then_cleared(one, other, k) -> None:
+    """The two (link, datagrams sent) sent the same datagrams, counted the same, reached the
+    same seq and logged the same frames (send `k`); the datagrams and frames are then cleared
+    for the next send."""
+    (a, sent_a), (b, sent_b) = one, other
+    assert sent_a == sent_b, k
+    assert a.counters.as_dict() == b.counters.as_dict(), k
+    assert a.mav.seq == b.mav.seq, k
+    assert a._tlog.frames == b._tlog.frames, k
+    sent_a.clear()
+    sent_b.clear()
+    a._tlog.frames.clear()
+    b._tlog.frames.clear()
+
+
 def _value(rng, scale, specials=SPECIALS):
     r = rng.random()
     if r < 0.25:
@@ -91,14 +106,7 @@ def test_the_compiled_state_send_is_the_python_send_byte_for_byte():
             r_fast = fast.send_state(s)
             assert r_fast == r_slow, k
             refused += not r_slow
-            assert sent_fast == sent_slow, k
-            assert fast.counters.as_dict() == slow.counters.as_dict(), k
-            assert fast.mav.seq == slow.mav.seq, k
-            assert fast._tlog.frames == slow._tlog.frames, k
-            sent_fast.clear()
-            sent_slow.clear()
-            fast._tlog.frames.clear()
-            slow._tlog.frames.clear()
+            _same_sends_then_cleared((fast, sent_fast), (slow, sent_slow), k)
     finally:
         fast.close()
         slow.close()
@@ -201,18 +209,11 @@ def test_the_compiled_answer_send_is_the_python_send_byte_for_byte():
             r_fast = fast.send_answer(n, a)
             assert r_fast == r_slow, k
             refused += not r_slow
-            assert sent_fast == sent_slow, k
             assert fast._out == slow._out, k  # what waits for the next datagram, too
-            assert fast.counters.as_dict() == slow.counters.as_dict(), k
-            assert fast.mav.seq == slow.mav.seq, k
-            assert fast._tlog.frames == slow._tlog.frames, k
-            if rng.random() < 0.5:
+            _same_sends_then_cleared((fast, sent_fast), (slow, sent_slow), k)
+            if rng.random() < 0.5:  # compared with the next answer's datagrams
                 fast.flush()
                 slow.flush()
-            sent_fast.clear()
-            sent_slow.clear()
-            fast._tlog.frames.clear()
-            slow._tlog.frames.clear()
     finally:
         fast.close()
         slow.close()
